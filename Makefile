@@ -1,0 +1,36 @@
+# Two commands do all the set-up on a fresh machine (Python >= 3.10 with pip):
+#   make demo   - create .venv, install forestslam, run the main job on the shipped sample -> reports/demo/
+#   make test   - the same set-up, then the whole test suite
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.forestslam-installed
+SAMPLE := sample_clouds/boreal_sample
+PYTEST_WORKERS ?= 2
+
+.PHONY: setup demo test bench sample clean
+
+$(STAMP): pyproject.toml
+	@bash scripts/check_system_deps.sh
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/forestslam summary $(SAMPLE)/survey.laz --trajectory $(SAMPLE)/trajectory.csv --out reports/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) -q
+
+# Regenerate the committed sample (the command its README records).
+sample: $(STAMP)
+	$(BIN)/forestslam simulate $(SAMPLE) --scene sample --seed 7 --overwrite
+
+bench: $(STAMP)
+	$(BIN)/python bench/bench_simulate.py
+
+clean:
+	rm -rf $(VENV) reports/demo .pytest_cache

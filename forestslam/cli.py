@@ -1,0 +1,171 @@
+"""Command line: translate arguments, call the API, print a summary. Errors are caught once, here.
+
+Exit codes: 0 success, 1 internal error (a bug: run with --verbose and report it), 2 bad input,
+configuration or output location, 3 nothing to correct, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .errors import ForestSlamError, OutputError
+
+app = typer.Typer(
+    name="forestslam",
+    help="Correct forest MLS trajectories with stems as Graph-SLAM landmarks.\n\n"
+         "Examples:\n\n"
+         "  forestslam simulate out/sparse --scene sparse_pine --seed 1\n\n"
+         "  forestslam summary out/sparse/survey.laz --trajectory out/sparse/trajectory.csv",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+_state = {"verbose": False}
+
+
+@app.callback()
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log details; show tracebacks of errors.")):
+    _state["verbose"] = verbose
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def prepare_output_dir(path: Path, overwrite: bool, inputs: tuple[Path, ...] = ()) -> Path:
+    """Create the output folder; refuse a non-empty one without --overwrite, or one holding an input."""
+    for p in inputs:
+        if p.resolve().parent == path.resolve() and overwrite:
+            raise OutputError(f"output folder {path} holds the input {p.name}; choose another --out")
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"output {path} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise OutputError(f"output folder {path} is not empty; pass --overwrite to replace its files")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output folder {path}: {exc.strerror}") from None
+    return path
+
+
+def _progress_bar(desc: str, total: float, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=round(total, 1), desc=desc, unit=unit, disable=None, leave=False,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}]")
+
+
+@app.command()
+def simulate(
+    outdir: Path = typer.Argument(..., help="Folder to write the survey into."),
+    scene: str = typer.Option("sparse_pine", help="Scene name from configs/scenes/ or a scene TOML path."),
+    seed: int = typer.Option(1, help="Random seed; the same scene and seed give the same survey."),
+    duration: Optional[float] = typer.Option(None, help="Survey length in seconds (the plot grows to fit)."),
+    overwrite: bool = typer.Option(False, help="Replace files in a non-empty output folder."),
+):
+    """Simulate an MLS forest survey with known truth.
+
+    Writes survey.laz (LAS 1.4, EPSG:3067), trajectory.csv (the GNSS-IMU solution, with drift),
+    truth_trajectory.csv, reference_stems.csv and scene.json.
+
+    Example: forestslam simulate out/dense --scene dense_spruce --seed 3 --duration 300
+    """
+    from .simulate import load_scene, save_survey, simulate_survey
+
+    scene_cfg = load_scene(scene)
+    prepare_output_dir(outdir, overwrite)
+    bar = None
+
+    def progress(done: float, total: float) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = _progress_bar(f"scanning {scene_cfg.name}", total, "s")
+        bar.update(round(done, 1) - bar.n)
+
+    survey = simulate_survey(scene_cfg, seed, duration_s=duration, progress=progress)
+    if bar is not None:
+        bar.close()
+    save_survey(outdir, survey)
+    s = survey.summary
+    typer.echo(f"{scene_cfg.name} (seed {seed}): {s['points']:,} points, {s['duration_s']:.0f} s, "
+               f"{s['poses']:,} poses, {s['stems']} stems ({s['stems_dbh_ge_10cm']} with DBH >= 10 cm)")
+    typer.echo(f"  horizontal GNSS-IMU error: mean {s['horizontal_error_m']['mean']:.3f} m, "
+               f"max {s['horizontal_error_m']['max']:.3f} m; median double-stem offset "
+               f"{s['median_double_stem_offset_m'] if s['median_double_stem_offset_m'] is not None else 'n/a'} m "
+               f"over {s['trees_seen_on_2plus_passes']} trees seen on 2+ passes")
+    typer.echo(f"  generated in {s['generation_time_s']:.1f} s -> {outdir}")
+
+
+@app.command()
+def scenes():
+    """List the shipped simulator scenes."""
+    from .simulate import load_scene, scene_names
+
+    for name in scene_names():
+        typer.echo(f"{name:14s} {load_scene(name).description}")
+
+
+@app.command()
+def summary(
+    survey: Path = typer.Argument(..., help="LAS/LAZ survey file."),
+    trajectory: Path = typer.Option(..., "--trajectory", "-t", help="Trajectory CSV or TUM file."),
+    out: Optional[Path] = typer.Option(None, help="Folder for summary.json (created)."),
+    config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
+    overwrite: bool = typer.Option(True, help="Replace an existing summary.json."),
+):
+    """Check a survey and its trajectory and print what they hold.
+
+    Example: forestslam summary survey.laz --trajectory trajectory.csv --out reports/demo
+    """
+    from .config import load_config
+    from .summary import survey_summary
+
+    cfg = load_config(config)
+    result = survey_summary(survey, trajectory, cfg)
+    for line in result["text"]:
+        typer.echo(line)
+    if out is not None:
+        from .io.jsonio import write_json
+
+        prepare_output_dir(out, overwrite=overwrite, inputs=(survey, trajectory))
+        write_json(out / "summary.json", {k: v for k, v in result.items() if k != "text"})
+        typer.echo(f"summary written to {out / 'summary.json'}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the app, map errors to exit codes and one-line messages."""
+    try:
+        app(args=argv, standalone_mode=False)
+        return 0
+    except ForestSlamError as exc:
+        if _state["verbose"]:
+            logging.exception("error")
+        typer.echo(f"error: {exc}", err=True)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        typer.echo("interrupted: no output was finished; partial files were removed", err=True)
+        return 130
+    except (typer.Exit, SystemExit) as exc:  # --help and the like
+        code = getattr(exc, "exit_code", getattr(exc, "code", 0))
+        return int(code or 0)
+    except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into a message
+        import click
+
+        if isinstance(exc, click.exceptions.Abort):
+            typer.echo("interrupted: no output was finished; partial files were removed", err=True)
+            return 130
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            return 2
+        if _state["verbose"]:
+            raise
+        typer.echo(f"internal error: {type(exc).__name__}: {exc}\n"
+                   "This is a bug in forestslam; run again with --verbose and report the traceback.", err=True)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""The one typed configuration object, loaded from TOML (``configs/default.toml`` holds every key).
+
+Each section is a frozen dataclass; each field is declared with :func:`param`, which records its unit,
+meaning and allowed range. Loading checks unknown keys, types and ranges and names the offending key,
+value and allowed range. Later pipeline stages add their sections here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from .errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+
+def param(default: Any, unit: str, help: str, min: float | None = None, max: float | None = None,
+          choices: tuple | None = None) -> Any:
+    """A config field with its unit, meaning and allowed range (inclusive)."""
+    return field(default=default, metadata={"unit": unit, "help": help, "min": min, "max": max,
+                                            "choices": choices})
+
+
+@dataclass(frozen=True)
+class IOConfig:
+    chunk_points: int = param(2_000_000, "points", "points per chunk when streaming LAS/LAZ", 10_000, 100_000_000)
+    time_offset_s: float = param(0.0, "s", "added to trajectory times before matching them to point gps_time")
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    cell_m: float = param(0.5, "m", "DTM grid cell size; ground candidates are the lowest point of each half cell", 0.05, 10.0)
+    coarse_cell_m: float = param(4.0, "m", "coarsest cell of the coarse-to-fine ground filter: wider than the largest patch without ground returns (shrubs, boulders)", 0.1, 100.0)
+    window_cells: int = param(2, "cells", "half-width of the local plane window at every level, in that level's cells", 1, 10)
+    tolerance_m: float = param(0.10, "m", "a candidate this far above the local ground plane is not ground, at the finest level (doubles per coarser level)", 0.01, 5.0)
+    final_window_m: float = param(1.5, "m", "width of the window of the plane fitted at each DTM node", 0.1, 20.0)
+    point_tolerance_m: float = param(0.15, "m", "points within this height of the DTM are classified ground", 0.0, 5.0)
+
+    def __post_init__(self) -> None:
+        if self.coarse_cell_m < self.cell_m:
+            raise ConfigError(f"ground.coarse_cell_m = {self.coarse_cell_m} m must not be below "
+                              f"ground.cell_m = {self.cell_m} m")
+        if self.final_window_m < self.cell_m:
+            raise ConfigError(f"ground.final_window_m = {self.final_window_m} m must not be below "
+                              f"ground.cell_m = {self.cell_m} m")
+
+
+@dataclass(frozen=True)
+class SliceConfig:
+    correction_min_m: float = param(3.0, "m", "lower edge of the slice used by the correction (Kukko et al. 2017)", 0.0, 30.0)
+    correction_max_m: float = param(3.5, "m", "upper edge of the slice used by the correction", 0.0, 30.0)
+    dbh_min_m: float = param(1.0, "m", "lower edge of the slice for DBH at 1.3 m", 0.0, 30.0)
+    dbh_max_m: float = param(1.6, "m", "upper edge of the slice for DBH at 1.3 m", 0.0, 30.0)
+
+    def __post_init__(self) -> None:
+        for lo, hi in (("correction_min_m", "correction_max_m"), ("dbh_min_m", "dbh_max_m")):
+            if getattr(self, lo) >= getattr(self, hi):
+                raise ConfigError(
+                    f"slices.{lo} = {getattr(self, lo)} m must be below slices.{hi} = {getattr(self, hi)} m"
+                )
+        if not self.dbh_min_m <= 1.3 <= self.dbh_max_m:
+            raise ConfigError(f"the DBH slice slices.dbh_min_m = {self.dbh_min_m} m to slices.dbh_max_m = "
+                              f"{self.dbh_max_m} m must contain breast height, 1.3 m")
+
+
+@dataclass(frozen=True)
+class StemConfig:
+    min_diameter_m: float = param(0.10, "m", "smallest stem diameter kept", 0.01, 3.0)
+    max_diameter_m: float = param(1.5, "m", "largest stem diameter kept", 0.02, 5.0)
+    min_arc_fraction: float = param(0.30, "1", "smallest fraction of the circle covered by points", 0.05, 1.0)
+    normal_neighbours: int = param(16, "points", "neighbours used to estimate each point's surface normal", 5, 200)
+    max_normal_z: float = param(0.5, "1", "points whose unit normal has a larger |z| are not stem surface (stems have near-horizontal normals)", 0.0, 1.0)
+    cluster_eps_m: float = param(0.10, "m", "DBSCAN neighbourhood radius when clustering stem-surface points in x, y", 0.01, 2.0)
+    cluster_min_samples: int = param(5, "points", "DBSCAN core-point neighbour count", 1, 1000)
+    min_points: int = param(20, "points", "smallest cluster fitted with a circle", 3, 100000)
+    ransac_threshold_m: float = param(0.02, "m", "distance from the circle within which a point is an inlier", 0.001, 0.5)
+    ransac_iterations: int = param(200, "1", "RANSAC hypotheses per cluster", 1, 100000)
+    min_inlier_fraction: float = param(0.5, "1", "a cluster whose best circle holds fewer of its points is not a stem", 0.0, 1.0)
+    max_rmse_m: float = param(0.02, "m", "a circle whose inliers lie farther from it (RMS) is not a stem", 0.0005, 0.5)
+    arc_bin_deg: float = param(10.0, "deg", "angular bin for measuring the arc covered by the points", 1.0, 90.0)
+
+    def __post_init__(self) -> None:
+        if self.min_diameter_m >= self.max_diameter_m:
+            raise ConfigError(f"stems.min_diameter_m = {self.min_diameter_m} m must be below "
+                              f"stems.max_diameter_m = {self.max_diameter_m} m")
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    gap_s: float = param(1.0, "s", "a pause in gps_time longer than this splits a stem into observations (passes)", 0.01, 3600.0)
+    cluster_eps_m: float = param(0.25, "m", "DBSCAN radius for stem candidates in the correction slice: generous, so offset arcs of one tree may join", 0.01, 5.0)
+    min_points: int = param(10, "points", "smallest observation fitted", 3, 100000)
+    min_diameter_m: float = param(0.06, "m", "smallest observed diameter kept (stems taper: below the DBH limit at 3 m)", 0.01, 3.0)
+    max_diameter_m: float = param(1.5, "m", "largest observed diameter kept", 0.02, 5.0)
+    min_arc_fraction: float = param(0.10, "1", "smallest arc fraction of an observation kept (one pass often sees under half the stem)", 0.0, 1.0)
+    max_rmse_m: float = param(0.02, "m", "largest RMS distance of an observation's inliers from its circle", 0.0005, 0.5)
+
+    def __post_init__(self) -> None:
+        if self.min_diameter_m >= self.max_diameter_m:
+            raise ConfigError(f"observations.min_diameter_m = {self.min_diameter_m} m must be below "
+                              f"observations.max_diameter_m = {self.max_diameter_m} m")
+
+
+@dataclass(frozen=True)
+class Config:
+    io: IOConfig = field(default_factory=IOConfig)
+    ground: GroundConfig = field(default_factory=GroundConfig)
+    slices: SliceConfig = field(default_factory=SliceConfig)
+    stems: StemConfig = field(default_factory=StemConfig)
+    observations: ObservationConfig = field(default_factory=ObservationConfig)
+
+
+def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
+    meta = f.metadata
+    expected = type(f.default)
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if expected is tuple and isinstance(value, list):
+        value = tuple(value)
+    if isinstance(value, bool) != (expected is bool) or not isinstance(value, expected):
+        raise ConfigError(f"{key} = {value!r} must be of type {expected.__name__} ({meta.get('help', '')})")
+    lo, hi = meta.get("min"), meta.get("max")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{key} = {value} {meta.get('unit', '')} is out of range; allowed {lo} to {hi}")
+    choices = meta.get("choices")
+    if choices and value not in choices:
+        raise ConfigError(f"{key} = {value!r} is not one of {', '.join(map(repr, choices))}")
+    return value
+
+
+def dataclass_from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> Any:
+    """Build a nested frozen dataclass from TOML-like dicts, validating every key on the way.
+
+    Fields whose default is a dataclass are sections (tables); other fields are :func:`param` values.
+    Missing keys take their defaults; unknown keys, wrong types and out-of-range values raise
+    :class:`ConfigError` naming the dotted key.
+    """
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        key = f"{where}.{unknown[0]}" if where else unknown[0]
+        raise ConfigError(f"unknown key {key}; known keys{' of [' + where + ']' if where else ''}: {', '.join(known)}")
+    values = {}
+    for name, value in data.items():
+        f = known[name]
+        key = f"{where}.{name}" if where else name
+        if f.default_factory is not dataclasses.MISSING and dataclasses.is_dataclass(f.default_factory):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"[{key}] must be a table of keys, got {value!r}")
+            values[name] = dataclass_from_dict(f.default_factory, value, key)  # type: ignore[arg-type]
+        else:
+            values[name] = _check_value(key, f, value)
+    return cls(**values)
+
+
+def config_from_dict(data: Mapping[str, Any]) -> Config:
+    """Build a validated :class:`Config` from nested dicts; missing keys take their defaults."""
+    return dataclass_from_dict(Config, data)
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file, turning every failure into a :class:`ConfigError` naming the file."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config file {path} cannot be read: {exc}") from None
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load a TOML config; ``None`` gives the built-in defaults (identical to ``configs/default.toml``)."""
+    if path is None:
+        return Config()
+    return config_from_dict(read_toml(path))
+
+
+def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    """The effective configuration as plain dicts (written next to every output)."""
+    return dataclasses.asdict(config)
+
+
+def config_to_toml(config: Config) -> str:
+    """The effective configuration as TOML text with each key's unit and meaning as a comment."""
+    lines = ["# forestslam effective configuration"]
+    for section in fields(config):
+        lines.append(f"\n[{section.name}]")
+        sec = getattr(config, section.name)
+        for f in fields(sec):
+            v = getattr(sec, f.name)
+            text = repr(v) if not isinstance(v, bool) else str(v).lower()
+            if isinstance(v, str):
+                text = '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            lines.append(f"{f.name} = {text}  # [{f.metadata['unit']}] {f.metadata['help']}")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,1 @@
+"""Everything that opens a file lives here: LAS/LAZ, trajectories, stem tables."""

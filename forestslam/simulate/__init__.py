@@ -1,0 +1,13 @@
+"""A forest MLS survey simulator with known truth (terrain, stems, trajectory, GNSS-IMU error).
+
+>>> from forestslam.simulate import load_scene, simulate_survey
+>>> survey = simulate_survey(load_scene("sample"), seed=7)      # doctest: +SKIP
+>>> survey.summary["median_double_stem_offset_m"]                 # doctest: +SKIP
+"""
+
+from .output import SURVEY_FILES, save_survey
+from .scene import Scene, load_scene, scene_names
+from .survey import SimulatedSurvey, scene_for_duration, simulate_survey, stem_passes, true_terrain
+
+__all__ = ["Scene", "SimulatedSurvey", "SURVEY_FILES", "load_scene", "save_survey", "scene_for_duration",
+           "scene_names", "simulate_survey", "stem_passes", "true_terrain"]
