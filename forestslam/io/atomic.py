@@ -41,6 +41,10 @@ def atomic_output(path: str | Path, *, protect: tuple[str | Path, ...] = ()) -> 
     tmp = Path(tmp_name)
     try:
         yield tmp
+        # mkstemp makes the file private; give it the permissions any new file would get.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
