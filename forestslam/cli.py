@@ -152,12 +152,11 @@ def main(argv: list[str] | None = None) -> int:
         code = getattr(exc, "exit_code", getattr(exc, "code", 0))
         return int(code or 0)
     except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into a message
-        import click
-
-        if isinstance(exc, click.exceptions.Abort):
+        # Usage errors of click (or the click that typer vendors): they know how to show themselves.
+        if type(exc).__name__ == "Abort":
             typer.echo("interrupted: no output was finished; partial files were removed", err=True)
             return 130
-        if isinstance(exc, click.ClickException):
+        if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
             exc.show()
             return 2
         if _state["verbose"]:
