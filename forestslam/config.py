@@ -41,6 +41,8 @@ class GroundConfig:
     window_cells: int = param(2, "cells", "half-width of the local plane window at every level, in that level's cells", 1, 10)
     tolerance_m: float = param(0.10, "m", "a candidate this far above the local ground plane is not ground, at the finest level (doubles per coarser level)", 0.01, 5.0)
     final_window_m: float = param(1.5, "m", "width of the window of the plane fitted at each DTM node", 0.1, 20.0)
+    refine_band_m: float = param(0.15, "m", "second pass: points within this height of the first surface refit each node (0: one pass, lowest points only)", 0.0, 2.0)
+    refine_min_points: int = param(10, "points", "second pass: fewest ground points for a node's own-cell plane (else its 3 x 3 cells)", 3, 100000)
     point_tolerance_m: float = param(0.15, "m", "points within this height of the DTM are classified ground", 0.0, 5.0)
 
     def __post_init__(self) -> None:
@@ -82,8 +84,8 @@ class StemConfig:
     min_points: int = param(20, "points", "smallest cluster fitted with a circle", 3, 100000)
     ransac_threshold_m: float = param(0.02, "m", "distance from the circle within which a point is an inlier", 0.001, 0.5)
     ransac_iterations: int = param(200, "1", "RANSAC hypotheses per cluster", 1, 100000)
-    min_inlier_fraction: float = param(0.5, "1", "a cluster whose best circle holds fewer of its points is not a stem", 0.0, 1.0)
-    max_rmse_m: float = param(0.02, "m", "a circle whose inliers lie farther from it (RMS) is not a stem", 0.0005, 0.5)
+    max_inside_fraction: float = param(0.1, "1", "a circle with more points inside it than this fraction of its inliers is not a stem (stems are opaque)", 0.0, 10.0)
+    max_rmse_m: float = param(0.015, "m", "a circle whose inliers lie farther from it (RMS) is not a stem", 0.0005, 0.5)
     arc_bin_deg: float = param(10.0, "deg", "angular bin for measuring the arc covered by the points", 1.0, 90.0)
 
     def __post_init__(self) -> None:
@@ -109,11 +111,39 @@ class ObservationConfig:
 
 
 @dataclass(frozen=True)
+class GraphConfig:
+    position_random_walk_m_per_sqrt_s: float = param(0.0, "m/sqrt(s)", "horizontal drift density of the motion chain; 0 derives it from the trajectory's 1-sigma columns", 0.0, 10.0)
+    vertical_random_walk_m_per_sqrt_s: float = param(0.0, "m/sqrt(s)", "vertical drift density (used when position_random_walk is set)", 0.0, 10.0)
+    heading_random_walk_deg_per_sqrt_s: float = param(0.0, "deg/sqrt(s)", "heading drift density (used when position_random_walk is set)", 0.0, 10.0)
+    roll_pitch_random_walk_deg_per_sqrt_s: float = param(0.0, "deg/sqrt(s)", "roll/pitch drift density (used when position_random_walk is set)", 0.0, 10.0)
+    drift_time_s: float = param(30.0, "s", "time over which GNSS-IMU errors decorrelate; sets the derived densities", 1.0, 3600.0)
+    motion_stiffness: float = param(1.0, "1", "multiplies the derived stiffness of the motion chain (>1 stiffer)", 0.01, 100.0)
+    default_sigma_xy_m: float = param(0.3, "m", "horizontal 1-sigma assumed when the trajectory has no sigma columns", 0.001, 10.0)
+    default_sigma_z_m: float = param(0.15, "m", "vertical 1-sigma assumed without sigma columns", 0.001, 10.0)
+    default_sigma_yaw_deg: float = param(0.2, "deg", "heading 1-sigma assumed without sigma columns", 0.0001, 10.0)
+    default_sigma_roll_pitch_deg: float = param(0.03, "deg", "roll/pitch 1-sigma assumed without sigma columns", 0.0001, 10.0)
+    gnss_rate_hz: float = param(1.0, "Hz", "rate of the absolute (GNSS-IMU) anchors", 0.01, 200.0)
+    gnss_sigma_scale: float = param(3.0, "1", "anchors are this much weaker than the reported 1-sigma (errors are correlated)", 0.1, 1000.0)
+    gnss_sigma_floor_m: float = param(0.05, "m", "no anchor is tighter than this", 0.0, 10.0)
+    gnss_huber_k: float = param(2.0, "sigma", "Huber threshold of the anchors (GNSS jumps)", 0.1, 100.0)
+    point_sigma_m: float = param(0.01, "m", "1-sigma of a stem point about its circle", 0.0005, 1.0)
+    point_huber_m: float = param(0.02, "m", "per-point Huber threshold inside a circularity factor", 0.001, 1.0)
+    max_points_per_observation: int = param(30, "points", "an observation weighs at most this many independent points", 1, 100000)
+    observation_kernel_m: float = param(0.05, "m", "Cauchy kernel over a whole observation: RMS residual beyond which it loses weight (last round)", 0.001, 10.0)
+    centre_sigma_m: float = param(0.03, "m", "1-sigma of an observation's own circle centre (coarse round)", 0.001, 10.0)
+    radius_prior_sigma_m: float = param(0.03, "m", "prior 1-sigma of a stem's radius about its observations' circle fits", 0.001, 10.0)
+    lean_prior_sigma: float = param(0.05, "m/m", "prior 1-sigma of stem lean (tan of the angle)", 0.001, 10.0)
+    max_iterations: int = param(30, "1", "Levenberg-Marquardt iterations per round", 1, 1000)
+    relative_error_tol: float = param(1e-5, "1", "stop when the error changes less than this fraction", 0.0, 1.0)
+
+
+@dataclass(frozen=True)
 class Config:
     io: IOConfig = field(default_factory=IOConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
     slices: SliceConfig = field(default_factory=SliceConfig)
     stems: StemConfig = field(default_factory=StemConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
     observations: ObservationConfig = field(default_factory=ObservationConfig)
 
 

@@ -1,0 +1,139 @@
+"""The pose graph: factor Jacobians against finite differences; a known injected drift is recovered."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+
+from forestslam.config import GraphConfig
+from forestslam.graph import StemConstraints, _circle_residuals, motion_model, optimize
+from forestslam.pose import Trajectory, rotation_from_rpy_deg
+
+
+def _pose(rpy_deg, t):
+    return gtsam.Pose3(gtsam.Rot3(rotation_from_rpy_deg(np.asarray(rpy_deg, float)).as_matrix()), np.asarray(t, float))
+
+
+@pytest.mark.parametrize("lean", [(0.0, 0.0), (0.08, -0.05)])
+def test_circle_factor_jacobians_match_finite_differences(lean):
+    rng = np.random.default_rng(4)
+    pose = _pose([2.0, -3.0, 40.0], [10.0, -4.0, 2.0])
+    landmark = np.array([13.0, -1.0, 0.15, *lean])
+    p_body = rng.normal([2.0, 3.0, 1.2], 0.5, (25, 3))
+    R, t = pose.rotation().matrix(), pose.translation()
+    e0, J_pose, J_lm = _circle_residuals(R, t, landmark, 3.2, p_body, True)
+    h = 1e-6
+    num_pose = np.empty_like(J_pose)
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        pp, pm = pose.retract(d), pose.retract(-d)
+        ep = _circle_residuals(pp.rotation().matrix(), pp.translation(), landmark, 3.2, p_body, False)[0]
+        em = _circle_residuals(pm.rotation().matrix(), pm.translation(), landmark, 3.2, p_body, False)[0]
+        num_pose[:, k] = (ep - em) / (2 * h)
+    num_lm = np.empty_like(J_lm)
+    for k in range(5):
+        d = np.zeros(5)
+        d[k] = h
+        num_lm[:, k] = (_circle_residuals(R, t, landmark + d, 3.2, p_body, False)[0]
+                        - _circle_residuals(R, t, landmark - d, 3.2, p_body, False)[0]) / (2 * h)
+    np.testing.assert_allclose(J_pose, num_pose, atol=1e-7)
+    np.testing.assert_allclose(J_lm, num_lm, atol=1e-7)
+
+
+def _fit_circle(xy):
+    from scipy.optimize import least_squares
+
+    c0 = xy.mean(axis=0)
+    return least_squares(lambda p: np.hypot(*(xy - p[:2]).T) - p[2], [*c0, 0.1]).x
+
+
+def _synthetic_survey(rng):
+    """Two passes (east along y=0, back west along y=12) past 8 stems at y=6, 200 Hz, 2 × 40 s.
+
+    The navigation solution drifts by a smooth 0.35 m offset that differs between the passes.
+    """
+    rate = 200.0
+    t = np.arange(0, 80.0, 1 / rate)
+    x = np.where(t < 40, 1.0 * t, 40.0 - 1.0 * (t - 40))
+    y = np.where(t < 40, 0.0, 12.0)
+    yaw = np.where(t < 40, 0.0, 180.0)
+    # A smooth U-turn would be more realistic; the chain does not care, only relative motion matters.
+    xyz_true = np.column_stack([x, y, np.full_like(t, 2.0)])
+    rpy = np.column_stack([np.zeros_like(t), np.zeros_like(t), yaw])
+    truth = Trajectory.from_rpy(t, xyz_true, rpy)
+    drift = np.column_stack([0.35 * np.sin(2 * np.pi * t / 80.0), 0.25 * np.sin(2 * np.pi * t / 80.0 + 1.0),
+                             np.zeros_like(t)])
+    sigma = np.column_stack([np.full_like(t, 0.3)] * 2 + [np.full_like(t, 0.1)])
+    sig_rpy = np.column_stack([np.full_like(t, 0.03)] * 2 + [np.full_like(t, 0.2)])
+    nav = Trajectory.from_rpy(t, xyz_true + drift, rpy, sigma_xyz_m=sigma, sigma_rpy_deg=sig_rpy)
+    stems = np.column_stack([np.linspace(5, 35, 8), np.full(8, 6.0)])
+    radius = rng.uniform(0.1, 0.2, 8)
+    nodes, lms, pts, offsets = [], [], [], [0]
+    for j, (c, r) in enumerate(zip(stems, radius)):
+        for pass_y, t_pass in ((0.0, c[0] / 1.0), (12.0, 40 + (40 - c[0]))):
+            node = int(round(t_pass * rate))
+            facing = np.arctan2(pass_y - c[1], 0.0)
+            ang = facing + rng.uniform(-1.0, 1.0, 60)
+            world = np.column_stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang), rng.uniform(3.0, 3.5, 60)])
+            world[:, :2] += rng.normal(0, 0.005, (60, 2))
+            Rt = truth.rotations[node].as_matrix()
+            p_body = (world - truth.xyz_m[node]) @ Rt   # what the scanner measured
+            nodes.append(node)
+            lms.append(j)
+            pts.append(p_body)
+            offsets.append(offsets[-1] + 60)
+    nodes = np.array(nodes)
+    # Landmark start: the mean of the observations' own circle fits, as the drifting trajectory places them.
+    init = np.zeros((8, 5))
+    for j in range(8):
+        fits = []
+        for o in np.flatnonzero(np.array(lms) == j):
+            w = pts[o] @ nav.rotations[nodes[o]].as_matrix().T + nav.xyz_m[nodes[o]]
+            fits.append(_fit_circle(w[:, :2]))
+        init[j, :3] = np.mean(fits, axis=0)
+    centres = []
+    for o, p in enumerate(pts):
+        cx, cy, _ = _fit_circle(p[:, :2] @ np.eye(2))  # body frame: circle fit in the body xy plane
+        centres.append([cx, cy, p[:, 2].mean()])
+    constraints = StemConstraints(nodes, np.array(lms), np.array(offsets), np.concatenate(pts), init,
+                                  np.full(8, 3.25), np.array(centres))
+    return truth, nav, constraints, stems, radius
+
+
+def test_small_graph_recovers_injected_drift():
+    rng = np.random.default_rng(1)
+    truth, nav, constraints, stems, radius = _synthetic_survey(rng)
+    cfg = GraphConfig()
+    # Coarse round on the observations' circle centres (passes 0.7 m apart), then circularity rounds.
+    result, poses = optimize(nav, constraints, cfg, kernel_m=0.5, coarse=True)
+    for kernel in (0.2, 0.05):
+        result, poses = optimize(nav, constraints, cfg, poses, result.landmarks, kernel_m=kernel)
+    nodes = constraints.node
+    before = nav.xyz_m[nodes, :2] - truth.xyz_m[nodes, :2]
+    after = result.trajectory.xyz_m[nodes, :2] - truth.xyz_m[nodes, :2]
+    # The relative error between the two passes over each stem is what stems observe.
+    pairs = nodes.reshape(-1, 2)
+    rel_before = np.hypot(*(before[0::2] - before[1::2]).T)
+    rel_after = np.hypot(*(after[0::2] - after[1::2]).T)
+    assert pairs.shape == (8, 2)
+    assert rel_after.mean() < 0.05 * rel_before.mean()
+    assert rel_after.max() < 0.02
+    assert np.abs(result.landmarks[:, 2] - radius).max() < 0.01
+    assert result.stats["final_error"] < result.stats["initial_error"]
+    # Smooth correction: no step between consecutive samples beyond what the chain allows.
+    step = np.linalg.norm(np.diff(result.trajectory.xyz_m - nav.xyz_m, axis=0), axis=1)
+    assert step.max() < 0.01
+
+
+def test_motion_model_comes_from_sigma_columns_or_config():
+    rng = np.random.default_rng(1)
+    _, nav, _, _, _ = _synthetic_survey(rng)
+    m = motion_model(nav, GraphConfig())
+    assert m.position_m_per_sqrt_s == pytest.approx(0.3 / np.sqrt(30.0), rel=1e-6)
+    assert "1-sigma" in m.source
+    m2 = motion_model(nav, dataclasses.replace(GraphConfig(), position_random_walk_m_per_sqrt_s=0.02))
+    assert m2.position_m_per_sqrt_s == 0.02 and m2.source == "configured"
