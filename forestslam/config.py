@@ -111,6 +111,27 @@ class ObservationConfig:
 
 
 @dataclass(frozen=True)
+class AssociationConfig:
+    gates_m: tuple = param((0.8, 0.4, 0.2), "m", "centre gate of each associate-optimize round: loose first, tighter as the trajectory improves")
+    kernels_m: tuple = param((0.5, 0.15, 0.05), "m", "robust kernel of the stem factors in each round (first round: centre factors)")
+    radius_tolerance_m: float = param(0.06, "m", "radii of one tree's observations may differ this much (partial arcs)", 0.0, 2.0)
+    radius_tolerance_fraction: float = param(0.3, "1", "... or this fraction of the radius, whichever is larger", 0.0, 5.0)
+    ambiguity_ratio: float = param(1.5, "1", "another tree's observation closer than this many times the partner's distance makes an observation ambiguous", 1.0, 100.0)
+    min_separation_m: float = param(0.05, "m", "partner distances below this count as this (noise floor of the ambiguity test)", 0.0, 5.0)
+
+    def __post_init__(self) -> None:
+        if len(self.gates_m) == 0 or len(self.gates_m) != len(self.kernels_m):
+            raise ConfigError(f"association.gates_m ({len(self.gates_m)} values) and association.kernels_m "
+                              f"({len(self.kernels_m)} values) must list one value per round")
+        for name in ("gates_m", "kernels_m"):
+            for v in getattr(self, name):
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0 < v <= 20:
+                    raise ConfigError(f"association.{name} holds {v!r}; each value must be a number in (0, 20] m")
+        object.__setattr__(self, "gates_m", tuple(float(v) for v in self.gates_m))
+        object.__setattr__(self, "kernels_m", tuple(float(v) for v in self.kernels_m))
+
+
+@dataclass(frozen=True)
 class GraphConfig:
     position_random_walk_m_per_sqrt_s: float = param(0.0, "m/sqrt(s)", "horizontal drift density of the motion chain; 0 derives it from the trajectory's 1-sigma columns", 0.0, 10.0)
     vertical_random_walk_m_per_sqrt_s: float = param(0.0, "m/sqrt(s)", "vertical drift density (used when position_random_walk is set)", 0.0, 10.0)
@@ -143,6 +164,7 @@ class Config:
     ground: GroundConfig = field(default_factory=GroundConfig)
     slices: SliceConfig = field(default_factory=SliceConfig)
     stems: StemConfig = field(default_factory=StemConfig)
+    association: AssociationConfig = field(default_factory=AssociationConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     observations: ObservationConfig = field(default_factory=ObservationConfig)
 
@@ -220,6 +242,16 @@ def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return dataclasses.asdict(config)
 
 
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
 def config_to_toml(config: Config) -> str:
     """The effective configuration as TOML text with each key's unit and meaning as a comment."""
     lines = ["# forestslam effective configuration"]
@@ -227,9 +259,5 @@ def config_to_toml(config: Config) -> str:
         lines.append(f"\n[{section.name}]")
         sec = getattr(config, section.name)
         for f in fields(sec):
-            v = getattr(sec, f.name)
-            text = repr(v) if not isinstance(v, bool) else str(v).lower()
-            if isinstance(v, str):
-                text = '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-            lines.append(f"{f.name} = {text}  # [{f.metadata['unit']}] {f.metadata['help']}")
+            lines.append(f"{f.name} = {_toml_value(getattr(sec, f.name))}  # [{f.metadata['unit']}] {f.metadata['help']}")
     return "\n".join(lines) + "\n"
