@@ -1,0 +1,193 @@
+"""The front-end, streamed: a cloud in, its DTM, stems (DBH) and stem observations out.
+
+Two passes over the cloud, one chunk in memory at a time (a cloud larger than memory is fine):
+
+1. ground candidates → first DTM (:class:`~forestslam.ground.DtmAccumulator`);
+2. DTM refinement with every ground point (:class:`~forestslam.ground.DtmRefiner`), and, in the same
+   pass, the breast-height slice and the correction slice (gathered a little wider than asked, since
+   the refinement still moves the ground by centimetres; cut to the exact bands afterwards);
+
+then stems and DBH from the breast-height slice (:func:`~forestslam.stems.fit_stems`) and one
+observation per pass over each stem from the correction slice
+(:func:`~forestslam.observations.build_observations`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .config import Config
+from .errors import InputFormatError
+from .ground import DtmAccumulator, DtmRefiner, GroundModel, SlicePoints, extract_slice
+from .observations import Observations, build_observations
+from .pose import Trajectory
+from .stems import StemFits, fit_stems
+
+__all__ = ["FrontEnd", "detect_stems", "run_frontend", "run_frontend_points"]
+
+logger = logging.getLogger(__name__)
+
+#: progress(stage, done, total): stage "ground" or "slices", counts in points.
+Progress = Callable[[str, int, int], None]
+
+_SLICE_MARGIN_M = 0.1   # slices are gathered this much wider than asked, then cut on the final DTM
+_DBH_MARGIN_M = 0.3     # ... the DBH slice wider still: each stem cuts it again at its own ground
+
+
+@dataclass(frozen=True)
+class FrontEnd:
+    """What the front-end found in one cloud.
+
+    Attributes
+    ----------
+    ground : the DTM.
+    stems : stems with DBH at 1.3 m.
+    observations : one circle per pass over each stem in the correction slice (None when the cloud
+        has no gps_time or observations were not asked for).
+    origin_m : (3,) local origin of every coordinate above, world metres.
+    points : points read per pass.
+    dbh_slice_points, correction_slice_points : points in the two slices.
+    dbh_slice : the breast-height slice itself (gathered 0.3 m wider on both sides; heights above the
+        final DTM), e.g. to refit the stems after a trajectory correction moved its points.
+    """
+
+    ground: GroundModel
+    stems: StemFits
+    observations: Observations | None
+    origin_m: NDArray[np.float64]
+    points: int
+    dbh_slice_points: int
+    correction_slice_points: int
+    dbh_slice: SlicePoints | None = None
+
+
+def detect_stems(las_path: str | os.PathLike, config: Config | None = None,
+                 progress: Progress | None = None) -> StemFits:
+    """Stems and their DBH in a LAS/LAZ cloud, streamed twice (DTM, then slices).
+
+    Parameters
+    ----------
+    las_path : the cloud.
+    config : configuration; defaults when None.
+    progress : optional ``progress(stage, done_points, total_points)`` callback.
+
+    Returns
+    -------
+    StemFits
+        In the cloud's local frame (``origin_m``: the header minimum floored to 100 m).
+    """
+    return run_frontend(las_path, config, progress=progress, observe=False).stems
+
+
+def run_frontend(las_path: str | os.PathLike, config: Config | None = None, trajectory: Trajectory | None = None,
+                 progress: Progress | None = None, observe: bool = True) -> FrontEnd:
+    """DTM, stems and observations of a LAS/LAZ cloud, streamed in two passes.
+
+    Parameters
+    ----------
+    las_path : the cloud.
+    config : configuration; defaults when None.
+    trajectory : for the observations' body-frame points (optional).
+    progress : optional ``progress(stage, done_points, total_points)`` callback.
+    observe : also build the stem observations (needs gps_time).
+
+    Returns
+    -------
+    FrontEnd
+    """
+    from .io.las import iter_point_chunks, read_las_info
+
+    cfg = config if config is not None else Config()
+    info = read_las_info(las_path)
+    if info.point_count == 0:
+        raise InputFormatError(f"{info.path} holds no points")
+    origin = info.default_origin()
+
+    def chunks() -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]:
+        for block in iter_point_chunks(las_path, cfg.io.chunk_points, origin_m=origin):
+            yield block.xyz_m, block.gps_time_s, block.start
+
+    return _frontend(chunks, info.point_count, origin, cfg, trajectory, progress,
+                     observe and info.has_gps_time)
+
+
+def run_frontend_points(xyz_m: NDArray[np.float64], gps_time_s: NDArray[np.float64] | None,
+                        config: Config | None = None, trajectory: Trajectory | None = None,
+                        origin_m=None, progress: Progress | None = None, observe: bool = True) -> FrontEnd:
+    """:func:`run_frontend` on points already in memory ((n, 3) local metres and (n,) times), chunked alike."""
+    cfg = config if config is not None else Config()
+    xyz_m = np.asarray(xyz_m, dtype=np.float64)
+    origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
+    step = cfg.io.chunk_points
+
+    def chunks():
+        for start in range(0, len(xyz_m), step):
+            t = None if gps_time_s is None else gps_time_s[start:start + step]
+            yield xyz_m[start:start + step], t, start
+
+    return _frontend(chunks, len(xyz_m), origin, cfg, trajectory, progress, observe and gps_time_s is not None)
+
+
+def _frontend(chunks: Callable[[], Iterable[tuple]], total: int, origin: NDArray[np.float64], cfg: Config,
+              trajectory: Trajectory | None, progress: Progress | None, observe: bool) -> FrontEnd:
+    sl = cfg.slices
+    # 1. Ground candidates, streamed.
+    acc = DtmAccumulator(cfg.ground)
+    done = 0
+    for xyz, _, _ in chunks():
+        acc.add(xyz)
+        done += len(xyz)
+        if progress is not None:
+            progress("ground", done, total)
+    try:
+        first = acc.finish()
+    except ValueError as exc:  # no point, or none a ground surface can rest on
+        raise InputFormatError(f"no ground surface could be built from the {total:,} points: {exc}") from None
+    # 2. The DTM refined, and the two slices, in one more pass.
+    refine = cfg.ground.refine_band_m > 0
+    refiner = DtmRefiner(first, cfg.ground) if refine else None
+    dbh_parts, corr_parts = [], []
+    done = 0
+    for xyz, t, start in chunks():
+        hag = first.height_above_ground(xyz)  # once per chunk, for the refinement and both slices
+        if refiner is not None:
+            refiner.add(xyz, hag)
+        dbh_parts.append(extract_slice(xyz, t, first, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M,
+                                       start, hag))
+        if observe:
+            corr_parts.append(extract_slice(xyz, t, first, sl.correction_min_m - _SLICE_MARGIN_M,
+                                            sl.correction_max_m + _SLICE_MARGIN_M, start, hag))
+        done += len(xyz)
+        if progress is not None:
+            progress("slices", done, total)
+    ground = refiner.finish() if refiner is not None else first
+    dbh_slice = _recut(SlicePoints.concatenate(dbh_parts), ground, sl.dbh_min_m - _DBH_MARGIN_M,
+                       sl.dbh_max_m + _DBH_MARGIN_M)
+    # 3. Stems and DBH at 1.3 m.
+    stems = fit_stems(dbh_slice, ground, cfg.stems, sl, origin_m=origin, gap_s=cfg.observations.gap_s)
+    # 4. One observation per pass over each stem, in the correction slice.
+    observations, n_corr = None, 0
+    if observe:
+        corr = _recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
+        n_corr = len(corr)
+        observations = build_observations(corr, cfg.observations, cfg.stems, trajectory, origin_m=origin,
+                                          slice_middle_m=(sl.correction_min_m + sl.correction_max_m) / 2)
+    logger.info("front-end: %d points, %d stems, %s observations", total, len(stems),
+                "no" if observations is None else len(observations))
+    return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice)
+
+
+def _recut(points: SlicePoints, model: GroundModel, lo_m: float, hi_m: float) -> SlicePoints:
+    """Heights above the final DTM, and only the points in [lo_m, hi_m) of it."""
+    if len(points) == 0:
+        return points
+    hag = model.height_above_ground(points.xyz_m)
+    keep = (hag >= lo_m) & (hag < hi_m)
+    return SlicePoints(points.xyz_m[keep], None if points.gps_time_s is None else points.gps_time_s[keep],
+                       hag[keep], points.index[keep])

@@ -1,0 +1,383 @@
+"""Stem observations: what the front-end hands the pose graph.
+
+A stem seen on two passes is two arcs in time, and under trajectory error two circles 0.2–1 m apart.
+Fitting one circle to both would average them into a bad one; dropping one would lose the very
+evidence the correction needs. So the correction slice is clustered generously into stem
+*candidates* (both offset arcs of a tree may fall into one, or into two: either is fine), each
+candidate is split where its points pause in time (passes), and every pass gets its own circle.
+The back-end associates observations across passes from their centres, radii, arcs and times.
+
+Layout: :class:`Observations` holds flat per-observation arrays and, in CSR form, the points of every
+observation (``offsets[k]:offsets[k + 1]`` into the flat point arrays), in local and body frames.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from .config import ObservationConfig, StemConfig
+from .ground import SlicePoints
+from .pose import Trajectory
+from .stems import (FEW_POINTS, HIGH_RMSE, PARTIAL_ARC, RADIUS_PRIOR, CircleFit, arc_fraction, cluster_xy,
+                    fit_circle, fit_circle_geometric, stem_surface_mask)
+
+__all__ = ["Observations", "build_observations", "split_by_time_gaps"]
+
+logger = logging.getLogger(__name__)
+
+Points3 = NDArray[np.float64]  # (n, 3) metres
+
+_MAX_CIRCLES_PER_PASS = 3  # a generous candidate may hold neighbouring stems seen in one pass
+_NOISE_SEGMENTS = 40       # the largest passes measure the cloud's noise (inlier threshold)
+_OWN_FACTOR = 3.0          # an observation keeps the points of its pass within this many thresholds
+_PRIOR_MIN_INLIER_FRACTION = 0.7  # a borrowed-radius arc must explain most of its pass
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Every pass over every stem candidate, with its own circle, and its points.
+
+    Per observation (n rows)
+    ------------------------
+    id : (n,) int64, 0 … n−1 (the row).
+    candidate_id : (n,) int64, the correction-slice cluster it came from (observations of one candidate
+        are likely, not certainly, one tree; other trees' observations can be the same tree too).
+    t_start_s, t_end_s, t_mid_s : (n,) time window of the points and its middle, seconds.
+    centre_xy_m : (n, 2) circle centre at height ``z_m``, local metres.
+    z_m : (n,) height of the centre: ground at the centre + the slice middle, local metres.
+    radius_m : (n,) circle radius, metres.
+    arc_fraction : (n,) fraction of the circle covered by the inliers, 0–1.
+    rmse_m : (n,) RMS distance of the inliers from the circle, metres.
+    n_points : (n,) points of the observation; n_inliers : (n,) of them within the inlier threshold.
+    tilt_xy : (n, 2) centre shift per metre of height (stem lean) fitted with the circle.
+    quality : (n,) uint8 bit flags as in :data:`forestslam.stems.QUALITY_FLAGS`.
+
+    Points (N rows, CSR)
+    --------------------
+    offsets : (n + 1,) int64; observation k owns rows ``offsets[k]:offsets[k + 1]``.
+    xyz_m : (N, 3) local coordinates (the cloud's georeferencing).
+    gps_time_s : (N,) point times.
+    inlier : (N,) bool, within the inlier threshold of the observation's circle.
+    point_index : (N,) int64 index of the point in the source cloud.
+    xyz_body_m : (N, 3) the points in the body frame of the pose at the observation's ``t_mid_s``,
+        ``p_body = R_wb(t_mid)ᵀ (p − x_wb(t_mid))``; None without a trajectory.
+    origin_m : (3,) local origin of ``xyz_m`` and the centres, world metres.
+    """
+
+    id: NDArray[np.int64]
+    candidate_id: NDArray[np.int64]
+    t_start_s: NDArray[np.float64]
+    t_end_s: NDArray[np.float64]
+    t_mid_s: NDArray[np.float64]
+    centre_xy_m: NDArray[np.float64]
+    z_m: NDArray[np.float64]
+    radius_m: NDArray[np.float64]
+    arc_fraction: NDArray[np.float64]
+    rmse_m: NDArray[np.float64]
+    n_points: NDArray[np.int64]
+    n_inliers: NDArray[np.int64]
+    tilt_xy: NDArray[np.float64]
+    quality: NDArray[np.uint8]
+    offsets: NDArray[np.int64]
+    xyz_m: Points3
+    gps_time_s: NDArray[np.float64]
+    inlier: NDArray[np.bool_]
+    point_index: NDArray[np.int64]
+    xyz_body_m: Points3 | None = None
+    origin_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        n = len(self.id)
+        m = int(np.asarray(self.offsets)[-1]) if len(self.offsets) else 0
+        shapes = {"candidate_id": (n,), "t_start_s": (n,), "t_end_s": (n,), "t_mid_s": (n,),
+                  "centre_xy_m": (n, 2), "z_m": (n,), "radius_m": (n,), "arc_fraction": (n,), "rmse_m": (n,),
+                  "n_points": (n,), "n_inliers": (n,), "tilt_xy": (n, 2), "quality": (n,), "offsets": (n + 1,),
+                  "xyz_m": (m, 3), "gps_time_s": (m,), "inlier": (m,), "point_index": (m,),
+                  "xyz_body_m": (m, 3), "origin_m": (3,)}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            a = np.array(value)
+            if name in shapes and a.shape != shapes[name]:
+                raise ValueError(f"Observations.{name} has shape {a.shape}, expected {shapes[name]}")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    def __len__(self) -> int:
+        return int(self.id.shape[0])
+
+    def rows(self, k: int) -> slice:
+        """The rows of observation ``k`` in the flat point arrays."""
+        return slice(int(self.offsets[k]), int(self.offsets[k + 1]))
+
+    @property
+    def observation_of_point(self) -> NDArray[np.int64]:
+        """(N,) the observation each point row belongs to."""
+        return np.repeat(np.arange(len(self)), np.diff(self.offsets))
+
+    @staticmethod
+    def empty(origin_m=None, with_body: bool = False) -> "Observations":
+        f, i = np.empty(0), np.empty(0, np.int64)
+        return Observations(i, i, f, f, f, np.empty((0, 2)), f, f, f, f, i, i, np.empty((0, 2)),
+                            np.empty(0, np.uint8), np.zeros(1, np.int64), np.empty((0, 3)), f,
+                            np.empty(0, bool), i, np.empty((0, 3)) if with_body else None,
+                            np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64))
+
+
+def split_by_time_gaps(gps_time_s: NDArray[np.float64], gap_s: float) -> list[NDArray[np.int64]]:
+    """Indices of runs of points, in time order, separated by pauses longer than ``gap_s``.
+
+    >>> [r.tolist() for r in split_by_time_gaps(np.array([0.0, 0.1, 5.0, 0.2, 5.1]), 1.0)]
+    [[0, 1, 3], [2, 4]]
+    """
+    t = np.asarray(gps_time_s, dtype=np.float64)
+    order = np.argsort(t, kind="stable")
+    cut = np.flatnonzero(np.diff(t[order]) > gap_s) + 1
+    return np.split(order, cut)
+
+
+def build_observations(correction_slice: SlicePoints, cfg: ObservationConfig | None = None,
+                       stem_cfg: StemConfig | None = None, trajectory: Trajectory | None = None,
+                       origin_m=None, slice_middle_m: float = 3.25) -> Observations:
+    """Observations of stems in the correction slice: candidates → passes → one circle per pass.
+
+    Parameters
+    ----------
+    correction_slice : points of the correction slice (e.g. 3.0–3.5 m above ground) with gps_time.
+    cfg : observation parameters; defaults when None.
+    stem_cfg : stem parameters (normals, DBSCAN core count, RANSAC, inside test); defaults when None.
+    trajectory : when given, each observation's points are also expressed in the body frame of the
+        pose at its middle time; its ``origin_m`` may differ from the points' (both are honoured).
+    origin_m : (3,) local origin of the slice points, world metres; default: the trajectory's origin
+        (or zeros without one).
+    slice_middle_m : height above ground where circle centres are reported.
+
+    Returns
+    -------
+    Observations
+        Observations whose circle passes: diameter in [min, max], arc ≥ ``cfg.min_arc_fraction``,
+        RMSE ≤ ``cfg.max_rmse_m``, ≥ ``cfg.min_points`` inliers, few points of the same pass inside;
+        plus passes too short for a radius, fitted with the radius of the nearest observation
+        within ``cfg.prior_search_m`` (flag ``RADIUS_PRIOR``).
+    """
+    cfg = cfg if cfg is not None else ObservationConfig()
+    stem_cfg = stem_cfg if stem_cfg is not None else StemConfig()
+    if origin_m is None:
+        origin = trajectory.origin_m.copy() if trajectory is not None else np.zeros(3)
+    else:
+        origin = np.asarray(origin_m, dtype=np.float64).reshape(3)
+    if correction_slice.gps_time_s is None:
+        raise ValueError("observations need gps_time for every point: the cloud has none")
+    if len(correction_slice) < cfg.min_points:
+        return Observations.empty(origin, trajectory is not None)
+    # 1. Stem surface, 2. generous candidates, 3. passes of each candidate (and the stems within a pass).
+    surface = stem_surface_mask(correction_slice.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
+    pts = correction_slice.subset(surface)
+    labels = cluster_xy(pts.xyz_m[:, :2], cfg.cluster_eps_m, stem_cfg.cluster_min_samples)
+    order = np.argsort(labels, kind="stable")
+    groups = np.split(order, np.flatnonzero(np.diff(labels[order])) + 1)
+    passes: list[tuple[int, NDArray[np.int64]]] = []
+    for members in groups:
+        if len(members) < cfg.min_points or labels[members[0]] < 0:
+            continue
+        for run in split_by_time_gaps(pts.gps_time_s[members], cfg.gap_s):
+            if len(run) < cfg.min_points:
+                continue
+            # Within one pass the georeferencing barely moves (a stem is swept in ~0.2 s), so a tight
+            # spatial split separates neighbouring stems the generous candidate joined, arcs intact.
+            idx = members[run]
+            for part in _connected_parts(pts.xyz_m[idx, :2], stem_cfg.cluster_eps_m):
+                if len(part) >= cfg.min_points:
+                    passes.append((int(labels[members[0]]), idx[part]))
+    rng = np.random.default_rng(0)
+    r_range = (cfg.min_diameter_m / 4, cfg.max_diameter_m / 2 * 1.5)
+    hag = pts.height_above_ground_m
+    threshold = _noise_threshold(pts, passes, stem_cfg, r_range, slice_middle_m, rng)
+    # 4. One circle per pass (a few, one after the other, when neighbours share a candidate).
+    all_tree = cKDTree(correction_slice.xyz_m[:, :2])
+    found: list[tuple] = []
+    leftovers: list[tuple[int, NDArray[np.int64]]] = []
+    for candidate, idx in passes:
+        remaining = idx
+        for _ in range(_MAX_CIRCLES_PER_PASS):
+            if len(remaining) < cfg.min_points:
+                break
+            fit = fit_circle(pts.xyz_m[remaining, :2], threshold_m=threshold,
+                             iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
+                             height_m=hag[remaining] - slice_middle_m, bin_deg=stem_cfg.arc_bin_deg,
+                             adaptive_threshold=False, rng=rng)
+            if fit is None or not _passes_tests(fit, cfg, correction_slice, all_tree,
+                                                pts.gps_time_s[remaining], slice_middle_m):
+                leftovers.append((candidate, remaining))
+                break
+            remaining = _claim(found, candidate, remaining, fit, pts, hag, slice_middle_m, False)
+    n_free = len(found)
+    # 5. Passes that saw only a sliver of a stem (a few % of its circle) cannot fix a radius, but they
+    #    still locate the stem: take the radius of the nearest observation (the same tree on a better
+    #    pass, most likely) and fit the centre alone.
+    if found and leftovers:
+        centres = np.array([f[3].centre_xy_m for f in found])
+        radii = np.array([f[3].radius_m for f in found])
+        kd = cKDTree(centres)
+        for candidate, idx in leftovers:
+            xy = pts.xyz_m[idx, :2]
+            mean = xy.mean(axis=0)
+            dist, j = kd.query(mean)
+            if dist > radii[j] + cfg.prior_search_m:
+                continue
+            away = _away_from_sensor(mean, pts.gps_time_s[idx], trajectory, origin, centres[j])
+            fit = _fit_known_radius(xy, mean + radii[j] * away, float(radii[j]), threshold, stem_cfg.arc_bin_deg)
+            if (fit is not None and fit.inlier_fraction >= _PRIOR_MIN_INLIER_FRACTION
+                    and _passes_tests(fit, cfg, correction_slice, all_tree, pts.gps_time_s[idx], slice_middle_m,
+                                      check_shape=False)):
+                _claim(found, candidate, idx, fit, pts, hag, slice_middle_m, True)
+    logger.info("observations: %d from %d passes over %d candidates (%d with a borrowed radius; inlier "
+                "threshold %.1f mm)", len(found), len(passes), len({c for c, _ in passes}),
+                len(found) - n_free, 1000 * threshold)
+    if not found:
+        return Observations.empty(origin, trajectory is not None)
+    return _assemble(found, pts, cfg, trajectory, origin, slice_middle_m)
+
+
+def _connected_parts(xy: NDArray[np.float64], eps_m: float) -> list[NDArray[np.int64]]:
+    """Index sets of the points linked by chains of neighbours closer than ``eps_m`` (single linkage)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pairs = cKDTree(xy).query_pairs(eps_m, output_type="ndarray")
+    if len(pairs) == 0:
+        return [np.arange(len(xy))] if len(xy) == 1 else [np.array([i]) for i in range(len(xy))]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(xy), len(xy)))
+    n, label = connected_components(graph, directed=False)
+    if n == 1:
+        return [np.arange(len(xy))]
+    order = np.argsort(label, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(label[order])) + 1)
+
+
+def _claim(found: list, candidate: int, idx: NDArray[np.int64], fit: CircleFit, pts: SlicePoints,
+           hag: NDArray[np.float64], middle_m: float, prior: bool) -> NDArray[np.int64]:
+    """Record an observation owning the points near its circle; return the pass's other points.
+
+    An observation keeps the points within 3 thresholds (the back-end may trim them again); the rest
+    of the pass may be a neighbouring stem.
+    """
+    resid = np.hypot(*(pts.xyz_m[idx, :2] - fit.centre_xy_m - np.outer(hag[idx] - middle_m, fit.tilt_xy)).T) \
+        - fit.radius_m
+    own = np.abs(resid) <= _OWN_FACTOR * fit.threshold_m
+    found.append((candidate, idx[own], np.abs(resid[own]) <= fit.threshold_m, fit, prior))
+    return idx[~own]
+
+
+def _away_from_sensor(mean_xy, times, trajectory: Trajectory | None, origin, fallback_centre) -> NDArray[np.float64]:
+    """Unit vector from the arc towards the stem centre: away from the scanner (or towards a known centre)."""
+    if trajectory is not None:
+        t = float(np.clip(np.median(times), *trajectory.span_s))
+        sensor = trajectory.interpolate(np.array([t]))[0][0] + trajectory.origin_m - origin
+        u = mean_xy - sensor[:2]
+    else:
+        u = fallback_centre - mean_xy
+    norm = np.hypot(*u)
+    return u / norm if norm > 0 else np.array([1.0, 0.0])
+
+
+def _fit_known_radius(xy, centre0, radius_m: float, threshold_m: float, bin_deg: float) -> CircleFit | None:
+    """Centre of a circle of known radius through a short arc (robust LM), as a CircleFit."""
+    centre = np.asarray(centre0, dtype=np.float64)
+    inliers = np.ones(len(xy), dtype=bool)
+    for _ in range(3):
+        centre, _, _ = fit_circle_geometric(xy[inliers], centre, radius_m, huber_m=0.5 * threshold_m,
+                                            fix_radius=True)
+        resid = np.hypot(*(xy - centre).T) - radius_m
+        new = np.abs(resid) <= threshold_m
+        if new.sum() < 3:
+            return None
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    rmse = float(np.sqrt(np.mean(resid[inliers] ** 2)))
+    return CircleFit(centre, radius_m, rmse, inliers, arc_fraction(xy[inliers], centre, bin_deg), np.zeros(2),
+                     int(np.count_nonzero(resid < -threshold_m)), threshold_m)
+
+
+def _noise_threshold(pts: SlicePoints, passes, stem_cfg: StemConfig, r_range, middle_m: float,
+                     rng: np.random.Generator) -> float:
+    """One inlier threshold for the cloud: the median adapted threshold of the largest passes."""
+    largest = sorted(passes, key=lambda p: len(p[1]), reverse=True)[:_NOISE_SEGMENTS]
+    found = []
+    for _, idx in largest:
+        fit = fit_circle(pts.xyz_m[idx, :2], threshold_m=stem_cfg.ransac_threshold_m,
+                         iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
+                         height_m=pts.height_above_ground_m[idx] - middle_m, bin_deg=stem_cfg.arc_bin_deg,
+                         adaptive_threshold=True, rng=rng)
+        if fit is not None and fit.arc_fraction >= 0.3 and fit.n_inliers >= stem_cfg.min_points:
+            found.append(fit.threshold_m)
+    return float(np.median(found)) if found else stem_cfg.ransac_threshold_m
+
+
+def _passes_tests(fit: CircleFit, cfg: ObservationConfig, all_pts: SlicePoints, all_tree: cKDTree,
+                  times: NDArray[np.float64], middle_m: float, check_shape: bool = True) -> bool:
+    """Diameter, arc, RMSE, inliers, and few points of the *same pass* inside the circle.
+
+    Points of other passes may well lie inside: under trajectory error they are the offset arc of
+    the same tree. ``check_shape`` False skips the diameter and arc tests (borrowed radius).
+    """
+    d = 2 * fit.radius_m
+    if check_shape and not (cfg.min_diameter_m <= d <= cfg.max_diameter_m
+                            and fit.arc_fraction >= cfg.min_arc_fraction):
+        return False
+    if not (fit.rmse_m <= cfg.max_rmse_m and fit.n_inliers >= cfg.min_points):
+        return False
+    t_in = times[fit.inliers]
+    reach = fit.radius_m + float(np.hypot(*fit.tilt_xy)) * 0.5
+    near = np.asarray(all_tree.query_ball_point(fit.centre_xy_m, reach), dtype=np.int64)
+    near = near[(all_pts.gps_time_s[near] >= t_in.min()) & (all_pts.gps_time_s[near] <= t_in.max())]
+    if len(near) == 0:
+        return True
+    h = all_pts.height_above_ground_m[near] - middle_m
+    r = np.hypot(*(all_pts.xyz_m[near, :2] - fit.centre_xy_m - np.outer(h, fit.tilt_xy)).T)
+    return int(np.count_nonzero(r < fit.radius_m - fit.threshold_m)) <= cfg.max_inside_fraction * fit.n_inliers
+
+
+def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Trajectory | None,
+              origin: NDArray[np.float64], middle_m: float) -> Observations:
+    """Flat arrays and the CSR point layout from the accepted (candidate, points, inlier, fit) rows."""
+    n = len(found)
+    sizes = np.array([len(idx) for _, idx, _, _, _ in found], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    flat = np.concatenate([idx for _, idx, _, _, _ in found])
+    inlier = np.concatenate([inl for _, _, inl, _, _ in found])
+    times = pts.gps_time_s[flat]
+    t_start = np.array([pts.gps_time_s[idx][inl].min() for _, idx, inl, _, _ in found])
+    t_end = np.array([pts.gps_time_s[idx][inl].max() for _, idx, inl, _, _ in found])
+    t_mid = (t_start + t_end) / 2
+    fits = [fit for _, _, _, fit, _ in found]
+    ground = np.array([np.median(pts.xyz_m[idx, 2] - pts.height_above_ground_m[idx]) for _, idx, _, _, _ in found])
+    arc = np.array([f.arc_fraction for f in fits])
+    rmse = np.array([f.rmse_m for f in fits])
+    n_in = np.array([int(inl.sum()) for _, _, inl, _, _ in found], dtype=np.int64)
+    quality = np.zeros(n, dtype=np.uint8)
+    quality[arc < 0.5] |= PARTIAL_ARC
+    quality[rmse > 0.5 * cfg.max_rmse_m] |= HIGH_RMSE
+    quality[n_in < 2 * cfg.min_points] |= FEW_POINTS
+    quality[np.array([prior for *_, prior in found])] |= RADIUS_PRIOR
+    xyz = pts.xyz_m[flat]
+    body = None
+    if trajectory is not None:
+        xyz_wb, rot_wb = trajectory.interpolate(t_mid)  # InputFormatError names times outside the span
+        owner = np.repeat(np.arange(n), sizes)
+        shift = origin - trajectory.origin_m  # points' local frame → the trajectory's local frame
+        body = rot_wb[owner].apply(xyz + shift - xyz_wb[owner], inverse=True)
+    return Observations(
+        id=np.arange(n, dtype=np.int64), candidate_id=np.array([c for c, _, _, _, _ in found], dtype=np.int64),
+        t_start_s=t_start, t_end_s=t_end, t_mid_s=t_mid, centre_xy_m=np.array([f.centre_xy_m for f in fits]),
+        z_m=ground + middle_m, radius_m=np.array([f.radius_m for f in fits]), arc_fraction=arc, rmse_m=rmse,
+        n_points=sizes, n_inliers=n_in, tilt_xy=np.array([f.tilt_xy for f in fits]), quality=quality,
+        offsets=offsets, xyz_m=xyz, gps_time_s=times, inlier=inlier, point_index=pts.index[flat],
+        xyz_body_m=body, origin_m=origin)

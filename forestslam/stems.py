@@ -1,0 +1,639 @@
+"""Stems: circles fitted to a horizontal slice of the stems (Kukko et al. 2017), with DBH at 1.3 m.
+
+The steps, each a plain function:
+
+1. :func:`stem_surface_mask` keeps the points whose surface normal is near-horizontal: bark seen by the
+   scanner; foliage, shrubs and ground scatter their normals and lose most of their points here.
+2. :func:`cluster_xy` groups the survivors in x, y with DBSCAN, on occupied 2 cm cells so that a
+   dense cloud costs no more than a sparse one.
+3. :func:`fit_circle` per cluster: an algebraic fit (Taubin) of minimal samples inside RANSAC finds the
+   consensus, then a geometric Levenberg–Marquardt fit refines centre and radius on the inliers
+   (:func:`fit_circle_geometric`), optionally with a leaning axis.
+4. :func:`fit_stems` keeps the circles with diameter ≥ ``min_diameter_m`` and arc coverage ≥
+   ``min_arc_fraction`` (:func:`arc_fraction`), few outliers and a small residual, and measures DBH
+   on the 1.0–1.6 m slice with the centre at 1.3 m above the ground at the stem.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .config import SliceConfig, StemConfig
+from .ground import GroundModel, SlicePoints
+
+__all__ = [
+    "CircleFit",
+    "FEW_POINTS",
+    "HIGH_RMSE",
+    "PARTIAL_ARC",
+    "PASSES_DISAGREE",
+    "QUALITY_FLAGS",
+    "RADIUS_PRIOR",
+    "StemFits",
+    "arc_fraction",
+    "cluster_xy",
+    "fit_circle",
+    "fit_circle_algebraic",
+    "fit_circle_geometric",
+    "fit_stems",
+    "stem_surface_mask",
+]
+
+logger = logging.getLogger(__name__)
+
+Points2 = NDArray[np.float64]  # (n, 2) metres
+Points3 = NDArray[np.float64]  # (n, 3) metres
+
+# Quality bits of a stem (0: nothing to remark).
+PARTIAL_ARC = 1        # under half of the circle seen
+HIGH_RMSE = 2          # residual above half the allowed maximum
+PASSES_DISAGREE = 4    # time-separated passes give centres apart: a double stem (trajectory error)
+FEW_POINTS = 8         # fewer than twice the minimum of points
+RADIUS_PRIOR = 16      # observations: arc too short to fit a radius; it comes from a nearby observation
+QUALITY_FLAGS = {PARTIAL_ARC: "partial_arc", HIGH_RMSE: "high_rmse", PASSES_DISAGREE: "passes_disagree",
+                 FEW_POINTS: "few_points", RADIUS_PRIOR: "radius_prior"}
+
+_CLUSTER_CELL_M = 0.02   # DBSCAN runs on occupied cells of this size (weighted by their point counts)
+_RANSAC_SCORE_POINTS = 1500  # hypotheses are scored on at most this many points of a cluster
+_HUBER_FACTOR = 0.5      # geometric fit: residuals beyond this fraction of the inlier threshold get Huber weights
+_DISAGREE_M = 0.05       # passes whose centres lie farther apart than this (and 3 RMSE) disagree
+_STEP_TOLERANCE_M = 1e-9  # LM stops when a step moves the parameters less than this
+_INSIDE_PENALTY = 3.0    # RANSAC cost of a point inside the circle, in units of threshold²
+_MAX_TILT = 0.35         # tan(19°): fitted leans beyond this are noise, the circle is refitted upright
+_NOISE_FACTOR = 2.5      # adaptive inlier threshold: this many robust sigmas of the residuals ...
+_MAX_THRESHOLD_FACTOR = 3.0  # ... between the configured threshold and this multiple of it
+_NOISE_CLUSTERS = 40     # the largest clusters measure the cloud's noise
+_MAX_STEMS_PER_CLUSTER = 3  # circles tried per cluster, one after the other
+
+
+# --- circles ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CircleFit:
+    """A circle fitted to points in x, y.
+
+    Attributes
+    ----------
+    centre_xy_m : (2,) centre, local metres (with a leaning axis: at height 0 of the heights given).
+    radius_m : radius, metres.
+    rmse_m : RMS distance of the inliers from the circle, metres.
+    inliers : (n,) bool, the points within the inlier threshold.
+    arc_fraction : fraction of the circle covered by the inliers, 0–1.
+    tilt_xy : (2,) horizontal shift of the centre per metre of height (zeros without heights).
+    n_inside : points farther than the threshold *inside* the circle (a stem is opaque: few expected).
+    threshold_m : the inlier threshold finally used (adapted to the residual noise).
+    """
+
+    centre_xy_m: NDArray[np.float64]
+    radius_m: float
+    rmse_m: float
+    inliers: NDArray[np.bool_]
+    arc_fraction: float
+    tilt_xy: NDArray[np.float64] = field(default_factory=lambda: np.zeros(2))
+    n_inside: int = 0
+    threshold_m: float = 0.0
+
+    @property
+    def inside_fraction(self) -> float:
+        """Points inside the circle per inlier."""
+        return self.n_inside / max(self.n_inliers, 1)
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+    @property
+    def inlier_fraction(self) -> float:
+        return self.n_inliers / max(len(self.inliers), 1)
+
+
+def fit_circle_algebraic(xy_m: Points2) -> tuple[NDArray[np.float64], float]:
+    """Taubin's algebraic circle fit (SVD form, Chernov 2010): nearly unbiased on partial arcs.
+
+    Parameters
+    ----------
+    xy_m : (n, 2) points, n ≥ 3.
+
+    Returns
+    -------
+    centre_xy_m : (2,); radius_m : float. Collinear points give an infinite radius.
+
+    >>> t = np.linspace(0, 1, 5)
+    >>> c, r = fit_circle_algebraic(np.column_stack([2 + 0.5 * np.cos(t), -1 + 0.5 * np.sin(t)]))
+    >>> np.round(c, 9).tolist(), round(r, 9)
+    ([2.0, -1.0], 0.5)
+    """
+    xy = np.asarray(xy_m, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 3:
+        raise ValueError(f"a circle fit needs (n >= 3, 2) points, got shape {xy.shape}")
+    mean = xy.mean(axis=0)
+    d = xy - mean
+    z = np.einsum("ij,ij->i", d, d)
+    z_mean = z.mean()
+    if z_mean <= 0:
+        return mean, 0.0
+    scale = 2.0 * np.sqrt(z_mean)
+    _, _, vt = np.linalg.svd(np.column_stack([(z - z_mean) / scale, d]), full_matrices=False)
+    a = vt[2]
+    a0 = a[0] / scale
+    if abs(a0) < 1e-14:
+        return np.full(2, np.inf), np.inf
+    a3 = -z_mean * a0
+    centre = -a[1:3] / (2.0 * a0) + mean
+    radius = float(np.sqrt(max(a[1] ** 2 + a[2] ** 2 - 4.0 * a0 * a3, 0.0)) / (2.0 * abs(a0)))
+    return centre, radius
+
+
+def fit_circle_geometric(xy_m: Points2, centre_xy_m: NDArray[np.float64], radius_m: float,
+                         height_m: NDArray[np.float64] | None = None, huber_m: float | None = None,
+                         iterations: int = 30, fix_radius: bool = False
+                         ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+    """Geometric circle fit: minimise Σ ρ(‖p_i − c(h_i)‖ − r) by Levenberg–Marquardt.
+
+    Parameters
+    ----------
+    xy_m : (n, 2) points.
+    centre_xy_m, radius_m : starting circle (e.g. from :func:`fit_circle_algebraic`).
+    height_m : optional (n,) heights of the points; the centre then moves linearly with height,
+        c(h) = c + tilt·h, which a leaning stem needs (5 unknowns instead of 3). The returned centre is
+        the one at h = 0, so pass heights relative to where the centre is wanted (e.g. h − 1.3 m).
+    huber_m : residuals beyond this get Huber weights (robust to the odd outlier); None: plain least squares.
+    iterations : most LM iterations.
+    fix_radius : keep ``radius_m`` and fit only the centre (a short arc with a radius known from
+        elsewhere).
+
+    Returns
+    -------
+    centre_xy_m : (2,); radius_m : float; tilt_xy : (2,) metres of centre shift per metre of height.
+    """
+    xy = np.asarray(xy_m, dtype=np.float64)
+    mean = xy.mean(axis=0)
+    d0 = xy - mean  # centred, so the normal equations stay well conditioned in map coordinates
+    tilted = height_m is not None
+    h = np.asarray(height_m, dtype=np.float64) if tilted else np.zeros(len(xy))
+    p = np.concatenate([np.asarray(centre_xy_m, dtype=np.float64) - mean, [radius_m], np.zeros(2 if tilted else 0)])
+
+    def residuals(q):
+        c = q[:2] + (np.outer(h, q[3:5]) if tilted else 0.0)
+        diff = d0 - c
+        rho = np.maximum(np.hypot(diff[:, 0], diff[:, 1]), 1e-12)
+        return rho - q[2], diff, rho
+
+    def weights(res):
+        if huber_m is None:
+            return np.ones_like(res)
+        a = np.abs(res)
+        return np.where(a <= huber_m, 1.0, huber_m / np.maximum(a, 1e-15))
+
+    def cost(res, w):
+        return float(np.sum(w * res * res))
+
+    res, diff, rho = residuals(p)
+    w = weights(res)
+    lam = 1e-3
+    for _ in range(iterations):
+        u = diff / rho[:, None]
+        cols = [-u[:, 0], -u[:, 1], np.zeros(len(xy)) if fix_radius else -np.ones(len(xy))]
+        if tilted:
+            cols += [-u[:, 0] * h, -u[:, 1] * h]
+        J = np.column_stack(cols)
+        JtW = J.T * w
+        A = JtW @ J
+        if fix_radius:
+            A[2, 2] = 1.0  # the radius column is zero: pin it
+        g = JtW @ res
+        current = cost(res, w)
+        improved = False
+        for _ in range(10):
+            try:
+                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            q = p + step
+            res_q, diff_q, rho_q = residuals(q)
+            w_q = weights(res_q)
+            if cost(res_q, w_q) <= current:
+                p, res, diff, rho, w = q, res_q, diff_q, rho_q, w_q
+                lam = max(lam / 10, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.linalg.norm(step) < _STEP_TOLERANCE_M:
+            break
+    tilt = p[3:5].copy() if tilted else np.zeros(2)
+    return p[:2] + mean, float(abs(p[2])), tilt
+
+
+def arc_fraction(xy_m: Points2, centre_xy_m: NDArray[np.float64], bin_deg: float = 10.0) -> float:
+    """Fraction of the circle around ``centre_xy_m`` covered by the points, 0–1.
+
+    Gaps between angularly consecutive points narrower than ``bin_deg`` count as covered, so an arc of
+    dense points spanning 108° gives 0.30.
+
+    >>> t = np.radians(np.arange(0.0, 108.01, 1.0))
+    >>> round(arc_fraction(np.column_stack([np.cos(t), np.sin(t)]), np.zeros(2)), 3)
+    0.3
+    """
+    xy = np.asarray(xy_m, dtype=np.float64)
+    if len(xy) == 0:
+        return 0.0
+    ang = np.sort(np.arctan2(xy[:, 1] - centre_xy_m[1], xy[:, 0] - centre_xy_m[0]))
+    gaps = np.diff(np.append(ang, ang[0] + 2 * np.pi))
+    return float(np.clip(1.0 - gaps[gaps > np.radians(bin_deg)].sum() / (2 * np.pi), 0.0, 1.0))
+
+
+def _circumcircles(a: Points2, b: Points2, c: Points2) -> tuple[Points2, NDArray[np.float64]]:
+    """Centres (k, 2) and radii (k,) of the circles through point triples (inf for collinear ones)."""
+    ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+    centre = np.column_stack([ux, uy])
+    r = np.hypot(ax - ux, ay - uy)
+    r[~np.isfinite(r)] = np.inf
+    return centre, r
+
+
+def fit_circle(xy_m: Points2, *, threshold_m: float = 0.02, iterations: int = 200,
+               radius_range_m: tuple[float, float] = (0.01, 1.0), height_m: NDArray[np.float64] | None = None,
+               bin_deg: float = 20.0, adaptive_threshold: bool = True,
+               rng: np.random.Generator | None = None) -> CircleFit | None:
+    """Robust circle: RANSAC on minimal samples, then geometric refinement on the inliers.
+
+    Parameters
+    ----------
+    xy_m : (n, 2) points, local metres.
+    threshold_m : a point within this distance of the circle is an inlier (the smallest threshold
+        when ``adaptive_threshold``).
+    iterations : RANSAC hypotheses.
+    radius_range_m : hypotheses with radii outside [lo, hi] are ignored (a straight line is a huge circle).
+    height_m : optional (n,) heights for a leaning axis (see :func:`fit_circle_geometric`).
+    bin_deg : angular bin of :func:`arc_fraction`.
+    adaptive_threshold : re-set the inlier threshold to 2.5 robust sigmas of the residuals, between
+        ``threshold_m`` and 3 × ``threshold_m``, so noisier scanners keep their stem points.
+    rng : random generator; a fixed seed by default, so results repeat.
+
+    Returns
+    -------
+    CircleFit, or None when fewer than 3 points or no hypothesis within the radius range.
+    """
+    xy = np.asarray(xy_m, dtype=np.float64)
+    n = len(xy)
+    if n < 3:
+        return None
+    rng = rng if rng is not None else np.random.default_rng(0)
+    lo, hi = radius_range_m
+    mean = xy.mean(axis=0)
+    d = xy - mean
+    # 1. RANSAC: circumcircles of random triples, scored (MSAC) on a subset of the points.
+    score_idx = rng.choice(n, _RANSAC_SCORE_POINTS, replace=False) if n > _RANSAC_SCORE_POINTS else np.arange(n)
+    triples = rng.integers(0, n, size=(iterations, 3))
+    centres, radii = _circumcircles(d[triples[:, 0]], d[triples[:, 1]], d[triples[:, 2]])
+    ok = (radii >= lo) & (radii <= hi)
+    if not ok.any():
+        if n <= 5:
+            return None
+        centre0, r0 = fit_circle_algebraic(d)
+        if not (np.all(np.isfinite(centre0)) and lo <= r0 <= hi):
+            return None
+        centres, radii = centre0[None, :], np.array([r0])
+    else:
+        centres, radii = centres[ok], radii[ok]
+    ds = d[score_idx]
+    res_signed = np.hypot(ds[None, :, 0] - centres[:, None, 0], ds[None, :, 1] - centres[:, None, 1]) - radii[:, None]
+    # MSAC cost; points inside the circle cost more than other outliers: a stem is opaque, so a
+    # circle drawn through a blob of foliage or shrub returns (points on both sides) scores badly.
+    cost = np.where(res_signed < -threshold_m, _INSIDE_PENALTY * threshold_m ** 2,
+                    np.minimum(np.abs(res_signed), threshold_m) ** 2)
+    best = int(np.argmin(cost.sum(axis=1)))
+    centre, radius = centres[best], float(radii[best])
+    # 2. Algebraic fit on the consensus, then geometric refinement; inliers re-chosen each round,
+    #    with the threshold following the measured noise (bark and scanners differ: 5 mm to 3 cm).
+    tilt = np.zeros(2)
+    h = None if height_m is None else np.asarray(height_m, dtype=np.float64)
+    thr = threshold_m
+    inliers = np.abs(np.hypot(*(d - centre).T) - radius) <= thr
+    for _ in range(4):
+        if inliers.sum() < 3:
+            return None
+        c_alg, r_alg = fit_circle_algebraic(d[inliers])
+        if np.all(np.isfinite(c_alg)) and lo / 2 <= r_alg <= 2 * hi:
+            centre, radius = c_alg, r_alg
+        use_tilt = h is not None and inliers.sum() >= 8 and np.ptp(h[inliers]) > 0.1
+        centre, radius, tilt = fit_circle_geometric(
+            d[inliers], centre, radius, height_m=h[inliers] if use_tilt else None, huber_m=_HUBER_FACTOR * thr)
+        if np.hypot(*tilt) > _MAX_TILT:  # a lean beyond any stem's: the tilt fitted noise
+            centre, radius, tilt = fit_circle_geometric(d[inliers], centre, radius, huber_m=_HUBER_FACTOR * thr)
+        resid = np.hypot(*(d - centre - np.outer(h if h is not None else np.zeros(n), tilt)).T) - radius
+        if adaptive_threshold:
+            near = np.abs(resid) <= _MAX_THRESHOLD_FACTOR * threshold_m
+            if near.sum() >= 3:
+                sigma = 1.4826 * np.median(np.abs(resid[near]))
+                thr = float(np.clip(_NOISE_FACTOR * sigma, threshold_m, _MAX_THRESHOLD_FACTOR * threshold_m))
+        new = np.abs(resid) <= thr
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    if inliers.sum() < 3:
+        return None
+    shift = np.outer(h if h is not None else np.zeros(n), tilt)
+    resid = np.hypot(*(d - centre - shift).T) - radius
+    rmse = float(np.sqrt(np.mean(resid[inliers] ** 2)))
+    # Arc coverage around the centre at each point's own height.
+    arc = arc_fraction((d - shift)[inliers], centre, bin_deg)
+    n_inside = int(np.count_nonzero(resid < -thr))
+    return CircleFit(centre + mean, radius, rmse, inliers, arc, tilt, n_inside, thr)
+
+
+# --- stem points --------------------------------------------------------------------------------
+
+
+def stem_surface_mask(xyz_m: Points3, neighbours: int = 16, max_normal_z: float = 0.5) -> NDArray[np.bool_]:
+    """(n,) True for points whose surface normal is near-horizontal (|n_z| ≤ ``max_normal_z``).
+
+    Normals come from the ``neighbours`` nearest points (open3d, PCA). Stem bark is a near-vertical
+    surface; ground, branch tops and scattered foliage or shrub returns mostly are not.
+    """
+    xyz = np.asarray(xyz_m, dtype=np.float64)
+    if len(xyz) <= neighbours:
+        return np.ones(len(xyz), dtype=bool)
+    import open3d as o3d  # heavy: imported only where normals are needed
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz - xyz.mean(axis=0)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(int(neighbours)))
+    return np.abs(np.asarray(pcd.normals)[:, 2]) <= max_normal_z
+
+
+def cluster_xy(xy_m: Points2, eps_m: float, min_samples: int) -> NDArray[np.int64]:
+    """(n,) DBSCAN labels of points in x, y (−1: noise), computed on occupied 2 cm cells.
+
+    Each cell counts with its number of points, so ``min_samples`` still counts points; merging points
+    2 cm apart changes neighbourhoods by at most a cell diagonal (2.8 cm), small against ``eps_m``.
+    """
+    from sklearn.cluster import DBSCAN
+
+    xy = np.asarray(xy_m, dtype=np.float64)
+    if len(xy) == 0:
+        return np.empty(0, dtype=np.int64)
+    cell = min(_CLUSTER_CELL_M, eps_m / 3)
+    keys = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64)
+    cells, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    labels = DBSCAN(eps=eps_m, min_samples=min_samples).fit(
+        (cells + 0.5) * cell, sample_weight=counts).labels_
+    return labels[inverse.ravel()].astype(np.int64)
+
+
+# --- stems --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StemFits:
+    """Stems found in a cloud: one row per stem, local coordinates around ``origin_m``.
+
+    Attributes
+    ----------
+    id : (n,) int64, 1, 2, … in the order found.
+    x_m, y_m : (n,) stem centre at 1.3 m above the ground at the stem, local metres.
+    z_m : (n,) height of that centre (ground + 1.3 m), local metres.
+    radius_m, dbh_m : (n,) radius and diameter at breast height, metres.
+    n_points : (n,) inlier points of the circle.
+    arc_fraction : (n,) fraction of the circle covered, 0–1.
+    rmse_m : (n,) RMS distance of the inliers from the circle.
+    t_start_s, t_end_s : (n,) time span of the inlier points (NaN without gps_time).
+    quality : (n,) uint8 bit flags, 0 = nothing to remark; bits in :data:`QUALITY_FLAGS`.
+    origin_m : (3,) local origin in world metres.
+    """
+
+    id: NDArray[np.int64]
+    x_m: NDArray[np.float64]
+    y_m: NDArray[np.float64]
+    z_m: NDArray[np.float64]
+    radius_m: NDArray[np.float64]
+    dbh_m: NDArray[np.float64]
+    n_points: NDArray[np.int64]
+    arc_fraction: NDArray[np.float64]
+    rmse_m: NDArray[np.float64]
+    t_start_s: NDArray[np.float64]
+    t_end_s: NDArray[np.float64]
+    quality: NDArray[np.uint8]
+    origin_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        n = len(self.id)
+        for f in self.__dataclass_fields__:
+            a = np.array(getattr(self, f))
+            if f != "origin_m" and a.shape != (n,):
+                raise ValueError(f"StemFits.{f} has shape {a.shape}, expected ({n},)")
+            a.setflags(write=False)
+            object.__setattr__(self, f, a)
+
+    def __len__(self) -> int:
+        return int(self.id.shape[0])
+
+    @property
+    def xy_m(self) -> Points2:
+        """(n, 2) centres, local metres."""
+        return np.column_stack([self.x_m, self.y_m])
+
+    def columns(self) -> dict[str, NDArray]:
+        """Name → column, in the order of the stem table (``id, x, y, z, dbh`` first; local metres)."""
+        return {"id": self.id, "x": self.x_m, "y": self.y_m, "z": self.z_m, "dbh": self.dbh_m,
+                "radius": self.radius_m, "n_points": self.n_points, "arc_fraction": self.arc_fraction,
+                "rmse": self.rmse_m, "t_start": self.t_start_s, "t_end": self.t_end_s, "quality": self.quality}
+
+    @staticmethod
+    def empty(origin_m=None) -> "StemFits":
+        f, i = np.empty(0), np.empty(0, np.int64)
+        return StemFits(i, f, f, f, f, f, i, f, f, f, f, np.empty(0, np.uint8),
+                        np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64))
+
+
+def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None = None,
+              slices: SliceConfig | None = None, origin_m=None, gap_s: float = 1.0) -> StemFits:
+    """Stems and their DBH from the points of the breast-height slice.
+
+    Parameters
+    ----------
+    dbh_slice : points between about ``slices.dbh_min_m`` and ``slices.dbh_max_m`` above ground
+        (a wider band is fine: each stem's points are cut again at the ground below its centre).
+    model : the DTM.
+    cfg : stem detection parameters; defaults when None.
+    slices : slice heights; defaults when None.
+    origin_m : (3,) local origin of the points in world metres, stored in the result.
+    gap_s : pauses in gps_time longer than this separate passes (for the ``PASSES_DISAGREE`` flag).
+
+    Returns
+    -------
+    StemFits
+        Stems whose circle passes every test: diameter in [min, max], arc ≥ ``min_arc_fraction``,
+        points inside the circle ≤ ``max_inside_fraction`` of the inliers, RMSE ≤ ``max_rmse_m``, ≥ ``min_points`` inliers.
+    """
+    cfg = cfg if cfg is not None else StemConfig()
+    slices = slices if slices is not None else SliceConfig()
+    origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
+    if len(dbh_slice) < cfg.min_points:
+        return StemFits.empty(origin)
+    # 1. Stem surface only, 2. clusters in x, y.
+    surface = stem_surface_mask(dbh_slice.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
+    pts = dbh_slice.subset(surface)
+    # Every slice point, filtered or not, counts when looking inside a circle: shrubs and foliage
+    # put returns inside the circles drawn through their edges, opaque stems do not.
+    from scipy.spatial import cKDTree
+
+    all_xy = cKDTree(dbh_slice.xyz_m[:, :2])
+    labels = cluster_xy(pts.xyz_m[:, :2], cfg.cluster_eps_m, cfg.cluster_min_samples)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.flatnonzero(np.diff(labels[order])) + 1
+    clusters = [m for m in np.split(order, bounds) if len(m) and labels[m[0]] >= 0]
+    rows: list[tuple] = []
+    rng = np.random.default_rng(0)
+    radius_range = (cfg.min_diameter_m / 4, cfg.max_diameter_m / 2 * 1.5)
+    # 3. The cloud's noise sets one inlier threshold for all its stems: adapted per cluster, a
+    #    threshold would also widen for shrubs and let them pass as rough stems.
+    threshold_m = _cloud_threshold(pts, clusters, cfg, slices, radius_range, rng)
+    rejected = {"points": 0, "fit": 0, "tests": 0}
+    for members in clusters:
+        # Clusters may hold more than one stem (neighbours closer than eps): fit circles one after
+        # the other, each on the points the previous ones did not explain.
+        remaining = members
+        for _ in range(_MAX_STEMS_PER_CLUSTER):
+            if len(remaining) < cfg.min_points:
+                rejected["points"] += 1
+                break
+            row, used = _fit_one_stem(pts.subset(remaining), model, cfg, slices, radius_range, rng,
+                                      all_xy, dbh_slice.xyz_m[:, 2], threshold_m, gap_s)
+            if row is None:
+                rejected["fit"] += 1
+                break
+            if row == "rejected":
+                rejected["tests"] += 1
+                break
+            rows.append(row)
+            remaining = remaining[~used]
+    logger.info("stems: %d kept; clusters rejected: %d too small, %d without a circle, %d failing the tests",
+                len(rows), rejected["points"], rejected["fit"], rejected["tests"])
+    if not rows:
+        return StemFits.empty(origin)
+    cols = list(zip(*rows))
+    return StemFits(
+        id=np.arange(1, len(rows) + 1, dtype=np.int64),
+        x_m=np.array(cols[0]), y_m=np.array(cols[1]), z_m=np.array(cols[2]),
+        radius_m=np.array(cols[3]), dbh_m=2 * np.array(cols[3]),
+        n_points=np.array(cols[4], dtype=np.int64), arc_fraction=np.array(cols[5]),
+        rmse_m=np.array(cols[6]), t_start_s=np.array(cols[7]), t_end_s=np.array(cols[8]),
+        quality=np.array(cols[9], dtype=np.uint8), origin_m=origin)
+
+
+def _cloud_threshold(pts: SlicePoints, clusters: list[NDArray[np.int64]], cfg: StemConfig, slices: SliceConfig,
+                     radius_range: tuple[float, float], rng: np.random.Generator) -> float:
+    """The inlier threshold for this cloud: the median adapted threshold of the largest stem-like clusters."""
+    largest = sorted(clusters, key=len, reverse=True)[:_NOISE_CLUSTERS]
+    found = []
+    for members in largest:
+        hag = pts.height_above_ground_m[members]
+        sel = members[(hag >= slices.dbh_min_m) & (hag < slices.dbh_max_m)]
+        if len(sel) < cfg.min_points:
+            continue
+        fit = fit_circle(pts.xyz_m[sel, :2], threshold_m=cfg.ransac_threshold_m,
+                         iterations=cfg.ransac_iterations, radius_range_m=radius_range,
+                         height_m=pts.height_above_ground_m[sel] - 1.3, bin_deg=cfg.arc_bin_deg,
+                         adaptive_threshold=True, rng=rng)
+        if (fit is not None and fit.arc_fraction >= 0.5 and fit.n_inliers >= cfg.min_points
+                and cfg.min_diameter_m <= 2 * fit.radius_m <= cfg.max_diameter_m):
+            found.append(fit.threshold_m)
+    threshold = float(np.median(found)) if found else cfg.ransac_threshold_m
+    logger.info("stem inlier threshold %.1f mm from %d clusters (configured minimum %.1f mm)",
+                1000 * threshold, len(found), 1000 * cfg.ransac_threshold_m)
+    return threshold
+
+
+def _fit_one_stem(pts: SlicePoints, model: GroundModel, cfg: StemConfig, slices: SliceConfig,
+                  radius_range: tuple[float, float], rng: np.random.Generator, all_xy, all_z,
+                  threshold_m: float, gap_s: float):
+    """One cluster → (row, used) with row = (x, y, z, r, n, arc, rmse, t0, t1, quality), None (no
+    circle) or "rejected"; ``used`` (n,) marks the points the circle explains (inliers and inside)."""
+    used = np.zeros(len(pts), dtype=bool)
+    fit_args = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations, radius_range_m=radius_range,
+                    bin_deg=cfg.arc_bin_deg, adaptive_threshold=False, rng=rng)
+    # First circle on the band above the ground below each point, only to locate the stem.
+    hag = pts.height_above_ground_m
+    sel = np.flatnonzero((hag >= slices.dbh_min_m) & (hag < slices.dbh_max_m))
+    if len(sel) < cfg.min_points:
+        return None, used
+    first = fit_circle(pts.xyz_m[sel, :2], height_m=hag[sel] - 1.3, **fit_args)
+    if first is None:
+        return None, used
+    # Then heights above the ground *at the stem*, not below each point: on a slope the ground under
+    # the uphill and downhill sides of a thick stem differs by decimetres.
+    ground_z = float(model.height_at(np.array(first.centre_xy_m[0]), np.array(first.centre_xy_m[1])))
+    h_all = pts.xyz_m[:, 2] - ground_z
+    band = np.flatnonzero((h_all >= slices.dbh_min_m) & (h_all < slices.dbh_max_m))
+    if len(band) < cfg.min_points:
+        return None, used
+    xy, h = pts.xyz_m[band, :2], h_all[band]
+    fit = fit_circle(xy, height_m=h - 1.3, **fit_args)
+    if fit is None:
+        return None, used
+    resid = np.hypot(*(pts.xyz_m[:, :2] - fit.centre_xy_m - np.outer(h_all - 1.3, fit.tilt_xy)).T) - fit.radius_m
+    used = resid <= fit.threshold_m
+    d = 2 * fit.radius_m
+    # Points inside the circle, at each point's own height (the axis may lean).
+    tilt_reach = float(np.hypot(*fit.tilt_xy)) * max(slices.dbh_max_m - 1.3, 1.3 - slices.dbh_min_m)
+    near = np.asarray(all_xy.query_ball_point(fit.centre_xy_m, fit.radius_m + tilt_reach), dtype=np.int64)
+    near_h = all_z[near] - ground_z
+    near = near[(near_h >= slices.dbh_min_m) & (near_h < slices.dbh_max_m)]
+    near_h = all_z[near] - ground_z
+    near_r = np.hypot(*(all_xy.data[near] - fit.centre_xy_m - np.outer(near_h - 1.3, fit.tilt_xy)).T)
+    n_inside = int(np.count_nonzero(near_r < fit.radius_m - fit.threshold_m))
+    if not (cfg.min_diameter_m <= d <= cfg.max_diameter_m and fit.arc_fraction >= cfg.min_arc_fraction
+            and n_inside <= cfg.max_inside_fraction * fit.n_inliers and fit.rmse_m <= cfg.max_rmse_m
+            and fit.n_inliers >= cfg.min_points):
+        return "rejected", used
+    quality = 0
+    if fit.arc_fraction < 0.5:
+        quality |= PARTIAL_ARC
+    if fit.rmse_m > 0.5 * cfg.max_rmse_m:
+        quality |= HIGH_RMSE
+    if fit.n_inliers < 2 * cfg.min_points:
+        quality |= FEW_POINTS
+    t0 = t1 = np.nan
+    if pts.gps_time_s is not None:
+        times = pts.gps_time_s[band]
+        t_in = times[fit.inliers]
+        t0, t1 = float(t_in.min()), float(t_in.max())
+        if _passes_disagree(xy, times, fit, cfg, rng, gap_s):
+            quality |= PASSES_DISAGREE
+    row = (float(fit.centre_xy_m[0]), float(fit.centre_xy_m[1]), ground_z + 1.3, fit.radius_m,
+           fit.n_inliers, fit.arc_fraction, fit.rmse_m, t0, t1, quality)
+    return row, used
+
+
+def _passes_disagree(xy: Points2, times: NDArray[np.float64], fit: CircleFit, cfg: StemConfig,
+                     rng: np.random.Generator, gap_s: float) -> bool:
+    """Whether passes (point runs split at time gaps) of one stem give circles apart from each other."""
+    order = np.argsort(times)
+    cut = np.flatnonzero(np.diff(times[order]) > gap_s) + 1
+    if len(cut) == 0:
+        return False
+    centres = []
+    for part in np.split(order, cut):
+        if len(part) < cfg.min_points:
+            continue
+        f = fit_circle(xy[part], threshold_m=fit.threshold_m, iterations=cfg.ransac_iterations // 2,
+                       radius_range_m=(fit.radius_m * 0.7, fit.radius_m * 1.3), bin_deg=cfg.arc_bin_deg,
+                       adaptive_threshold=False, rng=rng)
+        if f is not None and f.inside_fraction <= cfg.max_inside_fraction and f.n_inliers >= cfg.min_points:
+            centres.append(f.centre_xy_m)
+    if len(centres) < 2:
+        return False
+    c = np.asarray(centres)
+    spread = np.max(np.hypot(*(c[:, None, :] - c[None, :, :]).transpose(2, 0, 1)))
+    return bool(spread > max(_DISAGREE_M, 3 * fit.rmse_m))
