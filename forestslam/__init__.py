@@ -1,3 +1,19 @@
-"""forestslam: correct forest MLS trajectories with stems as Graph-SLAM landmarks."""
+"""forestslam: correct forest MLS trajectories with stems as Graph-SLAM landmarks.
+
+The public API, one function per job:
+
+>>> import forestslam
+>>> stems = forestslam.detect_stems("survey.laz")                                # doctest: +SKIP
+>>> result = forestslam.correct("survey.laz", "trajectory.csv", "out/")         # doctest: +SKIP
+>>> forestslam.load_config("configs/default.toml").graph.gnss_rate_hz            # doctest: +SKIP
+"""
 
 __version__ = "0.1.0"
+
+from .config import Config, load_config
+from .correction import CorrectionResult, correct
+from .errors import ForestSlamError
+from .frontend import detect_stems
+from .pose import Trajectory
+
+__all__ = ["Config", "CorrectionResult", "ForestSlamError", "Trajectory", "correct", "detect_stems", "load_config"]

@@ -135,6 +135,74 @@ def summary(
         typer.echo(f"summary written to {out / 'summary.json'}")
 
 
+@app.command()
+def stems(
+    cloud: Path = typer.Argument(..., help="LAS/LAZ point cloud."),
+    out: Path = typer.Option(..., "--out", "-o", help="Stem table to write (CSV: id,x,y,z,dbh,...)."),
+    geojson: Optional[Path] = typer.Option(None, help="Also write the stems as GeoJSON points (cloud's CRS)."),
+    config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
+    overwrite: bool = typer.Option(False, help="Replace existing output files."),
+):
+    """Find the stems in a cloud and measure their DBH at 1.3 m above ground.
+
+    Streams the cloud twice (ground, then slices), so clouds larger than memory work. The table holds
+    world coordinates of each stem centre at breast height, DBH in metres, arc coverage, fit RMSE,
+    the time span of its points and quality flags.
+
+    Example: forestslam stems survey.laz --out stems.csv --geojson stems.geojson
+    """
+    import numpy as np
+
+    from .config import load_config
+    from .frontend import detect_stems
+    from .io.geojson import epsg_from_wkt, write_point_geojson
+    from .io.las import read_las_info
+    from .io.stems_table import write_stem_table
+    from .stems import QUALITY_FLAGS
+
+    cfg = load_config(config)
+    info = read_las_info(cloud)
+    for target in (out, geojson):
+        if target is not None and target.exists() and not overwrite:
+            raise OutputError(f"{target} exists; pass --overwrite to replace it")
+    bars: dict = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if stage not in bars:
+            for bar in bars.values():
+                bar.close()
+            bars[stage] = _progress_bar({"ground": "ground (pass 1/2)", "slices": "slices (pass 2/2)"}.get(stage, stage),
+                                        total, "points")
+        bars[stage].update(done - bars[stage].n)
+
+    try:
+        found = detect_stems(cloud, cfg, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    columns = found.columns()
+    write_stem_table(out, columns, origin_m=found.origin_m, protect=(cloud,))
+    if geojson is not None:
+        epsg = epsg_from_wkt(info.crs_wkt)
+        props = {k: v for k, v in columns.items() if k not in ("x", "y", "z")}
+        write_point_geojson(geojson, found.x_m + found.origin_m[0], found.y_m + found.origin_m[1], props,
+                            z_m=found.z_m + found.origin_m[2], epsg=epsg, protect=(cloud, out))
+        if epsg is None:
+            typer.echo(f"  note: {cloud.name} names no EPSG code; {geojson.name} carries no CRS")
+    if len(found):
+        d_cm = 100 * found.dbh_m
+        typer.echo(f"{cloud.name}: {len(found)} stems, DBH {d_cm.min():.1f}-{d_cm.max():.1f} cm "
+                   f"(median {np.median(d_cm):.1f} cm), median arc {100 * np.median(found.arc_fraction):.0f} %")
+        flagged = {name: int(np.count_nonzero(found.quality & bit)) for bit, name in QUALITY_FLAGS.items()}
+        notes = ", ".join(f"{n} {name.replace('_', ' ')}" for name, n in flagged.items() if n)
+        if notes:
+            typer.echo(f"  flags: {notes}")
+    else:
+        typer.echo(f"{cloud.name}: no stems found (DBH >= {100 * cfg.stems.min_diameter_m:.0f} cm, "
+                   f"arc >= {100 * cfg.stems.min_arc_fraction:.0f} %)")
+    typer.echo(f"  stem table written to {out}" + (f", GeoJSON to {geojson}" if geojson else ""))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, map errors to exit codes and one-line messages."""
     try:

@@ -82,11 +82,11 @@ class StemConfig:
     cluster_eps_m: float = param(0.10, "m", "DBSCAN neighbourhood radius when clustering stem-surface points in x, y", 0.01, 2.0)
     cluster_min_samples: int = param(5, "points", "DBSCAN core-point neighbour count", 1, 1000)
     min_points: int = param(20, "points", "smallest cluster fitted with a circle", 3, 100000)
-    ransac_threshold_m: float = param(0.02, "m", "distance from the circle within which a point is an inlier", 0.001, 0.5)
+    ransac_threshold_m: float = param(0.02, "m", "distance from the circle within which a point is an inlier; grows up to 3x with the measured noise", 0.001, 0.5)
     ransac_iterations: int = param(200, "1", "RANSAC hypotheses per cluster", 1, 100000)
     max_inside_fraction: float = param(0.1, "1", "a circle with more points inside it than this fraction of its inliers is not a stem (stems are opaque)", 0.0, 10.0)
-    max_rmse_m: float = param(0.015, "m", "a circle whose inliers lie farther from it (RMS) is not a stem", 0.0005, 0.5)
-    arc_bin_deg: float = param(10.0, "deg", "angular bin for measuring the arc covered by the points", 1.0, 90.0)
+    max_rmse_m: float = param(0.03, "m", "a circle whose inliers lie farther from it (RMS) is not a stem", 0.0005, 0.5)
+    arc_bin_deg: float = param(20.0, "deg", "gaps between points narrower than this count as covered when measuring the arc (MLS profiles leave regular gaps)", 1.0, 90.0)
 
     def __post_init__(self) -> None:
         if self.min_diameter_m >= self.max_diameter_m:
@@ -103,6 +103,8 @@ class ObservationConfig:
     max_diameter_m: float = param(1.5, "m", "largest observed diameter kept", 0.02, 5.0)
     min_arc_fraction: float = param(0.10, "1", "smallest arc fraction of an observation kept (one pass often sees under half the stem)", 0.0, 1.0)
     max_rmse_m: float = param(0.02, "m", "largest RMS distance of an observation's inliers from its circle", 0.0005, 0.5)
+    max_inside_fraction: float = param(0.25, "1", "most points of the same pass inside the circle, per inlier (rejects foliage; other passes may lie inside)", 0.0, 10.0)
+    prior_search_m: float = param(1.0, "m", "a pass too short to fit a radius borrows it from an observation whose circle lies this close", 0.0, 10.0)
 
     def __post_init__(self) -> None:
         if self.min_diameter_m >= self.max_diameter_m:

@@ -52,3 +52,9 @@ def atomic_output(path: str | Path, *, protect: tuple[str | Path, ...] = ()) -> 
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_text(path: str | Path, text: str, *, protect: tuple[str | Path, ...] = ()) -> None:
+    """Write a small text file (UTF-8) atomically."""
+    with atomic_output(path, protect=protect) as tmp:
+        tmp.write_text(text, encoding="utf-8")

@@ -1,0 +1,282 @@
+"""The correction, end to end: read as the method.
+
+ground → slices → stems and observations (front-end) → associate → optimise → re-associate with
+tighter gates → reproject the cloud → stems in the corrected cloud → report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .association import associate
+from .config import Config, config_to_dict
+from .errors import NothingToCorrectError
+from .frontend import FrontEnd
+from .graph import GraphResult, MotionModel, StemConstraints, optimize
+from .observations import Observations
+from .pose import Trajectory, inverse_transform_points, reproject_points
+from .stems import StemFits
+
+logger = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+#: progress(stage, done, total)
+Progress = Callable[[str, float, float], None]
+
+CONSTRAINED_WINDOW_S = 5.0  # a pose within this of an associated observation counts as constrained
+
+
+@dataclass(frozen=True)
+class RoundReport:
+    gate_m: float
+    kernel_m: float
+    coarse: bool
+    association: dict
+    graph: dict
+
+
+@dataclass(frozen=True)
+class BackEnd:
+    """What the associate–optimise rounds produced."""
+
+    trajectory: Trajectory
+    landmarks: F64
+    landmark_of_observation: I64     # final round, -1 / -2 for unused / ambiguous
+    motion: MotionModel
+    rounds: tuple[RoundReport, ...]
+    constrained_fraction: float
+
+
+@dataclass(frozen=True)
+class CorrectionResult:
+    """Everything a correction produced, JSON-ready through :meth:`report`."""
+
+    input_trajectory: Trajectory
+    corrected_trajectory: Trajectory
+    stems: StemFits
+    frontend: FrontEnd
+    backend: BackEnd
+    config: Config
+    timings_s: dict = field(default_factory=dict)
+    outputs: dict = field(default_factory=dict)
+    reprojection: dict = field(default_factory=dict)
+
+    def report(self) -> dict:
+        be, fe = self.backend, self.frontend
+        obs = fe.observations
+        delta = self.corrected_trajectory.xyz_m - self.input_trajectory.xyz_m
+        dh = np.hypot(delta[:, 0], delta[:, 1])
+        dyaw = ((self.corrected_trajectory.rpy_deg[:, 2] - self.input_trajectory.rpy_deg[:, 2] + 180) % 360) - 180
+        return {
+            "survey": {"points": fe.points, "dbh_slice_points": fe.dbh_slice_points,
+                       "correction_slice_points": fe.correction_slice_points, "origin_m": fe.origin_m},
+            "stems_detected": len(self.stems),
+            "observations": {"total": 0 if obs is None else len(obs), **(be.rounds[-1].association if be.rounds else {})},
+            "rounds": [dataclasses.asdict(r) for r in be.rounds],
+            "motion_model": dataclasses.asdict(be.motion),
+            "constrained_fraction": round(be.constrained_fraction, 4),
+            "correction": {
+                "horizontal_m": {"mean": float(dh.mean()), "p95": float(np.percentile(dh, 95)), "max": float(dh.max())},
+                "vertical_m": {"mean": float(np.abs(delta[:, 2]).mean()), "max": float(np.abs(delta[:, 2]).max())},
+                "heading_deg": {"mean": float(np.abs(dyaw).mean()), "max": float(np.abs(dyaw).max())},
+            },
+            "reprojection": self.reprojection,
+            "timings_s": self.timings_s,
+            "outputs": self.outputs,
+            "config": config_to_dict(self.config),
+        }
+
+
+def _nearest_sample(trajectory: Trajectory, t: F64) -> I64:
+    i = np.clip(np.searchsorted(trajectory.time_s, t), 1, len(trajectory) - 1)
+    left = trajectory.time_s[i - 1]
+    return np.where(np.abs(t - left) <= np.abs(trajectory.time_s[i] - t), i - 1, i).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class _Attached:
+    """Observations held in the body frame of the trajectory sample nearest their mid-time."""
+
+    node: I64
+    centre_body_m: F64           # (m, 3)
+    offsets: I64                 # CSR over inlier points
+    points_body_m: F64
+    radius_m: F64
+    t_start_s: F64
+    t_end_s: F64
+
+
+def attach_observations(obs: Observations, trajectory: Trajectory) -> _Attached:
+    """Attach each observation to its nearest pose (Kukko et al.: a stem is swept in ~0.2 s)."""
+    node = _nearest_sample(trajectory, obs.t_mid_s)
+    xyz_n, rot_n = trajectory.xyz_m[node], trajectory.rotations[node]
+    centres = np.column_stack([obs.centre_xy_m, obs.z_m])
+    centre_body = inverse_transform_points(xyz_n, rot_n, centres)
+    point_obs = obs.observation_of_point
+    keep = obs.inlier
+    pts = obs.xyz_m[keep]
+    po = point_obs[keep]
+    pts_body = inverse_transform_points(xyz_n[po], rot_n[po], pts) if len(pts) else np.empty((0, 3))
+    counts = np.bincount(po, minlength=len(obs))
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return _Attached(node, centre_body, offsets, pts_body, np.asarray(obs.radius_m), np.asarray(obs.t_start_s),
+                     np.asarray(obs.t_end_s))
+
+
+def _world_centres(att: _Attached, trajectory: Trajectory) -> F64:
+    return trajectory.rotations[att.node].apply(att.centre_body_m) + trajectory.xyz_m[att.node]
+
+
+def _constraints(att: _Attached, landmark: I64, centres_world: F64) -> StemConstraints:
+    use = np.flatnonzero(landmark >= 0)
+    lm = landmark[use]
+    k = int(lm.max()) + 1 if len(lm) else 0
+    init = np.zeros((k, 5))
+    z_ref = np.zeros(k)
+    for j in range(k):
+        members = use[lm == j]
+        init[j, :2] = centres_world[members, :2].mean(axis=0)
+        init[j, 2] = np.median(att.radius_m[members])
+        z_ref[j] = centres_world[members, 2].mean()
+    rows = [np.arange(att.offsets[o], att.offsets[o + 1]) for o in use]
+    pts = att.points_body_m[np.concatenate(rows)] if rows else np.empty((0, 3))
+    offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
+    return StemConstraints(att.node[use], lm, offsets, pts, init, z_ref, att.centre_body_m[use])
+
+
+def _constrained_fraction(trajectory: Trajectory, times_s: F64) -> float:
+    if len(times_s) == 0:
+        return 0.0
+    t = np.sort(times_s)
+    i = np.clip(np.searchsorted(t, trajectory.time_s), 1, len(t) - 1)
+    nearest = np.minimum(np.abs(trajectory.time_s - t[i - 1]), np.abs(trajectory.time_s - t[i]))
+    return float(np.mean(nearest <= CONSTRAINED_WINDOW_S))
+
+
+def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
+                progress: Progress | None = None) -> BackEnd:
+    """Associate, optimise, re-associate with tighter gates, as many rounds as ``association.gates_m``."""
+    att = attach_observations(obs, trajectory)
+    a_cfg = cfg.association
+    current = trajectory
+    poses = None
+    rounds: list[RoundReport] = []
+    result: GraphResult | None = None
+    landmark = np.full(len(obs), -1, np.int64)
+    n_rounds = len(a_cfg.gates_m)
+    for r, (gate, kernel) in enumerate(zip(a_cfg.gates_m, a_cfg.kernels_m)):
+        centres = _world_centres(att, current)
+        assoc = associate(centres[:, :2], att.radius_m, att.t_start_s, att.t_end_s, gate, a_cfg)
+        if assoc.n_landmarks == 0:
+            if r == 0:
+                raise NothingToCorrectError(
+                    f"no stem was seen on two passes within the {gate:.2f} m gate ({len(obs)} observations, "
+                    f"{assoc.counts()['ambiguous']} ambiguous): nothing constrains the trajectory, so no "
+                    "corrected cloud was written")
+            logger.warning("round %d: no associations within %.2f m; keeping the previous round", r + 1, gate)
+            break
+        landmark = assoc.landmark
+        constraints = _constraints(att, landmark, centres)
+        # The first round pulls passes together through circle centres; later ones fit circles.
+        coarse = r == 0
+        result, poses = optimize(trajectory, constraints, cfg.graph, initial_poses=poses, kernel_m=kernel,
+                                 coarse=coarse)
+        current = result.trajectory
+        rounds.append(RoundReport(gate, kernel, coarse, assoc.counts(), result.stats))
+        logger.info("round %d: gate %.2f m, %s, error %.4g -> %.4g", r + 1, gate, assoc.counts(),
+                    result.stats["initial_error"], result.stats["final_error"])
+        if progress is not None:
+            progress("optimize", r + 1, n_rounds)
+    assert result is not None
+    used_t = obs.t_mid_s[landmark >= 0]
+    return BackEnd(current, result.landmarks, landmark, result.motion, tuple(rounds),
+                   _constrained_fraction(trajectory, used_t))
+
+
+def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str | Path | None = None,
+            config: Config | None = None, progress: Progress | None = None) -> CorrectionResult:
+    """Correct a survey's trajectory with its stems and write the corrected cloud and tables.
+
+    Parameters
+    ----------
+    survey_path : LAS/LAZ cloud georeferenced with ``trajectory_path``.
+    trajectory_path : trajectory CSV or TUM file (the GNSS-IMU solution).
+    out_dir : existing folder for ``corrected.laz``, ``trajectory_corrected.csv``, ``stems.csv``,
+        ``report.json`` and ``config.toml``; None computes without writing.
+    config : configuration; defaults when None.
+    progress : optional ``progress(stage, done, total)``.
+    """
+    from .frontend import run_frontend
+    from .io.las import read_las_info
+    from .io.timebase import check_time_overlap
+    from .io.trajectory import read_trajectory
+
+    cfg = config if config is not None else Config()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    # 0. Inputs, checked before the long stages.
+    info = read_las_info(survey_path)
+    origin = info.default_origin()
+    trajectory = read_trajectory(trajectory_path, origin_m=origin, time_offset_s=cfg.io.time_offset_s)
+    if not info.has_gps_time:
+        from .errors import InputFormatError
+
+        raise InputFormatError(f"{info.path.name} has no gps_time (point format {info.point_format_id}); "
+                               "the correction needs a time for every point")
+    # 1-3. Front-end: DTM, slices, stems, one observation per pass over each stem.
+    fe = run_frontend(survey_path, cfg, trajectory=trajectory,
+                      progress=(lambda s, d, n: progress(s, d, n)) if progress else None)
+    timings["frontend"] = time.perf_counter() - t0
+    obs = fe.observations
+    if obs is None or len(obs) == 0:
+        raise NothingToCorrectError(f"no stem observations were found in {info.path.name}: nothing to correct")
+    check_time_overlap((float(obs.t_start_s.min()), float(obs.t_end_s.max())), trajectory.span_s,
+                       cloud_time_type=info.gps_time_type, cloud_name=info.path.name,
+                       trajectory_name=Path(trajectory_path).name)
+    # 4-5. Back-end: associate, optimise, re-associate.
+    t1 = time.perf_counter()
+    be = run_backend(obs, trajectory, cfg, progress)
+    timings["backend"] = time.perf_counter() - t1
+    corrected = be.trajectory
+    # 6. Stems in the corrected cloud: the DBH slice moved with the correction, fitted again.
+    t2 = time.perf_counter()
+    stems = _stems_after(fe, trajectory, corrected, cfg)
+    timings["stems_corrected"] = time.perf_counter() - t2
+    result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings)
+    if out_dir is None:
+        timings["total"] = time.perf_counter() - t0
+        return result
+    # 7. Outputs: the cloud streamed through p' = T'(t)·T(t)⁻¹·p, then the tables and the report.
+    from .outputs import write_correction_outputs
+
+    t3 = time.perf_counter()
+    result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir), progress)
+    timings["write"] = time.perf_counter() - t3
+    timings["total"] = time.perf_counter() - t0
+    return result
+
+
+def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config) -> StemFits:
+    """Refit the stems on the DBH slice reprojected with the corrected trajectory."""
+    from .ground import SlicePoints
+    from .stems import fit_stems
+
+    sl = getattr(fe, "dbh_slice", None)
+    if sl is None or len(sl) == 0 or sl.gps_time_s is None:
+        return fe.stems
+    t0, t1 = source.span_s
+    inside = (sl.gps_time_s >= t0) & (sl.gps_time_s <= t1)
+    xyz = sl.xyz_m.copy()
+    xyz[inside] = reproject_points(sl.xyz_m[inside], sl.gps_time_s[inside], source, target)
+    moved = SlicePoints(xyz, sl.gps_time_s, fe.ground.height_above_ground(xyz), sl.index)
+    return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m)

@@ -1,0 +1,45 @@
+"""Move every point to where the corrected trajectory puts it: p' = T'(t) · T(t)⁻¹ · p."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .io.las import PointBlock, rewrite_xyz
+from .pose import Points3, Times, Trajectory, reproject_points
+
+
+def reproject_block(xyz_m: Points3, gps_time_s: Times, source: Trajectory, target: Trajectory) -> tuple[Points3, int]:
+    """Reproject points at their times; points outside the trajectory span stay where they are.
+
+    Returns the new points and how many were left unchanged.
+    """
+    t0, t1 = source.span_s
+    inside = (gps_time_s >= t0) & (gps_time_s <= t1)
+    out = np.array(xyz_m, dtype=np.float64, copy=True)
+    if inside.any():
+        out[inside] = reproject_points(xyz_m[inside], gps_time_s[inside], source, target)
+    return out, int(np.count_nonzero(~inside))
+
+
+def reproject_cloud(src_path: str | Path, dst_path: str | Path, source: Trajectory, target: Trajectory, *,
+                    chunk_points: int = 2_000_000,
+                    progress: Callable[[int], None] | None = None) -> dict[str, int]:
+    """Stream a LAS/LAZ through :func:`reproject_block`; the output differs from the input only in x, y, z.
+
+    Both trajectories must already be in the cloud's time base (read with ``io.time_offset_s``) and
+    around the same local origin. Returns point counts.
+    """
+    left = 0
+
+    def new_xyz(block: PointBlock) -> Points3:
+        nonlocal left
+        xyz, n_out = reproject_block(block.xyz_m, block.gps_time_s, source, target)
+        left += n_out
+        return xyz
+
+    n = rewrite_xyz(src_path, dst_path, new_xyz, origin_m=source.origin_m, chunk_points=chunk_points,
+                    progress=progress)
+    return {"points": n, "points_outside_trajectory": left}

@@ -1,0 +1,97 @@
+"""End to end on a small simulated survey: the correction pulls double stems together, against truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from forestslam.correction import correct
+from forestslam.errors import NothingToCorrectError
+from forestslam.io.las import read_las_info, read_points
+from forestslam.outputs import OUTPUT_FILES
+from forestslam.pose import reproject_points
+from forestslam.simulate import load_scene, save_survey, simulate_survey, stem_passes
+from forestslam.simulate.forest import stem_surface_residual_m
+
+
+def small_scene():
+    s = load_scene("sample")
+    return dataclasses.replace(s, name="small", plot=dataclasses.replace(s.plot, size_x_m=24.0, size_y_m=22.0),
+                               platform=dataclasses.replace(s.platform, road_length_m=6.0))
+
+
+@pytest.fixture(scope="module")
+def corrected(tmp_path_factory):
+    root = tmp_path_factory.mktemp("correct")
+    survey = simulate_survey(small_scene(), seed=5)
+    save_survey(root, survey)
+    out = root / "out"
+    out.mkdir()
+    result = correct(root / "survey.laz", root / "trajectory.csv", out)
+    return survey, result, root, out
+
+
+def test_outputs_are_complete(corrected):
+    survey, result, root, out = corrected
+    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES)
+    report = json.loads((out / "report.json").read_text())
+    assert report["rounds"] and report["rounds"][-1]["association"]["landmarks"] > 0
+    assert (out / "stems.csv").read_text().splitlines()[0].startswith("id,x,y,z,dbh")
+    assert (out / "trajectory_corrected.csv").read_text().splitlines()[0] == "time,x,y,z,roll,pitch,yaw"
+
+
+def test_corrected_cloud_differs_only_in_xyz(corrected):
+    survey, result, root, out = corrected
+    a, b = read_las_info(root / "survey.laz"), read_las_info(out / "corrected.laz")
+    assert (a.point_count, a.point_format_id, a.version, a.crs_wkt) == (b.point_count, b.point_format_id, b.version, b.crs_wkt)
+    pa = read_points(root / "survey.laz", fields=("intensity", "truth_class"))
+    pb = read_points(out / "corrected.laz", origin_m=a.default_origin(), fields=("intensity", "truth_class"))
+    np.testing.assert_array_equal(pa.gps_time_s, pb.gps_time_s)
+    np.testing.assert_array_equal(pa.fields["intensity"], pb.fields["intensity"])
+    expected = reproject_points(pa.xyz_m, pa.gps_time_s, result.input_trajectory, result.corrected_trajectory)
+    np.testing.assert_allclose(pb.xyz_m, expected, atol=1e-3)
+
+
+def test_double_stems_become_one_circle(corrected):
+    survey, result, root, out = corrected
+    shift = result.frontend.origin_m - survey.origin_m
+    trees: dict[int, list] = {}
+    for tree, idx in stem_passes(survey):
+        trees.setdefault(tree, []).append(idx)
+    multi = [(t, np.concatenate(v)) for t, v in trees.items() if len(v) >= 2]
+    idx = np.concatenate([i for _, i in multi])
+    tree_of = np.concatenate([np.full(len(i), t) for t, i in multi])
+    p_cor = reproject_points(survey.xyz_m[idx] - shift, survey.gps_time_s[idx], result.input_trajectory,
+                             result.corrected_trajectory) + shift
+    rms = lambda p: np.sqrt(np.mean(stem_surface_residual_m(survey.stand, tree_of, p) ** 2))
+    before, after, truth = rms(survey.xyz_m[idx]), rms(p_cor), rms(survey.true_xyz_m(idx))
+    assert after < 0.5 * before
+    assert after < 0.06
+    assert truth < 0.01
+
+
+def test_correction_reduces_trajectory_error_in_the_stand(corrected):
+    survey, result, root, out = corrected
+    shift = result.frontend.origin_m - survey.origin_m
+    xyz = survey.truth.xyz_m
+    p = survey.scene.plot
+    inside = (xyz[:, 0] >= 0) & (xyz[:, 0] <= p.size_x_m) & (xyz[:, 1] >= 0) & (xyz[:, 1] <= p.size_y_m)
+    truth = xyz - shift
+    e_in = np.hypot(*(result.input_trajectory.xyz_m - truth)[inside, :2].T)
+    e_out = np.hypot(*(result.corrected_trajectory.xyz_m - truth)[inside, :2].T)
+    assert np.sqrt(np.mean(e_out ** 2)) < np.sqrt(np.mean(e_in ** 2))
+    step = np.linalg.norm(np.diff(result.corrected_trajectory.xyz_m - result.input_trajectory.xyz_m, axis=0), axis=1)
+    assert step.max() < 0.01   # smooth at 200 Hz
+
+
+def test_survey_without_revisits_is_refused(tmp_path):
+    s = small_scene()
+    one_lane = dataclasses.replace(s, platform=dataclasses.replace(s.platform, lane_count=1),
+                                   plot=dataclasses.replace(s.plot, size_y_m=8.0))
+    survey = simulate_survey(one_lane, seed=2)
+    save_survey(tmp_path, survey)
+    with pytest.raises(NothingToCorrectError, match="two passes"):
+        correct(tmp_path / "survey.laz", tmp_path / "trajectory.csv", None)
