@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/forestslam summary $(SAMPLE)/survey.laz --trajectory $(SAMPLE)/trajectory.csv --out reports/demo
+	$(BIN)/forestslam correct $(SAMPLE)/survey.laz --trajectory $(SAMPLE)/trajectory.csv --out reports/demo --overwrite
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) -q

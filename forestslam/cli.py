@@ -20,7 +20,7 @@ app = typer.Typer(
     help="Correct forest MLS trajectories with stems as Graph-SLAM landmarks.\n\n"
          "Examples:\n\n"
          "  forestslam simulate out/sparse --scene sparse_pine --seed 1\n\n"
-         "  forestslam summary out/sparse/survey.laz --trajectory out/sparse/trajectory.csv",
+         "  forestslam correct out/sparse/survey.laz --trajectory out/sparse/trajectory.csv --out out/sparse/fixed",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -56,6 +56,24 @@ def _progress_bar(desc: str, total: float, unit: str):
 
     return tqdm(total=round(total, 1), desc=desc, unit=unit, disable=None, leave=False,
                 bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}]")
+
+
+class StagedProgress:
+    """One tqdm bar per pipeline stage, fed by the API's ``progress(stage, done, total)`` callback."""
+
+    def __init__(self, labels: dict[str, str], unit: str = "points"):
+        self.labels, self.unit, self.bars = labels, unit, {}
+
+    def __call__(self, stage: str, done: float, total: float) -> None:
+        if stage not in self.bars:
+            self.close()
+            self.bars[stage] = _progress_bar(self.labels.get(stage, stage), total, self.unit)
+        self.bars[stage].update(done - self.bars[stage].n)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        self.bars = {}
 
 
 @app.command()
@@ -165,21 +183,11 @@ def stems(
     for target in (out, geojson):
         if target is not None and target.exists() and not overwrite:
             raise OutputError(f"{target} exists; pass --overwrite to replace it")
-    bars: dict = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        if stage not in bars:
-            for bar in bars.values():
-                bar.close()
-            bars[stage] = _progress_bar({"ground": "ground (pass 1/2)", "slices": "slices (pass 2/2)"}.get(stage, stage),
-                                        total, "points")
-        bars[stage].update(done - bars[stage].n)
-
+    progress = StagedProgress({"ground": "ground (pass 1/2)", "slices": "slices (pass 2/2)"})
     try:
         found = detect_stems(cloud, cfg, progress=progress)
     finally:
-        for bar in bars.values():
-            bar.close()
+        progress.close()
     columns = found.columns()
     write_stem_table(out, columns, origin_m=found.origin_m, protect=(cloud,))
     if geojson is not None:
@@ -201,6 +209,47 @@ def stems(
         typer.echo(f"{cloud.name}: no stems found (DBH >= {100 * cfg.stems.min_diameter_m:.0f} cm, "
                    f"arc >= {100 * cfg.stems.min_arc_fraction:.0f} %)")
     typer.echo(f"  stem table written to {out}" + (f", GeoJSON to {geojson}" if geojson else ""))
+
+
+@app.command()
+def correct(
+    survey: Path = typer.Argument(..., help="LAS/LAZ survey georeferenced with the trajectory."),
+    trajectory: Path = typer.Option(..., "--trajectory", "-t", help="GNSS-IMU trajectory (CSV or TUM)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; must be empty unless --overwrite)."),
+    config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
+    overwrite: bool = typer.Option(False, help="Replace files in a non-empty output folder."),
+):
+    """Correct the trajectory with the stems as landmarks and reproject the cloud.
+
+    Writes OUT/corrected.laz (identical to the input but for x, y, z), OUT/trajectory_corrected.csv
+    (the input's timestamps), OUT/stems.csv (stems in the corrected cloud, at 1.3 m), OUT/report.json
+    (what was done: observations, associations, rounds, errors, timings) and OUT/config.toml.
+
+    Example: forestslam correct survey.laz --trajectory trajectory.csv --out corrected/
+    """
+    from .config import load_config
+    from .correction import correct as run_correction
+
+    cfg = load_config(config)
+    prepare_output_dir(out, overwrite, inputs=(survey, trajectory))
+    progress = StagedProgress({"ground": "ground (pass 1/3)", "slices": "slices (pass 2/3)",
+                               "optimize": "pose graph (rounds)", "reproject": "reproject (pass 3/3)"})
+    try:
+        result = run_correction(survey, trajectory, out, cfg, progress=progress)
+    finally:
+        progress.close()
+    rep = result.report()
+    last = rep["rounds"][-1]
+    c = rep["correction"]["horizontal_m"]
+    typer.echo(f"{survey.name}: {rep['survey']['points']:,} points, {rep['observations']['total']} stem observations, "
+               f"{last['association']['landmarks']} stems seen on 2+ passes "
+               f"({last['association']['used']} observations used, {last['association']['ambiguous']} ambiguous)")
+    typer.echo(f"  {len(rep['rounds'])} rounds; graph {last['graph']['poses']:,} poses, {last['graph']['factors']:,} "
+               f"factors, error {rep['rounds'][0]['graph']['initial_error']:.4g} -> {last['graph']['final_error']:.4g}; "
+               f"{100 * rep['constrained_fraction']:.0f} % of the survey constrained by stems")
+    typer.echo(f"  horizontal correction: mean {c['mean']:.3f} m, max {c['max']:.3f} m; "
+               f"{rep['stems_detected']} stems in the corrected cloud")
+    typer.echo(f"  done in {rep['timings_s']['total']:.1f} s -> {out}")
 
 
 def main(argv: list[str] | None = None) -> int:

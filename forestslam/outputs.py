@@ -15,16 +15,8 @@ from .io.stems_table import write_stem_table
 from .io.trajectory import write_trajectory
 from .pose import Trajectory
 from .reproject import reproject_cloud
-from .stems import StemFits
 
 OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "stems.csv", "report.json", "config.toml")
-
-
-def stem_columns(stems: StemFits) -> dict[str, np.ndarray]:
-    """StemFits as the columns of stems.csv (header starts id,x,y,z,dbh)."""
-    return {"id": stems.id, "x": stems.x_m, "y": stems.y_m, "z": stems.z_m, "dbh": stems.dbh_m,
-            "radius": stems.radius_m, "n_points": stems.n_points, "arc_fraction": stems.arc_fraction,
-            "rmse": stems.rmse_m, "t_start": stems.t_start_s, "t_end": stems.t_end_s, "quality": stems.quality}
 
 
 def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path,
@@ -46,7 +38,7 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     offset = result.config.io.time_offset_s
     out_traj = Trajectory(c.time_s - offset, c.xyz_m, c.quat_xyzw, c.origin_m)
     write_trajectory(paths["trajectory_corrected.csv"], out_traj, include_sigmas=False, protect=inputs)
-    write_stem_table(paths["stems.csv"], stem_columns(result.stems), origin_m=result.stems.origin_m, protect=inputs)
+    write_stem_table(paths["stems.csv"], result.stems.columns(), origin_m=result.stems.origin_m, protect=inputs)
     write_text(paths["config.toml"], config_to_toml(result.config), protect=inputs)
     result = dataclasses.replace(result, reprojection=reprojection,
                                  outputs={k: str(v) for k, v in paths.items()})

@@ -98,3 +98,18 @@ def test_help_is_instant_and_lists_commands(capsys):
     out = capsys.readouterr().out
     for command in ("simulate", "summary", "scenes"):
         assert command in out
+
+
+def test_correct_on_a_survey_without_revisits_exits_3(tiny_survey, tmp_path, capsys):
+    import json
+
+    week = json.loads((tiny_survey / "scene.json").read_text())["time_base"]["gps_week"]
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(f"[io]\ntime_offset_s = {week * 604800 - 1e9}\n")
+    out = tmp_path / "fixed"
+    code = main(["correct", str(tiny_survey / "survey.laz"), "--trajectory", str(tiny_survey / "trajectory.csv"),
+                 "--config", str(cfg), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "nothing" in err and "Traceback" not in err
+    assert not (out / "corrected.laz").exists()
