@@ -57,12 +57,20 @@ def test_summary_names_the_time_base_mismatch(tiny_survey, capsys):
     assert (sha(laz), sha(traj)) == before
 
 
+def offset_config(survey_dir: Path, tmp_path: Path) -> Path:
+    """A config whose io.time_offset_s turns the trajectory's week seconds into adjusted standard time."""
+    import json
+
+    week = json.loads((survey_dir / "scene.json").read_text())["time_base"]["gps_week"]
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(f"[io]\ntime_offset_s = {week * 604800 - 1e9}\n")
+    return cfg
+
+
 def test_summary_with_offset_config_succeeds(tiny_survey, tmp_path, capsys):
     import json
 
-    week = json.loads((tiny_survey / "scene.json").read_text())["time_base"]["gps_week"]
-    cfg = tmp_path / "cfg.toml"
-    cfg.write_text(f"[io]\ntime_offset_s = {week * 604800 - 1e9}\n")
+    cfg = offset_config(tiny_survey, tmp_path)
     out = tmp_path / "report"
     code = main(["summary", str(tiny_survey / "survey.laz"), "--trajectory", str(tiny_survey / "trajectory.csv"),
                  "--config", str(cfg), "--out", str(out)])
@@ -101,11 +109,7 @@ def test_help_is_instant_and_lists_commands(capsys):
 
 
 def test_correct_on_a_survey_without_revisits_exits_3(tiny_survey, tmp_path, capsys):
-    import json
-
-    week = json.loads((tiny_survey / "scene.json").read_text())["time_base"]["gps_week"]
-    cfg = tmp_path / "cfg.toml"
-    cfg.write_text(f"[io]\ntime_offset_s = {week * 604800 - 1e9}\n")
+    cfg = offset_config(tiny_survey, tmp_path)
     out = tmp_path / "fixed"
     code = main(["correct", str(tiny_survey / "survey.laz"), "--trajectory", str(tiny_survey / "trajectory.csv"),
                  "--config", str(cfg), "--out", str(out)])

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InputFormatError, OutputError
 from .atomic import atomic_output
-from .trajectory import local_origin, read_text
+from .trajectory import float_column, local_origin, read_text
 
 REQUIRED_COLUMNS = ("id", "x", "y", "dbh")
 OPTIONAL_COLUMNS = ("z",)
@@ -169,15 +169,11 @@ def _check_ids(path: Path, ids: list[str], lines: NDArray[np.int64]) -> NDArray[
 
 
 def _numeric_column(path: Path, values: list[str], lines: NDArray[np.int64], name: str) -> NDArray[np.float64]:
-    out = np.empty(len(values))
-    for i, v in enumerate(values):
-        try:
-            out[i] = float(v)
-        except ValueError:
-            what = "is empty" if v == "" else f"has {v!r}, which is not a number"
-            raise InputFormatError(f"{path}, line {lines[i]}, column '{name}' {what}") from None
-        if not np.isfinite(out[i]):
-            raise InputFormatError(f"{path}, line {lines[i]}, column '{name}' has {v!r}, which is not finite")
+    out = float_column(path, values, lines, name)
+    bad = np.flatnonzero(~np.isfinite(out))
+    if len(bad):
+        i = bad[0]
+        raise InputFormatError(f"{path}, line {lines[i]}, column '{name}' has {values[i]!r}, which is not finite")
     return out
 
 

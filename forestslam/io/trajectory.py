@@ -264,11 +264,12 @@ def _parse_slow(path: Path, skip_lines: int, names: tuple[str, ...] | list[str],
         try:
             columns[name] = np.array(column, dtype=np.float64)
         except ValueError:
-            columns[name] = _floats_or_raise(path, column, line_numbers, name)
+            columns[name] = float_column(path, column, line_numbers, name)
     return _Table(columns, lambda: line_numbers)
 
 
-def _floats_or_raise(path: Path, column: list[str], lines: NDArray[np.int64], name: str) -> NDArray[np.float64]:
+def float_column(path: Path, column: list[str], lines: NDArray[np.int64], name: str) -> NDArray[np.float64]:
+    """Parse one text column as floats; InputFormatError naming the file, line and column on a bad value."""
     out = np.empty(len(column))
     for i, v in enumerate(column):
         try:
