@@ -201,6 +201,55 @@ def _make_centre_factor(gtsam, pose_key: int, lm_key: int, z_ref: float, c_body:
     return gtsam.CustomFactor(noise, [pose_key, lm_key], error)
 
 
+def _add_gauss_markov_anchors(gtsam, graph, values, trajectory, input_poses, start_poses, anchors, sig_xyz, cfg,
+                              huber) -> None:
+    """GNSS position anchors with the GNSS error as a first-order Gauss-Markov state per anchor.
+
+    g_k = t(X_k) + b_k + white noise, b_{k+1} = φ b_k + w_k with φ = exp(-Δt/τ) and w_k sized so that
+    every b_k has the reported 1-σ as its spread. Correlated errors then add up to one measurement per
+    correlation time, not one per anchor: decimetres under canopy cannot outvote the road's centimetres.
+    """
+    from gtsam.symbol_shorthand import B, X
+
+    t = trajectory.time_s[anchors]
+    g = trajectory.xyz_m[anchors]
+    sig = np.maximum(sig_xyz, cfg.gnss_sigma_floor_m)
+    white = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.gnss_white_sigma_m))
+    for k, a in enumerate(anchors):
+        values.insert(B(k), np.asarray(g[k] - start_poses[a].translation(), dtype=np.float64))
+        graph.add(_make_anchor_factor(gtsam, X(int(a)), B(k), g[k], white))
+    graph.add(gtsam.PriorFactorVector(B(0), np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(sig[0])))
+    for k in range(len(anchors) - 1):
+        phi = float(np.exp(-(t[k + 1] - t[k]) / cfg.drift_time_s))
+        # Non-stationary: the link carries the later anchor's spread.
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.maximum(sig[k + 1] * np.sqrt(1 - phi ** 2), 1e-4))
+        graph.add(_make_markov_factor(gtsam, B(k), B(k + 1), phi, noise))
+
+
+def _make_anchor_factor(gtsam, pose_key: int, bias_key: int, gnss_m: F64, noise):
+    gnss_m = np.asarray(gnss_m, dtype=np.float64)
+
+    def error(this, values, H):
+        pose = values.atPose3(pose_key)
+        e = pose.translation() + values.atVector(bias_key) - gnss_m
+        if H is not None:
+            H[0] = np.hstack([np.zeros((3, 3)), pose.rotation().matrix()])  # d t(T·Exp(ξ)) / dξ
+            H[1] = np.eye(3)
+        return e
+
+    return gtsam.CustomFactor(noise, [pose_key, bias_key], error)
+
+
+def _make_markov_factor(gtsam, key_a: int, key_b: int, phi: float, noise):
+    def error(this, values, H):
+        if H is not None:
+            H[0] = -phi * np.eye(3)
+            H[1] = np.eye(3)
+        return values.atVector(key_b) - phi * values.atVector(key_a)
+
+    return gtsam.CustomFactor(noise, [key_a, key_b], error)
+
+
 def _poses_from_trajectory(gtsam, trajectory: Trajectory):
     R = trajectory.rotations.as_matrix()
     return [gtsam.Pose3(gtsam.Rot3(R[i]), trajectory.xyz_m[i]) for i in range(len(trajectory))]
@@ -252,9 +301,13 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
                else np.tile([cfg.default_sigma_xy_m, cfg.default_sigma_xy_m, cfg.default_sigma_z_m], (len(anchors), 1)))
     sig_rpy = (trajectory.sigma_rpy_deg[anchors] if trajectory.sigma_rpy_deg is not None
                else np.tile([cfg.default_sigma_roll_pitch_deg] * 2 + [cfg.default_sigma_yaw_deg], (len(anchors), 1)))
-    sig_xyz = np.maximum(sig_xyz * cfg.gnss_sigma_scale, cfg.gnss_sigma_floor_m)
-    sig_rpy = np.maximum(np.radians(sig_rpy) * cfg.gnss_sigma_scale, np.radians(0.001))
     huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.gnss_huber_k)
+    if cfg.gnss_error_model == "gauss_markov":
+        _add_gauss_markov_anchors(gtsam, graph, values, trajectory, input_poses, start, anchors, sig_xyz, cfg, huber)
+        sig_xyz = np.full_like(sig_xyz, 1e3)  # positions are anchored through the bias states
+    else:
+        sig_xyz = np.maximum(sig_xyz * cfg.gnss_sigma_scale, cfg.gnss_sigma_floor_m)
+    sig_rpy = np.maximum(np.radians(sig_rpy) * cfg.gnss_sigma_scale, np.radians(0.001))
     for a, sx, sr in zip(anchors, sig_xyz, sig_rpy):
         noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(np.concatenate([sr, sx])))
         graph.add(gtsam.PriorFactorPose3(X(int(a)), input_poses[a], noise))

@@ -104,10 +104,11 @@ def _synthetic_survey(rng):
     return truth, nav, constraints, stems, radius
 
 
-def test_small_graph_recovers_injected_drift():
+@pytest.mark.parametrize("gnss_error_model", ["independent", "gauss_markov"])
+def test_small_graph_recovers_injected_drift(gnss_error_model):
     rng = np.random.default_rng(1)
     truth, nav, constraints, stems, radius = _synthetic_survey(rng)
-    cfg = GraphConfig()
+    cfg = dataclasses.replace(GraphConfig(), gnss_error_model=gnss_error_model)
     # Coarse round on the observations' circle centres (passes 0.7 m apart), then circularity rounds.
     result, poses = optimize(nav, constraints, cfg, kernel_m=0.5, coarse=True)
     for kernel in (0.2, 0.05):
