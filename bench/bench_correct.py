@@ -102,11 +102,11 @@ def main() -> None:
                          max_step_m=step, constrained=rep["constrained_fraction"],
                          landmarks=rep["rounds"][-1]["association"]["landmarks"],
                          sim_s=t_sim, correct_s=t_corr))
-    keys = list(rows[0])
-    print(" | ".join(keys))
-    for r in rows:
-        print(" | ".join(f"{r[k]:.4f}" if isinstance(r[k], float) else f"{r[k]:,}" if isinstance(r[k], int) else str(r[k])
-                         for k in keys))
+        r = rows[-1]
+        if len(rows) == 1:
+            print(" | ".join(r), flush=True)
+        print(" | ".join(f"{v:.4f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
+                         for v in r.values()), flush=True)
 
 
 if __name__ == "__main__":
