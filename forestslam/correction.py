@@ -217,7 +217,7 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     progress : optional ``progress(stage, done, total)``.
     """
     from .frontend import run_frontend
-    from .io.las import read_las_info
+    from .io.las import read_las_info, require_gps_time
     from .io.timebase import check_time_overlap
     from .io.trajectory import read_trajectory
 
@@ -226,13 +226,9 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     t0 = time.perf_counter()
     # 0. Inputs, checked before the long stages.
     info = read_las_info(survey_path)
+    require_gps_time(info)
     origin = info.default_origin()
     trajectory = read_trajectory(trajectory_path, origin_m=origin, time_offset_s=cfg.io.time_offset_s)
-    if not info.has_gps_time:
-        from .errors import InputFormatError
-
-        raise InputFormatError(f"{info.path.name} has no gps_time (point format {info.point_format_id}); "
-                               "the correction needs a time for every point")
     # 1-3. Front-end: DTM, slices, stems, one observation per pass over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory,
                       progress=(lambda s, d, n: progress(s, d, n)) if progress else None)
@@ -271,7 +267,7 @@ def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Conf
     from .ground import SlicePoints
     from .stems import fit_stems
 
-    sl = getattr(fe, "dbh_slice", None)
+    sl = fe.dbh_slice
     if sl is None or len(sl) == 0 or sl.gps_time_s is None:
         return fe.stems
     t0, t1 = source.span_s

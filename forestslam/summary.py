@@ -8,8 +8,7 @@ from typing import Any
 import numpy as np
 
 from .config import Config
-from .errors import InputFormatError
-from .io.las import iter_point_chunks, read_las_info
+from .io.las import iter_point_chunks, read_las_info, require_gps_time
 from .io.timebase import check_time_overlap, count_outside
 from .io.trajectory import read_trajectory, trajectory_summary
 
@@ -20,11 +19,7 @@ def survey_summary(survey_path: str | Path, trajectory_path: str | Path, config:
     Returns a JSON-ready dict, with ``text``: the lines the CLI prints.
     """
     info = read_las_info(survey_path)
-    if not info.has_gps_time:
-        raise InputFormatError(f"{info.path.name} has no gps_time (point format {info.point_format_id}); "
-                               "the correction needs a time for every point")
-    if info.point_count == 0:
-        raise InputFormatError(f"{info.path.name} holds no points")
+    require_gps_time(info)
     origin = info.default_origin()
     traj = read_trajectory(trajectory_path, origin_m=origin, time_offset_s=config.io.time_offset_s)
     t_min, t_max, n_outside = np.inf, -np.inf, 0

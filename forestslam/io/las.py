@@ -718,3 +718,12 @@ def _restore_extra_bytes_vlr(writer_header: laspy.LasHeader, source_vlrs: list) 
         if isinstance(vlr, ExtraBytesVlr):
             vlrs[i] = source_vlrs[0]
             return
+
+
+def require_gps_time(info: LasInfo) -> None:
+    """InputFormatError unless the cloud has points and a gps_time for each (the correction needs both)."""
+    if info.point_count == 0:
+        raise InputFormatError(f"{info.path.name} holds no points")
+    if not info.has_gps_time:
+        raise InputFormatError(f"{info.path.name} has no gps_time (point format {info.point_format_id}); "
+                               "the correction needs a time for every point")
