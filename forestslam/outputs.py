@@ -6,7 +6,6 @@ import dataclasses
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 
 from .config import config_to_toml
 from .io.atomic import write_text
