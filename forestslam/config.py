@@ -8,6 +8,8 @@ value and allowed range. Later pipeline stages add their sections here.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import math
 import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -145,12 +147,14 @@ class GraphConfig:
     default_sigma_z_m: float = param(0.15, "m", "vertical 1-sigma assumed without sigma columns", 0.001, 10.0)
     default_sigma_yaw_deg: float = param(0.2, "deg", "heading 1-sigma assumed without sigma columns", 0.0001, 10.0)
     default_sigma_roll_pitch_deg: float = param(0.03, "deg", "roll/pitch 1-sigma assumed without sigma columns", 0.0001, 10.0)
-    gnss_rate_hz: float = param(1.0, "Hz", "rate of the absolute (GNSS-IMU) anchors", 0.01, 200.0)
-    gnss_error_model: str = param("independent", "-", "GNSS error of the anchors: a Gauss-Markov state with the reported 1-sigma and drift_time_s, or independent anchors scaled by gnss_sigma_scale", choices=("gauss_markov", "independent"))
-    gnss_white_sigma_m: float = param(0.01, "m", "white (uncorrelated) part of the GNSS error (gauss_markov model)", 0.0001, 10.0)
+    gnss_error_model: str = param("smooth", "-", "how the GNSS-IMU error is modelled: smooth (a second-order Gauss-Markov process scaled by the reported 1-sigma, correlated over drift_time_s) or independent (absolute anchors at gnss_rate_hz, gnss_sigma_scale weaker than reported)", choices=("smooth", "independent"))
+    error_knot_interval_s: float = param(1.0, "s", "smooth model: spacing of the poses carrying the error process (every observed pose is one too)", 0.005, 60.0)
+    error_sigma_floor_m: float = param(0.01, "m", "no reported position 1-sigma is taken as tighter than this", 0.0001, 10.0)
+    error_sigma_floor_deg: float = param(0.002, "deg", "no reported attitude 1-sigma is taken as tighter than this", 0.00001, 10.0)
+    gnss_rate_hz: float = param(1.0, "Hz", "independent model: rate of the absolute anchors", 0.01, 200.0)
     gnss_sigma_scale: float = param(10.0, "1", "independent model: anchors are this much weaker than the reported 1-sigma (errors are correlated)", 0.1, 1000.0)
-    gnss_sigma_floor_m: float = param(0.05, "m", "no anchor is tighter than this", 0.0, 10.0)
-    gnss_huber_k: float = param(2.0, "sigma", "Huber threshold of the anchors (GNSS jumps)", 0.1, 100.0)
+    gnss_sigma_floor_m: float = param(0.05, "m", "independent model: no anchor is tighter than this", 0.0, 10.0)
+    gnss_huber_k: float = param(2.0, "sigma", "independent model: Huber threshold of the anchors (GNSS jumps)", 0.1, 100.0)
     point_sigma_m: float = param(0.01, "m", "1-sigma of a stem point about its circle", 0.0005, 1.0)
     point_huber_m: float = param(0.02, "m", "per-point Huber threshold inside a circularity factor", 0.001, 1.0)
     max_points_per_observation: int = param(30, "points", "an observation weighs at most this many independent points", 1, 100000)
@@ -158,7 +162,9 @@ class GraphConfig:
     centre_sigma_m: float = param(0.03, "m", "1-sigma of an observation's own circle centre (coarse round)", 0.001, 10.0)
     radius_prior_sigma_m: float = param(0.03, "m", "prior 1-sigma of a stem's radius about its observations' circle fits", 0.001, 10.0)
     lean_prior_sigma: float = param(0.05, "m/m", "prior 1-sigma of stem lean (tan of the angle)", 0.001, 10.0)
-    max_iterations: int = param(30, "1", "Levenberg-Marquardt iterations per round", 1, 1000)
+    max_iterations: int = param(8, "1", "relinearisations of the stem terms per round, each a Levenberg-Marquardt solve", 1, 1000)
+    lm_iterations: int = param(5, "1", "Levenberg-Marquardt iterations per relinearisation", 1, 1000)
+    convergence_m: float = param(0.0005, "m", "a round ends when no pose moves more than this in a relinearisation", 0.0, 1.0)
     relative_error_tol: float = param(1e-5, "1", "stop when the error changes less than this fraction", 0.0, 1.0)
 
 
@@ -182,9 +188,14 @@ def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
         value = tuple(value)
     if isinstance(value, bool) != (expected is bool) or not isinstance(value, expected):
         raise ConfigError(f"{key} = {value!r} must be of type {expected.__name__} ({meta.get('help', '')})")
+    if expected is float and not math.isfinite(value):
+        raise ConfigError(f"{key} = {value} is not a finite number; give a number in {meta.get('unit', '')} "
+                          f"({meta.get('help', '')})")
     lo, hi = meta.get("min"), meta.get("max")
     if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ConfigError(f"{key} = {value} {meta.get('unit', '')} is out of range; allowed {lo} to {hi}")
+        allowed = f"{lo} to {hi}" if lo is not None and hi is not None else (
+            f"at least {lo}" if lo is not None else f"at most {hi}")
+        raise ConfigError(f"{key} = {value} {meta.get('unit', '')} is out of range; allowed {allowed}")
     choices = meta.get("choices")
     if choices and value not in choices:
         raise ConfigError(f"{key} = {value!r} is not one of {', '.join(map(repr, choices))}")
@@ -202,7 +213,10 @@ def dataclass_from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> 
     unknown = sorted(set(data) - set(known))
     if unknown:
         key = f"{where}.{unknown[0]}" if where else unknown[0]
-        raise ConfigError(f"unknown key {key}; known keys{' of [' + where + ']' if where else ''}: {', '.join(known)}")
+        close = difflib.get_close_matches(unknown[0], list(known), n=1, cutoff=0.8)
+        hint = f"did you mean {close[0]}? " if close else ""
+        raise ConfigError(f"unknown key {key}; {hint}known keys{' of [' + where + ']' if where else ''}: "
+                          f"{', '.join(known)}")
     values = {}
     for name, value in data.items():
         f = known[name]
@@ -238,7 +252,11 @@ def load_config(path: str | Path | None = None) -> Config:
     """Load a TOML config; ``None`` gives the built-in defaults (identical to ``configs/default.toml``)."""
     if path is None:
         return Config()
-    return config_from_dict(read_toml(path))
+    data = read_toml(path)
+    try:
+        return config_from_dict(data)
+    except ConfigError as exc:  # name the file: the user may keep several
+        raise ConfigError(f"config file {path}: {exc}") from None
 
 
 def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:

@@ -33,6 +33,8 @@ logger = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 LANDMARK_DIM = 5  # cx, cy, r, lean_x, lean_y
+SMOOTH_TIE_SIGMA = 1e-3  # how exactly a knot's state u equals its pose's error / σ (u is unit-variance)
+SMOOTH_CHAIN_LOOSENESS = float(__import__("os").environ.get("FS_LOOSE", "3"))
 
 
 @dataclass(frozen=True)
@@ -109,24 +111,34 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
                                           cfg.default_sigma_yaw_deg, cfg.default_sigma_roll_pitch_deg)
         source = "graph.default_sigma_* (the trajectory has no 1-sigma columns) over drift_time_s"
     root_tau = np.sqrt(cfg.drift_time_s) / cfg.motion_stiffness
+    if cfg.gnss_error_model == "smooth":
+        # The error process carries the stiffness between knots; the chain only has to interpolate.
+        root_tau /= SMOOTH_CHAIN_LOOSENESS
     return MotionModel(max(sig_xy, 0.01) / root_tau, max(sig_z, 0.005) / root_tau,
                        max(sig_yaw, 0.005) / root_tau, max(sig_rp, 0.001) / root_tau, source)
 
 
-def _circle_residuals(pose_R: F64, pose_t: F64, lm: F64, z_ref: float, p_body: F64, want_jacobians: bool):
-    """Per-point distance from the landmark circle, and its Jacobians (pose tangent [ω, v], landmark)."""
-    q = p_body @ pose_R.T + pose_t
-    lean = lm[3:5]
-    dz = q[:, 2] - z_ref
-    d = q[:, :2] - lm[:2] - dz[:, None] * lean
+def _circle_residuals(pose_R: F64, pose_t: F64, lm: F64, dz_m, p_body: F64, want_jacobians: bool):
+    """Per-point distance from the landmark circle, and its Jacobians (pose tangent [ω, v], landmark).
+
+    One pose and landmark for all points, or one per point: ``pose_R`` (3, 3) or (n, 3, 3), ``pose_t``
+    (3,) or (n, 3), ``lm`` (5,) or (n, 5). ``dz_m`` (scalar or (n,)) is each point's height above the
+    landmark's reference height, fixed from the input: stems do not observe height, and letting the
+    pose's z move the lean term would trade height for lean freely.
+    """
+    R = np.broadcast_to(pose_R, (len(p_body), 3, 3))
+    lm = np.broadcast_to(lm, (len(p_body), LANDMARK_DIM))
+    dz = np.broadcast_to(dz_m, (len(p_body),))
+    q = np.einsum("nij,nj->ni", R, p_body) + pose_t
+    lean = lm[:, 3:5]
+    d = q[:, :2] - lm[:, :2] - dz[:, None] * lean
     dist = np.sqrt(np.einsum("ij,ij->i", d, d))
-    e = dist - lm[2]
+    e = dist - lm[:, 2]
     if not want_jacobians:
         return e, None, None
     u = d / np.maximum(dist, 1e-12)[:, None]
-    # de/dq = [u_x, u_y, -u·lean]; dq/dω = -R [p]x, dq/dv = R (GTSAM's right perturbation T·Exp(ξ)).
-    g = np.column_stack([u, -(u @ lean)])
-    gR = g @ pose_R                                  # (n, 3) = de/dv
+    # de/dq = [u_x, u_y, 0]; dq/dω = -R [p]x, dq/dv = R (GTSAM's right perturbation T·Exp(ξ)).
+    gR = np.einsum("ni,nij->nj", u, R[:, :2, :])     # (n, 3) = de/dv
     J_pose = np.empty((len(e), 6))
     J_pose[:, 3:] = gR
     J_pose[:, :3] = np.cross(p_body, gR)             # de/dω = -gR·[p]x = p × gR
@@ -137,20 +149,18 @@ def _circle_residuals(pose_R: F64, pose_t: F64, lm: F64, z_ref: float, p_body: F
     return e, J_pose, J_lm
 
 
-def _centre_residuals(pose_R: F64, pose_t: F64, lm: F64, z_ref: float, c_body: F64, want_jacobians: bool):
-    """Horizontal offset of an observation's fitted centre from the landmark axis, and Jacobians."""
-    q = pose_R @ c_body + pose_t
-    lean = lm[3:5]
-    dz = q[2] - z_ref
-    e = q[:2] - lm[:2] - dz * lean
-    if not want_jacobians:
-        return e, None, None
-    g = np.array([[1.0, 0.0, -lean[0]], [0.0, 1.0, -lean[1]]])   # de/dq
-    gR = g @ pose_R
-    J_pose = np.hstack([np.cross(c_body, gR), gR])                # rows: de_k/dω = c × (g_k R)
-    J_lm = np.zeros((2, LANDMARK_DIM))
-    J_lm[:, :2] = -np.eye(2)
-    J_lm[:, 3:] = -dz * np.eye(2)
+def _centre_residuals(pose_R: F64, pose_t: F64, lm: F64, dz_m: F64, c_body: F64):
+    """Horizontal offsets (m, 2) of observations' fitted centres from their landmark axes, and Jacobians
+    (m, 2, 6) and (m, 2, 5); one pose, landmark, centre and fixed height ``dz_m`` per observation."""
+    q = np.einsum("mij,mj->mi", pose_R, c_body) + pose_t
+    lean = lm[:, 3:5]
+    e = q[:, :2] - lm[:, :2] - dz_m[:, None] * lean
+    m = len(e)
+    gR = pose_R[:, :2, :]                                          # de/dv: the horizontal rows of R
+    J_pose = np.concatenate([np.cross(c_body[:, None, :], gR), gR], axis=2)   # rows: c × (g_k R), g_k R
+    J_lm = np.zeros((m, 2, LANDMARK_DIM))
+    J_lm[:, 0, 0] = J_lm[:, 1, 1] = -1.0
+    J_lm[:, 0, 3] = J_lm[:, 1, 4] = -dz_m
     return e, J_pose, J_lm
 
 
@@ -159,95 +169,221 @@ def _huber_sqrt_weights(e: F64, k: float) -> F64:
     return np.sqrt(np.where(a <= k, 1.0, k / np.maximum(a, 1e-12)))
 
 
-def circle_factor_error(values_pose, values_landmark: F64, z_ref: float, p_body: F64, huber_m: float,
-                        want_jacobians: bool):
-    """Error vector of one circularity factor (reweighted per point) and its Jacobians."""
-    R = values_pose.rotation().matrix()
-    t = values_pose.translation()
-    e, J_pose, J_lm = _circle_residuals(R, t, values_landmark, z_ref, p_body, want_jacobians)
-    w = _huber_sqrt_weights(e, huber_m)
-    if want_jacobians:
-        return e * w, J_pose * w[:, None], J_lm * w[:, None]
-    return e * w, None, None
+def _cauchy_weights(whitened_norm: F64, k: F64) -> F64:
+    return 1.0 / (1.0 + (whitened_norm / k) ** 2)
 
 
-def _make_circle_factor(gtsam, pose_key: int, lm_key: int, z_ref: float, p_body: F64, noise, huber_m: float):
-    p_body = np.ascontiguousarray(p_body)
+@dataclass(frozen=True)
+class StemTerms:
+    """The stem measurements linearised at the current estimate, one information block per observation.
 
-    def error(this, values, H):
-        want = H is not None
-        e, J_pose, J_lm = circle_factor_error(values.atPose3(pose_key), values.atVector(lm_key), z_ref,
-                                              p_body, huber_m, want)
-        if want:
-            H[0] = J_pose
-            H[1] = J_lm
-        return e
-
-    return gtsam.CustomFactor(noise, [pose_key, lm_key], error)
-
-
-def _make_centre_factor(gtsam, pose_key: int, lm_key: int, z_ref: float, c_body: F64, noise):
-    c_body = np.ascontiguousarray(c_body, dtype=np.float64)
-
-    def error(this, values, H):
-        pose = values.atPose3(pose_key)
-        e, J_pose, J_lm = _centre_residuals(pose.rotation().matrix(), pose.translation(), values.atVector(lm_key),
-                                            z_ref, c_body, H is not None)
-        if H is not None:
-            H[0] = J_pose
-            H[1] = J_lm
-        return e
-
-    return gtsam.CustomFactor(noise, [pose_key, lm_key], error)
-
-
-def _add_gauss_markov_anchors(gtsam, graph, values, trajectory, input_poses, start_poses, anchors, sig_xyz, cfg,
-                              huber) -> None:
-    """GNSS position anchors with the GNSS error as a first-order Gauss-Markov state per anchor.
-
-    g_k = t(X_k) + b_k + white noise, b_{k+1} = φ b_k + w_k with φ = exp(-Δt/τ) and w_k sized so that
-    every b_k has the reported 1-σ as its spread. Correlated errors then add up to one measurement per
-    correlation time, not one per anchor: decimetres under canopy cannot outvote the road's centimetres.
+    Each observation's rows (its points, or its centre in the coarse round) are whitened and weighted
+    (per-point Huber, per-observation Cauchy), then folded into normal equations over its pose tangent
+    and landmark: information (m, 11, 11), vector (m, 11), constant (m,). ``rms_m`` is each
+    observation's RMS residual and ``weight`` its Cauchy weight (1 = fully trusted).
     """
-    from gtsam.symbol_shorthand import B, X
 
-    t = trajectory.time_s[anchors]
-    g = trajectory.xyz_m[anchors]
-    sig = np.maximum(sig_xyz, cfg.gnss_sigma_floor_m)
-    white = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.gnss_white_sigma_m))
-    for k, a in enumerate(anchors):
-        values.insert(B(k), np.asarray(g[k] - start_poses[a].translation(), dtype=np.float64))
-        graph.add(_make_anchor_factor(gtsam, X(int(a)), B(k), g[k], white))
-    graph.add(gtsam.PriorFactorVector(B(0), np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(sig[0])))
-    for k in range(len(anchors) - 1):
-        phi = float(np.exp(-(t[k + 1] - t[k]) / cfg.drift_time_s))
-        # Non-stationary: the link carries the later anchor's spread.
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.maximum(sig[k + 1] * np.sqrt(1 - phi ** 2), 1e-4))
-        graph.add(_make_markov_factor(gtsam, B(k), B(k + 1), phi, noise))
+    information: F64
+    vector: F64
+    constant: F64
+    rms_m: F64
+    weight: F64
 
 
-def _make_anchor_factor(gtsam, pose_key: int, bias_key: int, gnss_m: F64, noise):
-    gnss_m = np.asarray(gnss_m, dtype=np.float64)
+def stem_heights(trajectory: Trajectory, constraints: StemConstraints) -> tuple[F64, F64]:
+    """Heights of every point and every observation centre above their landmark's reference, as the
+    input trajectory places them (fixed: see :func:`_circle_residuals`)."""
+    c = constraints
+    R = trajectory.rotations[c.node].as_matrix()
+    t = trajectory.xyz_m[c.node]
+    z_ref = c.landmark_z_ref_m[c.landmark]
+    obs = np.repeat(np.arange(c.n_observations), np.diff(c.offsets))
+    z_pts = np.einsum("nj,nj->n", R[obs, 2, :], c.points_body_m) + t[obs, 2]
+    z_ctr = np.einsum("mj,mj->m", R[:, 2, :], c.centre_body_m) + t[:, 2]
+    return z_pts - z_ref[obs], z_ctr - z_ref
 
-    def error(this, values, H):
-        pose = values.atPose3(pose_key)
-        e = pose.translation() + values.atVector(bias_key) - gnss_m
-        if H is not None:
-            H[0] = np.hstack([np.zeros((3, 3)), pose.rotation().matrix()])  # d t(T·Exp(ξ)) / dξ
-            H[1] = np.eye(3)
-        return e
 
-    return gtsam.CustomFactor(noise, [pose_key, bias_key], error)
+def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: StemConstraints,
+                         heights: tuple[F64, F64], cfg: GraphConfig, kernel_m: float, coarse: bool) -> StemTerms:
+    """Linearise every observation at once (numpy; no per-factor Python in the optimizer).
+
+    ``pose_R`` (m, 3, 3), ``pose_t`` (m, 3): the current poses of the observations' nodes;
+    ``landmarks`` (k, 5) the current landmarks. The whitened error of an observation is
+    sqrt(n_eff)·rms/σ_pt: the Cauchy kernel acts at rms ≈ ``kernel_m``, and an observation weighs at
+    most ``max_points_per_observation`` independent points however many it has (points of one scan
+    are correlated).
+    """
+    c = constraints
+    m = c.n_observations
+    lm = landmarks[c.landmark]
+    dz_points, dz_centres = heights
+    if coarse:
+        e, Jp, Jl = _centre_residuals(pose_R, pose_t, lm, dz_centres, c.centre_body_m)
+        A = np.concatenate([Jp, Jl], axis=2) / cfg.centre_sigma_m           # (m, 2, 11)
+        r = e / cfg.centre_sigma_m
+        norm = np.sqrt(np.einsum("mk,mk->m", r, r))
+        w = np.where(norm <= kernel_m / cfg.centre_sigma_m, 1.0,
+                     (kernel_m / cfg.centre_sigma_m) / np.maximum(norm, 1e-12))  # Huber on the centre
+        info = np.einsum("mki,mkj->mij", A, A) * w[:, None, None]
+        vec = -np.einsum("mki,mk->mi", A, r) * w[:, None]
+        const = np.einsum("mk,mk->m", r, r) * w
+        return StemTerms(info, vec, const, np.sqrt(np.einsum("mk,mk->m", e, e)), w)
+    counts = np.diff(c.offsets)
+    obs_of_point = np.repeat(np.arange(m), counts)
+    e, Jp, Jl = _circle_residuals(pose_R[obs_of_point], pose_t[obs_of_point], lm[obs_of_point], dz_points,
+                                  c.points_body_m, True)
+    n_eff = np.minimum(counts, cfg.max_points_per_observation)
+    sigma = cfg.point_sigma_m * np.sqrt(counts / np.maximum(n_eff, 1))
+    hub = _huber_sqrt_weights(e, cfg.point_huber_m) / sigma[obs_of_point]
+    rw = e * hub
+    whitened = np.sqrt(np.bincount(obs_of_point, rw * rw, minlength=m))
+    weight = _cauchy_weights(whitened, np.sqrt(n_eff) * kernel_m / cfg.point_sigma_m)
+    scale = hub * np.sqrt(weight[obs_of_point])
+    A = np.concatenate([Jp, Jl], axis=1) * scale[:, None]                    # (N, 11)
+    b = -e * scale
+    info = np.empty((m, 11, 11))
+    vec = np.empty((m, 11))
+    for o in range(m):                                                       # one 11×11 block each
+        sl = slice(c.offsets[o], c.offsets[o + 1])
+        info[o] = A[sl].T @ A[sl]
+        vec[o] = A[sl].T @ b[sl]
+    const = np.bincount(obs_of_point, b * b, minlength=m)
+    rms = np.sqrt(np.bincount(obs_of_point, e * e, minlength=m) / np.maximum(counts, 1))
+    return StemTerms(info, vec, const, rms, weight)
 
 
-def _make_markov_factor(gtsam, key_a: int, key_b: int, phi: float, noise):
-    def error(this, values, H):
-        if H is not None:
-            H[0] = -phi * np.eye(3)
-            H[1] = np.eye(3)
-        return values.atVector(key_b) - phi * values.atVector(key_a)
+def _stem_factors(gtsam, terms: StemTerms, constraints: StemConstraints, values) -> list:
+    """One LinearContainerFactor per observation, linearised at ``values``: C++ from here on."""
+    from gtsam.symbol_shorthand import L, X
 
-    return gtsam.CustomFactor(noise, [key_a, key_b], error)
+    out = []
+    for o in range(constraints.n_observations):
+        xk, lk = X(int(constraints.node[o])), L(int(constraints.landmark[o]))
+        G, g = terms.information[o], terms.vector[o]
+        hf = gtsam.HessianFactor(xk, lk, G[:6, :6], G[:6, 6:], g[:6], G[6:, 6:], g[6:], float(terms.constant[o]))
+        point = gtsam.Values()
+        point.insert(xk, values.atPose3(xk))
+        point.insert(lk, values.atVector(lk))
+        out.append(gtsam.LinearContainerFactor(hf, point))
+    return out
+
+
+def smooth_error_transition(h_s: float, tau_s: float) -> tuple[F64, F64]:
+    """Transition Φ (2×2) and process covariance Q (2×2) of a unit-variance second-order Gauss–Markov
+    process (critically damped, correlation time τ) over ``h_s`` seconds; state [u, du/dt].
+
+    A GNSS-IMU error is the output of a filter that integrates inertial data: smooth (once
+    differentiable), correlated over tens of seconds. Van Loan's method gives the exact discretisation.
+    """
+    from scipy.linalg import expm, solve_continuous_lyapunov
+
+    A = np.array([[0.0, 1.0], [-1.0 / tau_s ** 2, -2.0 / tau_s]])
+    BBt = np.array([[0.0, 0.0], [0.0, 1.0]])
+    scale = 1.0 / solve_continuous_lyapunov(A, -BBt)[0, 0]   # noise density giving Var(u) = 1
+    M = np.zeros((4, 4))
+    M[:2, :2] = -A
+    M[:2, 2:] = scale * BBt
+    M[2:, 2:] = A.T
+    G = expm(M * h_s)
+    phi = G[2:, 2:].T
+    return phi, phi @ G[:2, 2:]
+
+
+def _stationary_covariance(tau_s: float) -> F64:
+    from scipy.linalg import solve_continuous_lyapunov
+
+    A = np.array([[0.0, 1.0], [-1.0 / tau_s ** 2, -2.0 / tau_s]])
+    P = solve_continuous_lyapunov(A, -np.array([[0.0, 0.0], [0.0, 1.0]]))
+    return P / P[0, 0]
+
+
+def _knot_sigmas(trajectory: Trajectory, knots: I64, cfg: GraphConfig, scale: float = 1.0) -> F64:
+    """(k, 6) reported 1-σ × ``scale`` at the given poses, tangent order [roll, pitch, yaw (rad), x, y, z (m)];
+    the trajectory's own columns, else the configured defaults."""
+    if trajectory.sigma_xyz_m is not None:
+        sxyz = trajectory.sigma_xyz_m[knots]
+    else:
+        sxyz = np.tile([cfg.default_sigma_xy_m, cfg.default_sigma_xy_m, cfg.default_sigma_z_m], (len(knots), 1))
+    if trajectory.sigma_rpy_deg is not None:
+        srpy = trajectory.sigma_rpy_deg[knots]
+    else:
+        srpy = np.tile([cfg.default_sigma_roll_pitch_deg] * 2 + [cfg.default_sigma_yaw_deg], (len(knots), 1))
+    sxyz = np.maximum(sxyz * scale, cfg.error_sigma_floor_m)
+    srpy = np.radians(np.maximum(srpy * scale, cfg.error_sigma_floor_deg))
+    return np.column_stack([srpy, sxyz])
+
+
+def error_knots(n_poses: int, time_s: F64, extra_nodes: I64, interval_s: float) -> I64:
+    """Poses carrying the smooth error prior: every ``interval_s`` and every observed pose."""
+    dt = float(np.median(np.diff(time_s))) if n_poses > 1 else 1.0
+    step = max(1, int(round(interval_s / dt)))
+    return np.union1d(np.union1d(np.arange(0, n_poses, step), extra_nodes), [n_poses - 1]).astype(np.int64)
+
+
+def _add_smooth_error_prior(gtsam, graph, values, trajectory: Trajectory, input_poses, start_poses, knots: I64,
+                            cfg: GraphConfig) -> None:
+    """The GNSS-IMU error as a smooth process: e(t) = σ(t)·u(t), u a unit second-order Gauss–Markov process.
+
+    σ(t) is the trajectory's own 1-σ (centimetres on open road, decimetres under canopy), so the road
+    holds the block in place and the canopy stretches bend smoothly between the stems, instead of
+    many correlated 1 Hz fixes each claiming to be independent.
+
+    Each knot carries a state S = [u, du/dt] (12-vector), tied to its pose by u = e/σ, where the error
+    e = −blockdiag(R, R)·ξ is linear in the pose's tangent ξ at the input (corrections are decimetres
+    and tenths of a degree, so the linearisation is exact to well below a millimetre). The whole prior
+    is therefore linear: it enters as LinearContainerFactors, evaluated in C++ with no Python callback.
+    """
+    from gtsam.symbol_shorthand import S, X
+
+    sig = _knot_sigmas(trajectory, knots, cfg)
+    t = trajectory.time_s[knots]
+    rot = trajectory.rotations[knots].as_matrix()
+    lin_point = gtsam.Values()
+    unit = gtsam.noiseModel.Unit.Create(12)
+    tie = gtsam.noiseModel.Isotropic.Sigma(6, SMOOTH_TIE_SIGMA)
+    u0 = np.empty((len(knots), 6))
+    for j, k in enumerate(knots):
+        lin_point.insert(X(int(k)), input_poses[k])
+        lin_point.insert(S(j), np.zeros(12))
+        xi = gtsam.Pose3.Logmap(input_poses[k].between(start_poses[k]))
+        D = np.kron(np.eye(2), rot[j]) / sig[j][:, None]
+        u0[j] = -D @ xi
+        # u_j = −(D/σ)·ξ_j  →  (D/σ)·ξ_j + [I 0]·S_j = 0
+        graph.add(gtsam.LinearContainerFactor(
+            gtsam.JacobianFactor(X(int(k)), D, S(j), np.hstack([np.eye(6), np.zeros((6, 6))]), np.zeros(6), tie),
+            lin_point))
+    rate0 = np.gradient(u0, t, axis=0) if len(knots) > 1 else np.zeros_like(u0)
+    for j in range(len(knots)):
+        values.insert(S(j), np.concatenate([u0[j], rate0[j]]))
+    # The first state starts from the stationary spread; then one transition per pair of knots.
+    L0 = np.linalg.cholesky(np.linalg.inv(np.kron(_stationary_covariance(cfg.drift_time_s), np.eye(6)))).T
+    graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(0), L0, np.zeros(12), unit), lin_point))
+    cache: dict[float, tuple[F64, F64]] = {}
+    for j in range(len(knots) - 1):
+        h = round(float(t[j + 1] - t[j]), 6)
+        if h not in cache:
+            phi, Q = smooth_error_transition(h, cfg.drift_time_s)
+            L = np.linalg.cholesky(np.linalg.inv(np.kron(Q, np.eye(6)) + 1e-12 * np.eye(12))).T
+            cache[h] = (-L @ np.kron(phi, np.eye(6)), L)
+        A_a, A_b = cache[h]
+        graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(j), A_a, S(j + 1), A_b, np.zeros(12), unit),
+                                              lin_point))
+
+
+def _add_independent_anchors(gtsam, graph, trajectory: Trajectory, input_poses, dt_s: float, cfg: GraphConfig) -> None:
+    """Absolute anchors at gnss_rate_hz, each its reported 1-σ × gnss_sigma_scale (errors are correlated,
+    so 1 Hz fixes are far from independent), robust (Huber) against GNSS jumps."""
+    from gtsam.symbol_shorthand import X
+
+    n = len(trajectory)
+    step = max(1, int(round(1.0 / (cfg.gnss_rate_hz * dt_s))))
+    anchors = np.union1d(np.arange(0, n, step), [n - 1]).astype(np.int64)
+    sig = _knot_sigmas(trajectory, anchors, cfg, scale=cfg.gnss_sigma_scale)
+    sig[:, 3:] = np.maximum(sig[:, 3:], cfg.gnss_sigma_floor_m)
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.gnss_huber_k)
+    for a, sg in zip(anchors, sig):
+        noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sg))
+        graph.add(gtsam.PriorFactorPose3(X(int(a)), input_poses[a], noise))
 
 
 def _poses_from_trajectory(gtsam, trajectory: Trajectory):
@@ -256,18 +392,9 @@ def _poses_from_trajectory(gtsam, trajectory: Trajectory):
 
 
 def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphConfig,
-                initial_poses=None, initial_landmarks: F64 | None = None, kernel_m: float | None = None,
-                coarse: bool = False):
-    """The factor graph and initial values; ``initial_poses`` warm-starts a re-association round.
-
-    ``coarse`` replaces the circularity factors by centre factors (each observation's own circle-fit
-    centre must sit on the landmark's axis): convex enough to pull passes decimetres apart together,
-    where the circle residuals of a 10-20 cm stem would stall in a local minimum.
-
-    ``kernel_m`` is the residual (metres, RMS over an observation) beyond which an observation loses
-    weight (Cauchy); wide in the first round, when the drift still offsets passes by decimetres, and
-    tight later (default ``graph.observation_kernel_m``).
-    """
+                initial_poses=None, initial_landmarks: F64 | None = None):
+    """Steps 1-4: the graph without its stem factors, and initial values (``initial_poses`` warm-starts
+    a re-association round). Every factor here is evaluated in C++."""
     import gtsam
     from gtsam.symbol_shorthand import L, X
 
@@ -292,25 +419,13 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
         noise = shared if abs(dt[i] - shared_dt) < 0.01 * shared_dt else \
             gtsam.noiseModel.Diagonal.Sigmas(dens * np.sqrt(dt[i]))
         graph.add(gtsam.BetweenFactorPose3(X(i), X(i + 1), input_poses[i].between(input_poses[i + 1]), noise))
-    # 3. Absolute anchors: weak (correlated GNSS errors), robust (jumps), at gnss_rate_hz.
-    step = max(1, int(round(1.0 / (cfg.gnss_rate_hz * shared_dt))))
-    anchors = np.arange(0, n, step)
-    if anchors[-1] != n - 1:
-        anchors = np.append(anchors, n - 1)
-    sig_xyz = (trajectory.sigma_xyz_m[anchors] if trajectory.sigma_xyz_m is not None
-               else np.tile([cfg.default_sigma_xy_m, cfg.default_sigma_xy_m, cfg.default_sigma_z_m], (len(anchors), 1)))
-    sig_rpy = (trajectory.sigma_rpy_deg[anchors] if trajectory.sigma_rpy_deg is not None
-               else np.tile([cfg.default_sigma_roll_pitch_deg] * 2 + [cfg.default_sigma_yaw_deg], (len(anchors), 1)))
-    huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.gnss_huber_k)
-    if cfg.gnss_error_model == "gauss_markov":
-        _add_gauss_markov_anchors(gtsam, graph, values, trajectory, input_poses, start, anchors, sig_xyz, cfg, huber)
-        sig_xyz = np.full_like(sig_xyz, 1e3)  # positions are anchored through the bias states
+    # 3. Where the trajectory really is: the GNSS-IMU error as a smooth process scaled by the reported
+    #    1-σ (default), or independent absolute anchors at gnss_rate_hz, weak and robust.
+    if cfg.gnss_error_model == "smooth":
+        knots = error_knots(n, trajectory.time_s, constraints.node, cfg.error_knot_interval_s)
+        _add_smooth_error_prior(gtsam, graph, values, trajectory, input_poses, start, knots, cfg)
     else:
-        sig_xyz = np.maximum(sig_xyz * cfg.gnss_sigma_scale, cfg.gnss_sigma_floor_m)
-    sig_rpy = np.maximum(np.radians(sig_rpy) * cfg.gnss_sigma_scale, np.radians(0.001))
-    for a, sx, sr in zip(anchors, sig_xyz, sig_rpy):
-        noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(np.concatenate([sr, sx])))
-        graph.add(gtsam.PriorFactorPose3(X(int(a)), input_poses[a], noise))
+        _add_independent_anchors(gtsam, graph, trajectory, input_poses, shared_dt, cfg)
     # 4. Landmarks. Priors: the radius near the observations' own arc fits (two opposite arcs offset
     #    along the line of sight fit a bigger circle just as well), and little lean.
     lms = constraints.landmark_init if initial_landmarks is None else initial_landmarks
@@ -319,26 +434,7 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
     for j in range(constraints.n_landmarks):
         values.insert(L(j), np.asarray(lms[j], dtype=np.float64))
         graph.add(gtsam.PriorFactorVector(L(j), np.asarray(constraints.landmark_init[j], dtype=np.float64), lean_prior))
-    # 5. Circularity factors, weighted per observation: at most max_points_per_observation effective points.
-    kernel_m = cfg.observation_kernel_m if kernel_m is None else kernel_m
-    if coarse:
-        huber_c = gtsam.noiseModel.mEstimator.Huber.Create(kernel_m / cfg.centre_sigma_m)
-        noise = gtsam.noiseModel.Robust.Create(huber_c, gtsam.noiseModel.Isotropic.Sigma(2, cfg.centre_sigma_m))
-        for o in range(constraints.n_observations):
-            j = int(constraints.landmark[o])
-            graph.add(_make_centre_factor(gtsam, X(int(constraints.node[o])), L(j),
-                                          float(constraints.landmark_z_ref_m[j]), constraints.centre_body_m[o], noise))
-        return graph, values, motion
-    for o in range(constraints.n_observations):
-        pts = constraints.points_body_m[constraints.offsets[o]:constraints.offsets[o + 1]]
-        n_eff = min(len(pts), cfg.max_points_per_observation)
-        sigma = cfg.point_sigma_m * np.sqrt(len(pts) / n_eff)
-        # Whitened factor error is sqrt(n_eff)·rms/σ_pt: the kernel acts at rms ≈ kernel_m.
-        cauchy = gtsam.noiseModel.mEstimator.Cauchy.Create(np.sqrt(n_eff) * kernel_m / cfg.point_sigma_m)
-        noise = gtsam.noiseModel.Robust.Create(cauchy, gtsam.noiseModel.Isotropic.Sigma(len(pts), sigma))
-        j = int(constraints.landmark[o])
-        graph.add(_make_circle_factor(gtsam, X(int(constraints.node[o])), L(j),
-                                      float(constraints.landmark_z_ref_m[j]), pts, noise, cfg.point_huber_m))
+    # 5. The stem factors are linearised by the optimizer's outer loop (:func:`optimize`).
     return graph, values, motion
 
 
@@ -365,48 +461,94 @@ def _run_with_big_stack(fn, stack_mb: int = 512):
     return out["value"]
 
 
+def _pose_arrays(gtsam, values) -> tuple[F64, F64]:
+    """(n, 3, 3) rotations and (n, 3) translations of every pose in ``values``, in key order."""
+    m = gtsam.utilities.extractPose3(values)
+    return m[:, :9].reshape(-1, 3, 3), m[:, 9:]
+
+
 def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphConfig,
              initial_poses=None, initial_landmarks: F64 | None = None,
              kernel_m: float | None = None, coarse: bool = False) -> tuple[GraphResult, list]:
-    """Build and optimise the graph. Returns the result and the optimised gtsam poses (for warm starts)."""
+    """Build the graph and solve it: the poses and landmarks that make every stem one circle.
+
+    An outer loop of iteratively reweighted least squares: the stem terms (nonlinear and robust) are
+    linearised in numpy at the current estimate (:func:`linearize_stem_terms`), Levenberg–Marquardt
+    solves the whole 200 Hz graph with them in C++, and this repeats until no pose moves by more than
+    ``graph.convergence_m`` (or ``graph.max_iterations`` times). Python never runs inside the solver,
+    so a solve costs what GTSAM's elimination costs.
+
+    ``coarse`` uses each observation's own circle-fit centre instead of its points (it must sit on
+    the landmark's axis): convex enough to pull passes decimetres apart together, where the circle
+    residuals of a 10-20 cm stem would stall in a local minimum. ``kernel_m`` is the RMS residual of
+    an observation beyond which it loses weight; wide in the first round and tight later (default
+    ``graph.observation_kernel_m``).
+
+    Returns the result and the optimised gtsam poses (for warm starts).
+    """
     import gtsam
     from gtsam.symbol_shorthand import L, X
 
     t0 = time.perf_counter()
-    graph, values, motion = build_graph(trajectory, constraints, cfg, initial_poses, initial_landmarks, kernel_m,
-                                        coarse)
+    base, values, motion = build_graph(trajectory, constraints, cfg, initial_poses, initial_landmarks)
+    kernel_m = cfg.observation_kernel_m if kernel_m is None else kernel_m
     t_build = time.perf_counter() - t0
     params = gtsam.LevenbergMarquardtParams()
     params.setOrderingType("METIS")  # COLAMD on a 100k+ chain recurses past the default stack
-    params.setMaxIterations(cfg.max_iterations)
+    params.setMaxIterations(cfg.lm_iterations)
     params.setRelativeErrorTol(cfg.relative_error_tol)
-    initial_error = graph.error(values)
+    nodes = constraints.node
     t1 = time.perf_counter()
+    initial_error = final_error = float("nan")
+    inner = 0
+    step = float("inf")
+    R_all, t_all = _pose_arrays(gtsam, values)
+    heights = stem_heights(trajectory, constraints)
+    for outer in range(1, cfg.max_iterations + 1):
+        landmarks = np.array([values.atVector(L(j)) for j in range(constraints.n_landmarks)]).reshape(-1, LANDMARK_DIM)
+        terms = linearize_stem_terms(R_all[nodes], t_all[nodes], landmarks, constraints, heights, cfg, kernel_m,
+                                     coarse)
+        graph = base.clone()
+        for f in _stem_factors(gtsam, terms, constraints, values):
+            graph.add(f)
+        if outer == 1:
+            initial_error = float(graph.error(values))
 
-    def solve():
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        return opt.optimize(), opt.iterations()
+        def solve(graph=graph, values=values):
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            return opt.optimize(), opt.iterations()
 
-    result, iterations = _run_with_big_stack(solve)
+        values, iterations = _run_with_big_stack(solve)
+        inner += int(iterations)
+        final_error = float(graph.error(values))
+        if not np.isfinite(final_error):
+            raise OptimizationError(f"the optimization diverged (error {final_error}); "
+                                    "check the trajectory's 1-sigma columns and the [graph] section")
+        R_new, t_new = _pose_arrays(gtsam, values)
+        step = float(np.max(np.linalg.norm(t_new - t_all, axis=1)))
+        R_all, t_all = R_new, t_new
+        logger.debug("relinearisation %d: %d LM iterations, error %.4g, largest pose update %.2e m",
+                     outer, iterations, final_error, step)
+        if step < cfg.convergence_m:
+            break
     t_solve = time.perf_counter() - t1
-    final_error = graph.error(result)
-    if not np.isfinite(final_error):
-        raise OptimizationError(f"the optimization diverged (final error {final_error}); "
-                                "check the trajectory's 1-sigma columns and the [graph] section")
     n = len(trajectory)
-    poses = [result.atPose3(X(i)) for i in range(n)]
-    xyz = np.array([p.translation() for p in poses])
+    poses = [values.atPose3(X(i)) for i in range(n)]
     from scipy.spatial.transform import Rotation
 
-    quat = Rotation.from_matrix(np.array([p.rotation().matrix() for p in poses])).as_quat()
-    landmarks = np.array([result.atVector(L(j)) for j in range(constraints.n_landmarks)]).reshape(-1, LANDMARK_DIM)
+    quat = Rotation.from_matrix(R_all).as_quat()
+    landmarks = np.array([values.atVector(L(j)) for j in range(constraints.n_landmarks)]).reshape(-1, LANDMARK_DIM)
     stats = {"poses": n, "landmarks": constraints.n_landmarks, "observations": constraints.n_observations,
-             "factors": int(graph.size()), "initial_error": float(initial_error), "final_error": float(final_error),
-             "iterations": int(iterations), "build_s": round(t_build, 3), "solve_s": round(t_solve, 3)}
-    logger.info("graph: %d poses, %d factors, error %.4g -> %.4g in %d iterations (%.1f s)",
-                n, stats["factors"], initial_error, final_error, iterations, t_solve)
-    return GraphResult(trajectory.with_poses(xyz, quat), landmarks, motion, stats), poses
+             "factors": int(graph.size()), "initial_error": initial_error, "final_error": final_error,
+             "relinearisations": outer, "iterations": inner, "last_update_m": step,
+             "observation_rms_m": {"median": float(np.median(terms.rms_m)) if len(terms.rms_m) else None,
+                                   "p90": float(np.percentile(terms.rms_m, 90)) if len(terms.rms_m) else None},
+             "observations_downweighted": int(np.count_nonzero(terms.weight < 0.5)),
+             "build_s": round(t_build, 3), "solve_s": round(t_solve, 3)}
+    logger.info("graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
+                n, stats["factors"], initial_error, final_error, outer, inner, t_solve)
+    return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats), poses
 
 
-__all__ = ["GraphResult", "MotionModel", "StemConstraints", "build_graph", "circle_factor_error", "motion_model",
-           "optimize"]
+__all__ = ["GraphResult", "MotionModel", "StemConstraints", "StemTerms", "build_graph", "linearize_stem_terms",
+           "motion_model", "optimize", "smooth_error_transition"]

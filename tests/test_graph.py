@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from forestslam.config import GraphConfig
-from forestslam.graph import StemConstraints, _circle_residuals, motion_model, optimize
+from forestslam.graph import (SMOOTH_CHAIN_LOOSENESS, StemConstraints, _centre_residuals, _circle_residuals,
+                              motion_model, optimize, smooth_error_transition)
 from forestslam.pose import Trajectory, rotation_from_rpy_deg
 
 
@@ -23,25 +24,66 @@ def test_circle_factor_jacobians_match_finite_differences(lean):
     pose = _pose([2.0, -3.0, 40.0], [10.0, -4.0, 2.0])
     landmark = np.array([13.0, -1.0, 0.15, *lean])
     p_body = rng.normal([2.0, 3.0, 1.2], 0.5, (25, 3))
+    dz = rng.uniform(-0.3, 0.3, 25)   # heights above the landmark's reference, fixed from the input
     R, t = pose.rotation().matrix(), pose.translation()
-    e0, J_pose, J_lm = _circle_residuals(R, t, landmark, 3.2, p_body, True)
+    e0, J_pose, J_lm = _circle_residuals(R, t, landmark, dz, p_body, True)
     h = 1e-6
     num_pose = np.empty_like(J_pose)
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
         pp, pm = pose.retract(d), pose.retract(-d)
-        ep = _circle_residuals(pp.rotation().matrix(), pp.translation(), landmark, 3.2, p_body, False)[0]
-        em = _circle_residuals(pm.rotation().matrix(), pm.translation(), landmark, 3.2, p_body, False)[0]
+        ep = _circle_residuals(pp.rotation().matrix(), pp.translation(), landmark, dz, p_body, False)[0]
+        em = _circle_residuals(pm.rotation().matrix(), pm.translation(), landmark, dz, p_body, False)[0]
         num_pose[:, k] = (ep - em) / (2 * h)
     num_lm = np.empty_like(J_lm)
     for k in range(5):
         d = np.zeros(5)
         d[k] = h
-        num_lm[:, k] = (_circle_residuals(R, t, landmark + d, 3.2, p_body, False)[0]
-                        - _circle_residuals(R, t, landmark - d, 3.2, p_body, False)[0]) / (2 * h)
+        num_lm[:, k] = (_circle_residuals(R, t, landmark + d, dz, p_body, False)[0]
+                        - _circle_residuals(R, t, landmark - d, dz, p_body, False)[0]) / (2 * h)
     np.testing.assert_allclose(J_pose, num_pose, atol=1e-7)
     np.testing.assert_allclose(J_lm, num_lm, atol=1e-7)
+
+
+def test_centre_factor_jacobians_match_finite_differences():
+    rng = np.random.default_rng(5)
+    poses = [_pose(rng.normal(0, 3, 3), rng.normal(0, 50, 3)) for _ in range(4)]
+    R = np.array([p.rotation().matrix() for p in poses])
+    t = np.array([p.translation() for p in poses])
+    lm = np.column_stack([rng.normal(0, 50, (4, 2)), np.full(4, 0.12), rng.normal(0, 0.05, (4, 2))])
+    c_body, dz = rng.normal(0, 5, (4, 3)), rng.uniform(-0.5, 0.5, 4)
+    e0, J_pose, J_lm = _centre_residuals(R, t, lm, dz, c_body)
+    h = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        pp = [p.retract(d) for p in poses]
+        pm = [p.retract(-d) for p in poses]
+        ep = _centre_residuals(np.array([p.rotation().matrix() for p in pp]), np.array([p.translation() for p in pp]),
+                               lm, dz, c_body)[0]
+        em = _centre_residuals(np.array([p.rotation().matrix() for p in pm]), np.array([p.translation() for p in pm]),
+                               lm, dz, c_body)[0]
+        np.testing.assert_allclose(J_pose[:, :, k], (ep - em) / (2 * h), atol=1e-6)
+    for k in range(5):
+        d = np.zeros(5)
+        d[k] = h
+        num = (_centre_residuals(R, t, lm + d, dz, c_body)[0] - _centre_residuals(R, t, lm - d, dz, c_body)[0]) / (2 * h)
+        np.testing.assert_allclose(J_lm[:, :, k], num, atol=1e-7)
+
+
+@pytest.mark.parametrize("h_s", [0.005, 1.0, 17.0])
+def test_smooth_error_process_is_stationary_with_unit_variance(h_s):
+    """Φ P Φᵀ + Q = P with Var(u) = 1: the prior neither grows nor shrinks the error over time."""
+    from forestslam.graph import _stationary_covariance
+
+    P = _stationary_covariance(30.0)
+    phi, Q = smooth_error_transition(h_s, 30.0)
+    assert P[0, 0] == pytest.approx(1.0)
+    np.testing.assert_allclose(phi @ P @ phi.T + Q, P, rtol=1e-8, atol=1e-12)
+    # Smooth: over a second the unexplained change is a small fraction of the spread.
+    if h_s == 1.0:
+        assert np.sqrt(Q[0, 0]) < 0.01
 
 
 def _fit_circle(xy):
@@ -104,7 +146,7 @@ def _synthetic_survey(rng):
     return truth, nav, constraints, stems, radius
 
 
-@pytest.mark.parametrize("gnss_error_model", ["independent", "gauss_markov"])
+@pytest.mark.parametrize("gnss_error_model", ["independent", "smooth"])
 def test_small_graph_recovers_injected_drift(gnss_error_model):
     rng = np.random.default_rng(1)
     truth, nav, constraints, stems, radius = _synthetic_survey(rng)
@@ -127,14 +169,19 @@ def test_small_graph_recovers_injected_drift(gnss_error_model):
     assert result.stats["final_error"] < result.stats["initial_error"]
     # Smooth correction: no step between consecutive samples beyond what the chain allows.
     step = np.linalg.norm(np.diff(result.trajectory.xyz_m - nav.xyz_m, axis=0), axis=1)
-    assert step.max() < 0.01
+    # (but at the synthetic U-turn, a 12 m jump in one sample, where a heading correction moves the far end)
+    teleport = np.flatnonzero(np.abs(np.diff(nav.xyz_m[:, 1])) > 1.0)
+    assert np.delete(step, teleport).max() < 0.005
 
 
 def test_motion_model_comes_from_sigma_columns_or_config():
     rng = np.random.default_rng(1)
     _, nav, _, _, _ = _synthetic_survey(rng)
-    m = motion_model(nav, GraphConfig())
+    m = motion_model(nav, dataclasses.replace(GraphConfig(), gnss_error_model="independent"))
     assert m.position_m_per_sqrt_s == pytest.approx(0.3 / np.sqrt(30.0), rel=1e-6)
+    # With the smooth error prior carrying the stiffness, the chain only interpolates between knots.
+    m_smooth = motion_model(nav, GraphConfig())
+    assert m_smooth.position_m_per_sqrt_s == pytest.approx(SMOOTH_CHAIN_LOOSENESS * 0.3 / np.sqrt(30.0), rel=1e-6)
     assert "1-sigma" in m.source
     m2 = motion_model(nav, dataclasses.replace(GraphConfig(), position_random_walk_m_per_sqrt_s=0.02))
     assert m2.position_m_per_sqrt_s == 0.02 and m2.source == "configured"
