@@ -70,6 +70,7 @@ class CorrectionResult:
     timings_s: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)
     reprojection: dict = field(default_factory=dict)
+    input_checks: dict = field(default_factory=dict)
 
     def report(self) -> dict:
         be, fe = self.backend, self.frontend
@@ -78,6 +79,7 @@ class CorrectionResult:
         dh = np.hypot(delta[:, 0], delta[:, 1])
         dyaw = ((self.corrected_trajectory.rpy_deg[:, 2] - self.input_trajectory.rpy_deg[:, 2] + 180) % 360) - 180
         return {
+            "input_checks": self.input_checks,
             "survey": {"points": fe.points, "dbh_slice_points": fe.dbh_slice_points,
                        "correction_slice_points": fe.correction_slice_points, "origin_m": fe.origin_m},
             "stems_detected": len(self.stems),
@@ -217,18 +219,16 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     progress : optional ``progress(stage, done, total)``.
     """
     from .frontend import run_frontend
-    from .io.las import read_las_info, require_gps_time
     from .io.timebase import check_time_overlap
-    from .io.trajectory import read_trajectory
+    from .validation import validate_inputs
 
     cfg = config if config is not None else Config()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     # 0. Inputs, checked before the long stages.
-    info = read_las_info(survey_path)
-    require_gps_time(info)
-    origin = info.default_origin()
-    trajectory = read_trajectory(trajectory_path, origin_m=origin, time_offset_s=cfg.io.time_offset_s)
+    checked = validate_inputs(survey_path, trajectory_path, cfg)
+    info, trajectory = checked.info, checked.trajectory
+    timings["validate"] = time.perf_counter() - t0
     # 1-3. Front-end: DTM, slices, stems, one observation per pass over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory,
                       progress=(lambda s, d, n: progress(s, d, n)) if progress else None)
@@ -248,7 +248,7 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     t2 = time.perf_counter()
     stems = _stems_after(fe, trajectory, corrected, cfg)
     timings["stems_corrected"] = time.perf_counter() - t2
-    result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings)
+    result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, input_checks=checked.to_dict())
     if out_dir is None:
         timings["total"] = time.perf_counter() - t0
         return result

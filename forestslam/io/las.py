@@ -18,26 +18,32 @@ import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Mapping
+from typing import BinaryIO, Callable, Iterator, Mapping
 
 import laspy
 import numpy as np
 from laspy.errors import LaspyException
 from laspy.header import GpsTimeType
-from laspy.vlrs.known import ExtraBytesVlr, WktCoordinateSystemVlr
+from laspy.vlrs.known import ExtraBytesVlr, LasZipVlr, WktCoordinateSystemVlr
 from numpy.typing import NDArray
 
 from ..errors import InputFormatError, OutputError
-from .atomic import atomic_output
+from .atomic import atomic_output, write_failure_message
+from .timebase import count_outside
 
 __all__ = [
     "CoordinateRangeError",
     "LasInfo",
     "PointBlock",
+    "PointScan",
+    "check_header_bounds",
+    "check_survey_header",
     "iter_point_chunks",
     "read_las_info",
     "read_points",
+    "require_gps_time",
     "rewrite_xyz",
+    "scan_points",
     "write_points",
 ]
 
@@ -56,6 +62,7 @@ _LAYOUT_BYTES_14 = 247  # LAS 1.4 header up to and including the EVLR count
 _VLR_HEADER_BYTES = 54
 _EVLR_HEADER_BYTES = 60
 _ORIGIN_ROUNDING_M = 100.0
+_CHUNKED_LAZ_COMPRESSORS = (2, 3)  # LASzip point-wise chunked (LAS ≤ 1.3) and layered chunked (1.4)
 
 try:  # lazrs' own error class; the tuple below still catches it as RuntimeError without this import
     from lazrs import LazrsError as _LazrsError
@@ -161,14 +168,20 @@ class PointBlock:
 
 
 @contextlib.contextmanager
-def _open_reader(path: Path) -> Iterator[laspy.LasReader]:
-    """Open ``path`` with laspy, turning every way it can fail into one InputFormatError."""
+def _open_reader(path: Path, selection: laspy.DecompressionSelection | None = None,
+                 backends: tuple[laspy.LazBackend, ...] | None = None) -> Iterator[laspy.LasReader]:
+    """Open ``path`` with laspy, turning every way it can fail into one InputFormatError.
+
+    ``selection`` limits which LAZ 1.4 layers are decompressed (the others read as zeros); ``backends``
+    replaces the default LAZ backends.
+    """
     if not path.is_file():
         what = "is a folder, not a file" if path.is_dir() else "does not exist"
         raise InputFormatError(f"point cloud {path} {what}")
     _check_header_layout(path)
     try:
-        reader = laspy.open(path, mode="r", laz_backend=_laz_backends())
+        kwargs = {} if selection is None else {"decompression_selection": selection}
+        reader = laspy.open(path, mode="r", laz_backend=backends or _laz_backends(), **kwargs)
     except _READ_ERRORS as exc:
         raise InputFormatError(f"{path} is not a readable LAS/LAZ file: {_reason(exc)}") from None
     except MemoryError:  # a corrupt (E)VLR length asks for gigabytes
@@ -237,13 +250,51 @@ def _reason(exc: BaseException) -> str:
 def _check_uncompressed_size(path: Path, header: laspy.LasHeader) -> None:
     """A LAS file must hold all the point records its header announces."""
     if header.are_points_compressed:
+        _check_laz_chunk_table(path, header)
         return  # LAZ sizes are unknown before decompression; _read_chunk catches short LAZ data
     point_size = header.point_format.size
     available = (path.stat().st_size - header.offset_to_point_data) // point_size
     if available < header.point_count:
         raise InputFormatError(
             f"{path} is truncated: header says {header.point_count:,} points, "
-            f"only {max(available, 0):,} could be read"
+            f"only {max(available, 0):,} could be read; copy or export the file again"
+        )
+
+
+def _check_laz_chunk_table(path: Path, header: laspy.LasHeader) -> None:
+    """A chunked LAZ file must reach its chunk table, at its end; a cut-short one fails here, not mid-run.
+
+    A copy, download or export that stopped leaves such files; two numbers show it instead of minutes
+    of decompression. The table's offset is the first 8 bytes of the point data, or, when a streaming
+    writer left -1 there, the file's last 8 bytes (LASzip specification).
+    """
+    laszip = next((v for v in header.vlrs if isinstance(v, LasZipVlr)), None)
+    if laszip is None or len(laszip.record_data) < 2:
+        return
+    if struct.unpack_from("<H", laszip.record_data, 0)[0] not in _CHUNKED_LAZ_COMPRESSORS:
+        return  # point-wise LAZ 1.0 has no chunk table
+    file_bytes = path.stat().st_size
+    first_point = header.offset_to_point_data
+    try:
+        with path.open("rb") as f:
+            f.seek(first_point)
+            raw = f.read(8)
+            offset = struct.unpack("<q", raw)[0] if len(raw) == 8 else None
+            if offset == -1 and file_bytes >= first_point + 16:
+                f.seek(file_bytes - 8)
+                offset = struct.unpack("<q", f.read(8))[0]
+    except OSError as exc:
+        raise InputFormatError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if offset is None:
+        raise InputFormatError(
+            f"{path} is truncated: it ends at byte {file_bytes:,}, before its point data at byte {first_point:,}; "
+            f"copy or export the file again"
+        )
+    if header.point_count and not first_point + 8 <= offset <= file_bytes - 8:
+        raise InputFormatError(
+            f"{path} is truncated: its LAZ chunk table should start at byte {offset:,} but the file ends at "
+            f"byte {file_bytes:,}, so the end of its {header.point_count:,} points is missing; copy or export "
+            f"the file again"
         )
 
 
@@ -324,7 +375,7 @@ def _read_chunk(reader: laspy.LasReader, path: Path, n_wanted: int) -> laspy.Sca
     except _READ_ERRORS as exc:
         raise InputFormatError(
             f"{path} is truncated or corrupt: header says {n_total:,} points, reading failed after "
-            f"{n_done:,} ({_reason(exc)})"
+            f"{n_done:,} ({_reason(exc)}); copy or export the file again"
         ) from None
     except MemoryError:
         gigabytes = n_wanted * reader.header.point_format.size / 1e9
@@ -335,7 +386,7 @@ def _read_chunk(reader: laspy.LasReader, path: Path, n_wanted: int) -> laspy.Sca
     if len(points) < n_wanted:
         raise InputFormatError(
             f"{path} is truncated: header says {n_total:,} points, "
-            f"only {n_done + len(points):,} could be read"
+            f"only {n_done + len(points):,} could be read; copy or export the file again"
         )
     return points
 
@@ -535,20 +586,78 @@ def _check_write_arrays(
     return gps_time_s, arrays
 
 
-def _open_writer(tmp: Path, header: laspy.LasHeader, compress: bool, path: Path) -> laspy.LasWriter:
-    """laspy writer on the temporary file ``tmp`` that becomes ``path``."""
-    # The temporary name ends in .partial, so compression is chosen from the final name, explicitly.
+def _open_output_file(tmp: Path) -> BinaryIO:
+    """The temporary output file, opened for binary writing (one place, so tests can fill the disk)."""
+    return open(tmp, "wb")
+
+
+class _WatchedStream:
+    """A binary output file that keeps the OSError of a failed write.
+
+    lazrs reports a failed write only as "Failed to call write"; the kept error (a full disk, a lost
+    network share) gives the message its reason and remedy.
+    """
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._f = f
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        try:
+            return self._f.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def __getattr__(self, name: str):
+        return getattr(self._f, name)
+
+
+def _close_quietly(stream: _WatchedStream) -> None:
+    """Drop the file handle of an output being abandoned; a second failure (the disk is still full) is moot."""
+    with contextlib.suppress(Exception):
+        stream.close()
+
+
+@contextlib.contextmanager
+def _open_writer(tmp: Path, header: laspy.LasHeader, compress: bool, path: Path) -> Iterator[laspy.LasWriter]:
+    """laspy writer on the temporary file ``tmp`` that becomes ``path``, finished only on success.
+
+    On any failure or interrupt the handle is closed without finishing the file (the surrounding
+    :func:`atomic_output` removes it); laspy, lazrs and OS write failures become one OutputError.
+    """
+    stream = _WatchedStream(_open_output_file(tmp))
     try:
-        return laspy.open(tmp, mode="w", header=header, do_compress=compress, laz_backend=_laz_backends())
-    except LaspyException as exc:
-        raise OutputError(f"cannot start writing {path}: {_reason(exc)}") from None
+        # The temporary name ends in .partial, so compression is chosen from the final name, explicitly.
+        writer = laspy.open(stream, mode="w", header=header, do_compress=compress, laz_backend=_laz_backends(),
+                            closefd=True)
+    except BaseException as exc:
+        _close_quietly(stream)
+        if isinstance(exc, (LaspyException, _LazrsError, OSError)):
+            raise OutputError(f"cannot start writing {path}: {_write_reason(path, exc, stream.error)}") from None
+        raise
+    try:
+        yield writer
+        writer.close()  # flushes the last chunk, the chunk table and the final header
+    except (LaspyException, _LazrsError, OSError) as exc:
+        _close_quietly(stream)
+        raise OutputError(_write_reason(path, exc, stream.error)) from None
+    except BaseException:
+        _close_quietly(stream)
+        raise
+
+
+def _write_reason(path: Path, exc: BaseException, os_error: OSError | None) -> str:
+    """The message for a failed write: the OS's reason when there is one, else the library's."""
+    cause = os_error if os_error is not None else exc
+    if isinstance(cause, OSError):
+        return write_failure_message(path, cause)
+    return f"writing points to {path} failed: {_reason(exc)} (the partial file was removed)"
 
 
 def _write_record(writer: laspy.LasWriter, points, path: Path) -> None:
-    try:
-        writer.write_points(points)
-    except (LaspyException, _LazrsError) as exc:
-        raise OutputError(f"writing points to {path} failed: {_reason(exc)}") from None
+    """Write one chunk (errors are turned into messages by :func:`_open_writer`)."""
+    writer.write_points(points)
 
 
 def write_points(
@@ -720,10 +829,215 @@ def _restore_extra_bytes_vlr(writer_header: laspy.LasHeader, source_vlrs: list) 
             return
 
 
+# --- checks of a survey cloud -----------------------------------------------------------------------
+
+#: Point formats that store gps_time, for messages.
+GPS_TIME_POINT_FORMATS = (1, 3, 4, 5, 6, 7, 8, 9, 10)
+FULL_SCAN_MAX_POINTS = 5_000_000  # clouds up to this size are scanned whole (about 2 s), larger ones sampled
+SCAN_WINDOWS = 64  # ... in this many windows spread over the file, the first and the last included
+SCAN_WINDOW_POINTS = 8_192
+_STALE_BOUNDS_TOLERANCE_M = 1.0
+
+
 def require_gps_time(info: LasInfo) -> None:
     """InputFormatError unless the cloud has points and a gps_time for each (the correction needs both)."""
     if info.point_count == 0:
-        raise InputFormatError(f"{info.path.name} holds no points")
+        raise InputFormatError(f"{info.path} holds no points (its header counts 0); check that the export "
+                               f"finished, or choose the survey file that holds the scan")
     if not info.has_gps_time:
-        raise InputFormatError(f"{info.path.name} has no gps_time (point format {info.point_format_id}); "
-                               "the correction needs a time for every point")
+        formats = ", ".join(map(str, GPS_TIME_POINT_FORMATS[:5]))
+        raise InputFormatError(
+            f"{info.path} has no gps_time (LAS point format {info.point_format_id} stores none), but the "
+            f"correction needs a time for every point; export the cloud again with a point format that keeps "
+            f"GPS time ({formats}, …)"
+        )
+
+
+def check_header_bounds(info: LasInfo) -> None:
+    """InputFormatError unless the header's bounds are finite, ordered and storable at its scale and offset.
+
+    A cloud's local origin comes from these bounds, so garbage here would move every coordinate.
+    """
+    if info.point_count == 0:
+        return
+    for i, axis in enumerate(_AXES):
+        lo, hi = float(info.mins[i]), float(info.maxs[i])
+        where = f"{info.path} has a corrupt header: its {axis} bounds"
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            raise InputFormatError(f"{where} are {lo}…{hi} m, which is not finite; repair the header (e.g. "
+                                   f"recompute its bounds with lasinfo -repair_bb or PDAL) or export the cloud again")
+        if lo > hi:
+            raise InputFormatError(f"{where} run from {lo:.3f} m down to {hi:.3f} m (minimum above maximum); "
+                                   f"repair the header (e.g. lasinfo -repair_bb) or export the cloud again")
+        scale, offset = float(info.scales[i]), float(info.offsets[i])
+        ends = sorted((offset + scale * _INT32_MIN, offset + scale * _INT32_MAX))
+        margin = abs(scale)
+        if lo < ends[0] - margin or hi > ends[1] + margin:
+            raise InputFormatError(
+                f"{where} {lo:.3f}…{hi:.3f} m cannot hold stored coordinates, which at scale {scale:g} and "
+                f"offset {offset:.3f} m span only {ends[0]:.3f}…{ends[1]:.3f} m; repair the header (e.g. "
+                f"lasinfo -repair_bb) or export the cloud again"
+            )
+
+
+def check_survey_header(info: LasInfo) -> None:
+    """All header checks a survey cloud must pass: points, gps_time, sane bounds (:class:`InputFormatError`)."""
+    require_gps_time(info)
+    check_header_bounds(info)
+
+
+@dataclass(frozen=True)
+class PointScan:
+    """What one look at a cloud's points found.
+
+    Attributes
+    ----------
+    path : the file.
+    exact : True when every point was read; False when only :data:`SCAN_WINDOWS` windows spread over
+        the file were (files above :data:`FULL_SCAN_MAX_POINTS` points).
+    point_count, points_read : points in the file, points looked at.
+    time_span_s : (min, max) of the finite gps_time values read, seconds as stored; None when none is.
+    n_nonfinite_time : points read whose gps_time is NaN or infinite.
+    first_nonfinite_index : file index of the first such point, -1 without one.
+    n_outside_span : points read whose finite gps_time lies outside ``span_s``; None without ``span_s``.
+    xyz_min_m, xyz_max_m : (3,) world bounds of the points read, metres.
+    origin_m : (3,) the local origin of ``sample_xyz_m`` (:meth:`LasInfo.default_origin`).
+    sample_xyz_m : (k, 3) local coordinates of up to ``sample_points`` points read, spread evenly.
+    sample_gps_time_s : (k,) their gps_time, seconds.
+    """
+
+    path: Path
+    exact: bool
+    point_count: int
+    points_read: int
+    time_span_s: tuple[float, float] | None
+    n_nonfinite_time: int
+    first_nonfinite_index: int
+    n_outside_span: int | None
+    xyz_min_m: NDArray[np.float64]
+    xyz_max_m: NDArray[np.float64]
+    origin_m: NDArray[np.float64]
+    sample_xyz_m: Points3
+    sample_gps_time_s: Times
+
+    def stale_bounds(self, info: LasInfo, tolerance_m: float = _STALE_BOUNDS_TOLERANCE_M) -> list[str]:
+        """Axes on which points read lie more than ``tolerance_m`` outside the header's bounds."""
+        if self.points_read == 0:
+            return []
+        low = self.xyz_min_m < info.mins - tolerance_m
+        high = self.xyz_max_m > info.maxs + tolerance_m
+        return [_AXES[i] for i in np.flatnonzero(low | high)]
+
+
+def scan_points(
+    path: str | os.PathLike,
+    *,
+    span_s: tuple[float, float] | None = None,
+    chunk_points: int = 2_000_000,
+    full_scan_max_points: int = FULL_SCAN_MAX_POINTS,
+    sample_points: int = 20_000,
+) -> PointScan:
+    """Read a cloud's times and coordinates once, to check them before long work starts.
+
+    Files of at most ``full_scan_max_points`` points are read whole (which also proves a LAZ file
+    decodes to the end); larger ones in :data:`SCAN_WINDOWS` windows of :data:`SCAN_WINDOW_POINTS`,
+    the last one at the file's end. Only x, y, z and gps_time are decompressed.
+
+    Parameters
+    ----------
+    path : a ``.las`` or ``.laz`` file with gps_time.
+    span_s : (start, end) seconds; points whose time lies outside are counted.
+    chunk_points : points per read when reading whole.
+    sample_points : size of the evenly spread sample kept.
+
+    Raises
+    ------
+    InputFormatError
+        The file is missing, not LAS/LAZ, truncated or undecodable, or has no gps_time.
+    """
+    path = Path(path)
+    chunk_points = _check_chunk_points(chunk_points)
+    selection = (laspy.DecompressionSelection.XY_RETURNS_CHANNEL | laspy.DecompressionSelection.Z
+                 | laspy.DecompressionSelection.GPS_TIME)
+    exact = read_las_info(path).point_count <= full_scan_max_points
+    # Seeking is about twice as fast with the single-threaded decompressor; reading whole, threads win.
+    serial = tuple(b for b in _laz_backends() if b == laspy.LazBackend.Lazrs)
+    with _open_reader(path, selection, None if exact else serial) as reader:
+        header = reader.header
+        if "gps_time" not in header.point_format.dimension_names:
+            require_gps_time(_header_info(path, header))
+        n = int(header.point_count)
+        if exact:
+            windows = [(start, min(chunk_points, n - start)) for start in range(0, n, chunk_points)]
+        else:
+            width = min(SCAN_WINDOW_POINTS, n)
+            starts = np.unique(np.linspace(0, n - width, SCAN_WINDOWS).astype(np.int64))
+            windows = [(int(s), width) for s in starts]
+        to_read = sum(count for _, count in windows)
+        stride = max(1, to_read // max(1, sample_points))
+        acc = _ScanAccumulator(header, _round_down(np.asarray(header.mins, dtype=np.float64)), span_s, stride)
+        for start, count in windows:
+            if reader.points_read != start:
+                _seek(reader, path, start)
+            acc.add(start, _read_chunk(reader, path, count))
+    return acc.result(path, exact, n)
+
+
+def _seek(reader: laspy.LasReader, path: Path, start: int) -> None:
+    try:
+        reader.seek(start)
+    except _READ_ERRORS as exc:
+        raise InputFormatError(
+            f"{path} is truncated or corrupt: seeking to point {start:,} of {reader.header.point_count:,} failed "
+            f"({_reason(exc)}); copy or export the file again"
+        ) from None
+
+
+class _ScanAccumulator:
+    """Running totals of :func:`scan_points` over the blocks it reads."""
+
+    def __init__(self, header: laspy.LasHeader, origin_m: NDArray[np.float64], span_s, stride: int) -> None:
+        self.header, self.origin_m, self.span_s, self.stride = header, origin_m, span_s, stride
+        self.t_min, self.t_max = np.inf, -np.inf
+        self.n_read = self.n_nonfinite = 0
+        self.first_nonfinite = -1
+        self.n_outside = 0
+        self.lo = np.full(3, np.inf)
+        self.hi = np.full(3, -np.inf)
+        self.samples: list[tuple[Points3, Times]] = []
+
+    def add(self, start: int, points: laspy.ScaleAwarePointRecord) -> None:
+        n = len(points)
+        if n == 0:
+            return
+        t = np.asarray(points.array["gps_time"], dtype=np.float64)
+        finite = np.isfinite(t)
+        if not finite.all():
+            if self.first_nonfinite < 0:
+                self.first_nonfinite = start + int(np.argmin(finite))
+            self.n_nonfinite += int(n - np.count_nonzero(finite))
+        tf = t[finite]
+        if tf.size:
+            self.t_min, self.t_max = min(self.t_min, float(tf.min())), max(self.t_max, float(tf.max()))
+            if self.span_s is not None:
+                self.n_outside += count_outside(tf, self.span_s)
+        scales = np.asarray(self.header.scales, dtype=np.float64)
+        offsets = np.asarray(self.header.offsets, dtype=np.float64)
+        for i, name in enumerate("XYZ"):
+            ints = points.array[name]
+            ends = np.array([ints.min(), ints.max()], dtype=np.float64) * scales[i] + offsets[i]
+            self.lo[i], self.hi[i] = min(self.lo[i], ends.min()), max(self.hi[i], ends.max())
+        keep = np.arange((-self.n_read) % self.stride, n, self.stride)  # every stride-th point read
+        self.n_read += n
+        if keep.size:
+            shift = offsets - self.origin_m
+            xyz = np.column_stack([points.array[name][keep] * scales[i] + shift[i] for i, name in enumerate("XYZ")])
+            self.samples.append((xyz, t[keep]))
+
+    def result(self, path: Path, exact: bool, point_count: int) -> PointScan:
+        xyz = np.concatenate([s[0] for s in self.samples]) if self.samples else np.empty((0, 3))
+        t = np.concatenate([s[1] for s in self.samples]) if self.samples else np.empty(0)
+        span = (self.t_min, self.t_max) if np.isfinite(self.t_min) else None
+        return PointScan(path, exact, point_count, self.n_read, span, self.n_nonfinite, self.first_nonfinite,
+                         self.n_outside if self.span_s is not None else None, self.lo, self.hi, self.origin_m,
+                         xyz, t)

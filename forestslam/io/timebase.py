@@ -37,7 +37,7 @@ _TYPE_LABEL = {
 }
 # Raw standard GPS seconds between GPS time 1e9 s (2011-09-14) and 2.5e9 s (year 2059).
 _STANDARD_MAX_S = 2.5e9
-_OFFSET_HINT = "set the trajectory time offset (the time_offset option, config key io.time_offset_s)"
+_OFFSET_HINT = "set the trajectory time offset (in the TOML given to --config, config key io.time_offset_s)"
 
 
 @dataclass(frozen=True)
@@ -146,6 +146,7 @@ def check_time_overlap(
     min_overlap_fraction: float = 0.0,
     n_points: int | None = None,
     n_points_outside: int | None = None,
+    applied_offset_s: float = 0.0,
 ) -> TimeOverlap:
     """Check that a cloud's time span lies within its trajectory's, and say why when it does not.
 
@@ -160,6 +161,8 @@ def check_time_overlap(
     min_overlap_fraction : smallest share (0 … 1) of the cloud span the trajectory must cover; the
         default 0 only rejects spans that do not overlap at all.
     n_points, n_points_outside : optional point counts (see :func:`count_outside`), reported back.
+    applied_offset_s : the time offset already added to ``trajectory_span_s`` (``io.time_offset_s``);
+        a suggested offset is given as the new total, so it can replace the configured value.
 
     Returns
     -------
@@ -189,7 +192,7 @@ def check_time_overlap(
     o0, o1 = max(c0, r0), min(c1, r1)
 
     if fraction <= 0.0 or fraction < min_overlap_fraction:
-        cause = _likely_cause((c0, c1), cloud_type, (r0, r1), traj_type)
+        cause = _likely_cause((c0, c1), cloud_type, (r0, r1), traj_type, applied_offset_s)
         cloud_part = f"{cloud_name} times {_fmt_span(c0, c1)} ({_TYPE_LABEL[cloud_type]}){header_note}"
         traj_part = f"{trajectory_name} times {_fmt_span(r0, r1)} ({_TYPE_LABEL[traj_type]})"
         if fraction <= 0.0:
@@ -218,6 +221,20 @@ def check_time_overlap(
         n_points=n_points,
         n_points_outside=n_points_outside,
     )
+
+
+def partial_overlap_cause(overlap: TimeOverlap) -> str:
+    """For a cloud only partly inside its trajectory's span: a clause naming a usual offset (leap seconds,
+    a time zone, 1e9 s, the GPS week) that would cover the whole cloud, or "" when none would.
+
+    >>> o = check_time_overlap((4.62e8, 4.62e8 + 60), (4.62e8 - 18, 4.62e8 + 42))
+    >>> partial_overlap_cause(o)[:45]
+    'shifting the trajectory by +18 s would cover '
+    """
+    if overlap.complete:
+        return ""
+    return _likely_cause(overlap.cloud_span_s, overlap.cloud_time_type, overlap.trajectory_span_s,
+                         overlap.trajectory_time_type)
 
 
 # --- helpers -----------------------------------------------------------------------------------------
@@ -249,23 +266,30 @@ def _fmt_span(t0: float, t1: float) -> str:
     return f"{t0:.3f}–{t1:.3f} s"
 
 
+def _set_offset(offset_s: float, applied_s: float) -> str:
+    """The hint with the total offset to configure: the shift still needed plus the one already applied."""
+    now = f" (instead of the {applied_s:+.3f} s set now)" if applied_s else ""
+    return f"{_OFFSET_HINT} = {applied_s + offset_s:+.0f} s{now}"
+
+
 def _likely_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, float],
-                  traj_type: str) -> str:
+                  traj_type: str, applied_s: float = 0.0) -> str:
     """One clause naming the likely cause of disjoint spans and the offset that fixes it, or ""."""
     types = {cloud_type, traj_type}
     if WEEK_SECONDS in types and types & {ADJUSTED_STANDARD, STANDARD}:
-        return _week_cause(cloud, cloud_type, traj, traj_type)
+        return _week_cause(cloud, cloud_type, traj, traj_type, applied_s)
     if types == {ADJUSTED_STANDARD, STANDARD}:
         offset_s = float(ADJUSTED_STANDARD_OFFSET_S if cloud_type == STANDARD else -ADJUSTED_STANDARD_OFFSET_S)
         if _covered_fraction(cloud, (traj[0] + offset_s, traj[1] + offset_s)) <= 0.0:
             return ""
         standard_side, adjusted_side = ("cloud", "trajectory") if cloud_type == STANDARD else ("trajectory", "cloud")
         return (f"the {standard_side} is in standard GPS time and the {adjusted_side} in adjusted standard GPS "
-                f"time (standard − 1e9 s): they differ by exactly 1e9 s, so {_OFFSET_HINT} = {offset_s:+.0f} s")
-    return _constant_offset_cause(cloud, traj)
+                f"time (standard − 1e9 s): they differ by exactly 1e9 s, so {_set_offset(offset_s, applied_s)}")
+    return _constant_offset_cause(cloud, traj, applied_s)
 
 
-def _week_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, float], traj_type: str) -> str:
+def _week_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, float], traj_type: str,
+                applied_s: float) -> str:
     """One side in week seconds, the other in (adjusted) standard time: the week's start is the offset."""
     week_side, abs_side = ("cloud", "trajectory") if cloud_type == WEEK_SECONDS else ("trajectory", "cloud")
     absolute_type, absolute = (traj_type, traj) if cloud_type == WEEK_SECONDS else (cloud_type, cloud)
@@ -276,15 +300,15 @@ def _week_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, 
     clause = (f"the {week_side} is in GPS week seconds and the {abs_side} in {_TYPE_LABEL[absolute_type]}; "
               f"they differ by the start of the GPS week, which no constant offset fixes without knowing the "
               f"survey's GPS week: convert one into the other's time base (week_seconds_to_adjusted_standard "
-              f"with the GPS week), or {_OFFSET_HINT}")
+              f"with the GPS week), or")
     if _covered_fraction(cloud, (traj[0] + offset_s, traj[1] + offset_s)) > 0.0:
-        return (f"{clause} = {offset_s:+.0f} s if both were recorded in GPS week {week} (the {abs_side}'s "
-                f"week, with which they would overlap)")
-    return (f"{clause}; the {abs_side} lies in GPS week {week}, but even within that week the spans do not "
+        return (f"{clause} {_set_offset(offset_s, applied_s)} if both were recorded in GPS week {week} (the "
+                f"{abs_side}'s week, with which they would overlap)")
+    return (f"{clause} {_OFFSET_HINT}; the {abs_side} lies in GPS week {week}, but even within that week the spans do not "
             f"overlap, so check that both come from the same survey")
 
 
-def _constant_offset_cause(cloud: tuple[float, float], traj: tuple[float, float]) -> str:
+def _constant_offset_cause(cloud: tuple[float, float], traj: tuple[float, float], applied_s: float = 0.0) -> str:
     """Leap seconds (18 s) or a time zone (whole or half hours, maybe with the leap seconds) that fits.
 
     Simpler explanations win when several offsets would cover the cloud: leap seconds alone, then whole
@@ -304,4 +328,4 @@ def _constant_offset_cause(cloud: tuple[float, float], traj: tuple[float, float]
     rank, _, offset_s, why = min(fitting)
     utc_note = "; if one of the two is kept in UTC rather than GPS time, add ±18 s as well" if rank in (1, 2) else ""
     return (f"shifting the trajectory by {offset_s:+.0f} s would cover the cloud, which looks like {why}: "
-            f"{_OFFSET_HINT} = {offset_s:+.0f} s{utc_note}")
+            f"{_set_offset(offset_s, applied_s)}{utc_note}")

@@ -36,6 +36,7 @@ FORMATS = ("csv", "tum")
 
 _ANGLE_LIMITS_DEG = {"roll": 180.0, "pitch": 90.0, "yaw": 360.0}
 _CHUNK_ROWS = 100_000  # rows formatted per write
+_QUAT_NORM_TOLERANCE = 0.01  # TUM quaternions farther from unit norm are a wrong column order, not rounding
 
 
 @dataclass(frozen=True)
@@ -293,15 +294,27 @@ def _check_rows(path: Path, table: _Table, time_name: str) -> None:
                 f"{path}, line {table.line(i)}, column '{name}' has {values[i]}, which is not a finite number"
             )
     t = table.columns[time_name]
-    bad = np.flatnonzero(np.diff(t) <= 0)
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
     if bad.size:
         i = bad[0]
-        how = "repeats" if t[i + 1] == t[i] else "goes back from"
+        n_repeats, n_back = int(np.count_nonzero(dt == 0)), int(np.count_nonzero(dt < 0))
+        tally = " and ".join(_plural(n, what) for n, what in ((n_repeats, "repeated time"),
+                                                               (n_back, "step back in time")) if n)
+        if t[i + 1] == t[i]:
+            problem, fix = f"repeats line {table.line(i)} ({t[i]:.6f} s)", "remove the duplicate rows"
+        else:
+            problem, fix = f"goes back from line {table.line(i)} ({t[i]:.6f} s)", "sort it by time"
+        if n_repeats and n_back:
+            fix = "sort it by time and remove the duplicate rows"
         raise InputFormatError(
             f"{path}, column '{time_name}': times must increase strictly, but line {table.line(i + 1)} "
-            f"({t[i + 1]:.6f} s) {how} line {table.line(i)} ({t[i]:.6f} s); sort the file by time and "
-            f"drop duplicate rows"
+            f"({t[i + 1]:.6f} s) {problem}; the file has {tally}: {fix}"
         )
+
+
+def _plural(n: int, what: str) -> str:
+    return f"{n:,} {what}{'' if n == 1 else 's'}"
 
 
 def _check_range(path: Path, table: _Table, name: str, low: float, high: float, unit: str) -> None:
@@ -350,11 +363,20 @@ def _trajectory_from_tum(path: Path, table: _Table, origin_m: ArrayLike | None,
     _check_rows(path, table, "timestamp")
     c = table.columns
     quat = np.column_stack([c["qx"], c["qy"], c["qz"], c["qw"]])
-    zero = np.flatnonzero(np.linalg.norm(quat, axis=1) < 1e-12)
+    norm = np.linalg.norm(quat, axis=1)
+    zero = np.flatnonzero(norm < 1e-12)
     if zero.size:
         raise InputFormatError(
             f"{path}, line {table.line(zero[0])}, columns 'qx,qy,qz,qw': the quaternion has zero norm "
             f"and is no rotation"
+        )
+    off = np.flatnonzero(np.abs(norm - 1.0) > _QUAT_NORM_TOLERANCE)
+    if off.size:
+        i = off[0]
+        raise InputFormatError(
+            f"{path}, line {table.line(i)}, columns 'qx,qy,qz,qw': the quaternion has norm {norm[i]:.4g}, not 1 "
+            f"(±{_QUAT_NORM_TOLERANCE:g}), so it is no unit rotation; check the column order (TUM is "
+            f"{' '.join(TUM_COLUMNS)}, scalar last) and that the columns are a quaternion"
         )
     world = np.column_stack([c["tx"], c["ty"], c["tz"]])
     origin = local_origin(world[0], origin_m)

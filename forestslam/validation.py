@@ -1,0 +1,249 @@
+"""Every input checked before the long stages start: the cloud, the trajectory, and how they line up.
+
+:func:`validate_inputs` runs, in order and in seconds,
+
+1. the LAS/LAZ header: readable, points announced, ``gps_time`` stored, bounds finite and storable,
+   a LAZ file complete to its chunk table (:func:`forestslam.io.las.check_survey_header`);
+2. the trajectory, row by row: columns present, numbers finite, times strictly increasing, angles in
+   range (:func:`forestslam.io.trajectory.read_trajectory`);
+3. one look at the points (:func:`forestslam.io.las.scan_points`): whole for clouds up to 5 M points,
+   else in windows spread over the file: every time finite, the time span, points outside the
+   trajectory's span;
+4. the two time spans overlap (:func:`forestslam.io.timebase.check_time_overlap`, which names GPS
+   week seconds vs adjusted standard time, 1e9 s, leap seconds or a time zone as the likely cause);
+5. the points lie near the trajectory at their times (the same coordinate system).
+
+Each failure is one :class:`~forestslam.errors.InputFormatError` (or its :class:`TimeBaseError`)
+saying what is wrong, where and what to do; findings that are no error (sampling rate, gaps, points
+outside the span, a header contradicting its values) become plain-words ``notes``, and those that
+deserve attention are logged as warnings too.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Config
+from .errors import InputFormatError
+from .io.las import LasInfo, PointScan, check_survey_header, read_las_info, scan_points
+from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
+from .io.trajectory import read_trajectory, trajectory_summary
+from .pose import Trajectory
+
+__all__ = ["CheckedInputs", "validate_inputs"]
+
+logger = logging.getLogger(__name__)
+
+MAX_POINT_DISTANCE_M = 1000.0  # MLS points lie within a few hundred metres of the scanner at their time
+GAP_WARNING_S = 1.0  # trajectory gaps longer than this are worth a warning
+LOW_RATE_WARNING_HZ = 10.0  # slower trajectories cannot follow a walking or driving scanner
+_TIME_LABEL = {"week_seconds": "GPS week seconds", "adjusted_standard": "adjusted standard GPS time",
+               "standard": "standard GPS time", "unknown": "an unrecognised time base"}
+
+
+@dataclass(frozen=True)
+class CheckedInputs:
+    """The inputs of a correction, read and checked against each other.
+
+    Attributes
+    ----------
+    info : the LAS/LAZ header facts.
+    trajectory : the trajectory, times with ``io.time_offset_s`` added, positions around
+        ``info.default_origin()``.
+    scan : what one look at the points found (time span, counts, a spread sample).
+    overlap : how the cloud's time span lies in the trajectory's.
+    n_points_outside : points whose time lies outside the trajectory span (left uncorrected).
+    points_outside_exact : False when ``n_points_outside`` is estimated from windows of a large file.
+    notes : plain-words findings, e.g. ``"trajectory.csv: 13,254 poses at 200.0 Hz over 66.3 s"``.
+    survey_path, trajectory_path : the files.
+    """
+
+    info: LasInfo
+    trajectory: Trajectory
+    scan: PointScan
+    overlap: TimeOverlap
+    n_points_outside: int
+    points_outside_exact: bool
+    notes: tuple[str, ...]
+    survey_path: Path
+    trajectory_path: Path
+
+    @property
+    def origin_m(self) -> np.ndarray:
+        """(3,) local origin of the trajectory (and of every later coordinate), world metres."""
+        return self.trajectory.origin_m
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary for ``report.json``: survey, trajectory, overlap, notes."""
+        info, scan, o = self.info, self.scan, self.overlap
+        return {
+            "survey": {
+                "path": str(self.survey_path), "points": info.point_count, "version": info.version,
+                "point_format": info.point_format_id, "gps_time_type": info.gps_time_type,
+                "mins_m": info.mins.tolist(), "maxs_m": info.maxs.tolist(),
+                "time_span_s": list(scan.time_span_s) if scan.time_span_s else None,
+                "times_read": "all" if scan.exact else "sampled", "points_read": scan.points_read,
+                "points_outside_trajectory": self.n_points_outside,
+                "points_outside_exact": self.points_outside_exact,
+            },
+            "trajectory": {"path": str(self.trajectory_path), **trajectory_summary(self.trajectory)},
+            "overlap": {"overlap_span_s": list(o.overlap_span_s), "overlap_s": o.overlap_s,
+                        "cloud_fraction_covered": o.cloud_fraction_covered,
+                        "cloud_time_type": o.cloud_time_type, "trajectory_time_type": o.trajectory_time_type},
+            "notes": list(self.notes),
+        }
+
+
+def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
+                    config: Config | None = None) -> CheckedInputs:
+    """Read and check a survey and its trajectory before any long work; raise on the first problem.
+
+    Parameters
+    ----------
+    survey_path : LAS/LAZ cloud georeferenced with the trajectory.
+    trajectory_path : trajectory CSV or TUM file.
+    config : uses ``io.time_offset_s`` (added to trajectory times) and ``io.chunk_points``; defaults
+        when None.
+
+    Returns
+    -------
+    CheckedInputs
+
+    Raises
+    ------
+    InputFormatError
+        A file is missing, unreadable, truncated or malformed; the cloud has no points, no gps_time,
+        non-finite times or a corrupt header; the points lie far from the trajectory.
+    TimeBaseError
+        The cloud's and the trajectory's time spans do not overlap (the message names both spans and
+        the likely cause with the offset that would fix it).
+    """
+    cfg = config if config is not None else Config()
+    survey_path, trajectory_path = Path(survey_path), Path(trajectory_path)
+    # 1. The cloud's header.
+    info = read_las_info(survey_path)
+    check_survey_header(info)
+    # 2. The trajectory, around the cloud's origin and in its time base.
+    trajectory = read_trajectory(trajectory_path, origin_m=info.default_origin(),
+                                 time_offset_s=cfg.io.time_offset_s)
+    # 3. One look at the points: times finite, their span, points outside the trajectory's span.
+    scan = scan_points(survey_path, span_s=trajectory.span_s, chunk_points=cfg.io.chunk_points)
+    _check_point_times(scan)
+    # 4. The two time spans overlap.
+    offset = cfg.io.time_offset_s
+    shifted = f" (shifted by {offset:+.3f} s, io.time_offset_s)" if offset else ""
+    overlap = check_time_overlap(scan.time_span_s, trajectory.span_s, cloud_time_type=info.gps_time_type,
+                                 cloud_name=survey_path.name, trajectory_name=trajectory_path.name + shifted,
+                                 applied_offset_s=offset)
+    # 5. The points lie near the trajectory: one coordinate system.
+    _check_same_place(scan, trajectory, survey_path.name, trajectory_path.name)
+
+    n_outside = scan.n_outside_span if scan.exact else round(
+        scan.n_outside_span / max(scan.points_read, 1) * info.point_count)
+    notes: list[str] = []
+    _note_cloud(notes, info, scan, survey_path.name)
+    _note_trajectory(notes, trajectory, trajectory_path.name, offset)
+    _note_outside(notes, overlap, n_outside, scan.exact, info.point_count, survey_path.name)
+    return CheckedInputs(info, trajectory, scan, overlap, int(n_outside), scan.exact, tuple(notes),
+                         survey_path, trajectory_path)
+
+
+# --- checks --------------------------------------------------------------------------------------------
+def _check_point_times(scan: PointScan) -> None:
+    if scan.n_nonfinite_time:
+        n = scan.n_nonfinite_time
+        share = "all" if n == scan.points_read else f"{n:,}"
+        verb = "has" if n == 1 else "have"
+        raise InputFormatError(
+            f"{scan.path}: {share} of the {scan.points_read:,} points read {verb} a NaN or infinite gps_time "
+            f"(the first is point {scan.first_nonfinite_index:,}), so they cannot be placed on the trajectory; "
+            f"export the cloud again with valid times"
+        )
+
+
+def _check_same_place(scan: PointScan, trajectory: Trajectory, cloud_name: str, trajectory_name: str) -> None:
+    """InputFormatError when the points lie far from the scanner at their times (another CRS or survey)."""
+    t0, t1 = trajectory.span_s
+    t = scan.sample_gps_time_s
+    inside = (t >= t0) & (t <= t1)
+    if not inside.any():
+        return
+    xyz_traj, _ = trajectory.interpolate(t[inside])
+    distance = np.hypot(*(scan.sample_xyz_m[inside, :2] - xyz_traj[:, :2]).T)
+    median_m = float(np.median(distance))
+    if median_m > MAX_POINT_DISTANCE_M:
+        world = trajectory.xyz_m[:, :2] + trajectory.origin_m[:2]
+        raise InputFormatError(
+            f"the points of {cloud_name} lie a median {median_m:,.0f} m from the {trajectory_name} positions at "
+            f"the same times (a scanner reaches a few hundred metres): the trajectory (x {world[:, 0].min():.1f}"
+            f"…{world[:, 0].max():.1f}, y {world[:, 1].min():.1f}…{world[:, 1].max():.1f}) and the cloud (x "
+            f"{scan.xyz_min_m[0]:.1f}…{scan.xyz_max_m[0]:.1f}, y {scan.xyz_min_m[1]:.1f}…{scan.xyz_max_m[1]:.1f}) "
+            f"are in different coordinate systems or from different surveys; export the trajectory in the "
+            f"cloud's coordinate system"
+        )
+
+
+# --- notes ---------------------------------------------------------------------------------------------
+def _note_cloud(notes: list[str], info: LasInfo, scan: PointScan, name: str) -> None:
+    t0, t1 = scan.time_span_s
+    how = "" if scan.exact else f" (from {scan.points_read:,} points in windows spread over the file)"
+    _note(notes, f"{name}: {info.point_count:,} points, LAS {info.version} point format {info.point_format_id}, "
+                 f"times {t0:.3f}–{t1:.3f} s ({t1 - t0:.1f} s){how}")
+    values_type = classify_time_values(t0, t1)
+    if values_type not in ("unknown", info.gps_time_type):
+        _warn(notes, f"{name}: the header declares {_TIME_LABEL[info.gps_time_type]}, but the times look like "
+                     f"{_TIME_LABEL[values_type]}; the values were trusted")
+    stale = scan.stale_bounds(info)
+    if stale:
+        _warn(notes, f"{name}: points lie outside the header's {', '.join(stale)} bounds by more than 1 m; the "
+                     f"header is stale (harmless here, but tools that trust it may clip the cloud)")
+
+
+def _note_trajectory(notes: list[str], trajectory: Trajectory, name: str, time_offset_s: float) -> None:
+    s = trajectory_summary(trajectory)
+    sigma = "with 1-sigma columns" if trajectory.sigma_xyz_m is not None else "without 1-sigma columns"
+    _note(notes, f"{name}: {s['n_samples']:,} poses at {s['rate_hz']:.1f} Hz over {s['duration_s']:.1f} s, "
+                 f"path {s['path_length_m']:.1f} m, {sigma}")
+    if time_offset_s:
+        _note(notes, f"{name}: times shifted by {time_offset_s:+.3f} s (io.time_offset_s) to meet the cloud's")
+    if s["rate_hz"] < LOW_RATE_WARNING_HZ:
+        _warn(notes, f"{name}: sampled at only {s['rate_hz']:.2f} Hz, too slow to follow the scanner's motion "
+                     f"between poses; export it at 50 Hz or more if the processing software allows")
+    gaps = s["gaps"]
+    if gaps:
+        longest = max(gaps, key=lambda g: g["length_s"])
+        text = (f"{name}: {len(gaps)} gap{'s' if len(gaps) > 1 else ''} longer than 5 sampling intervals, the "
+                f"longest {longest['length_s']:.3f} s from {longest['start_s']:.3f} s; poses across a gap are "
+                f"interpolated in a straight line")
+        if longest["length_s"] > GAP_WARNING_S:
+            _warn(notes, text)
+        else:
+            _note(notes, text)
+
+
+def _note_outside(notes: list[str], overlap: TimeOverlap, n_outside: int, exact: bool, n_points: int,
+                  name: str) -> None:
+    if n_outside == 0:
+        return
+    r0, r1 = overlap.trajectory_span_s
+    about = "" if exact else "about "
+    text = (f"{name}: {about}{n_outside:,} points ({100 * n_outside / n_points:.1f} %) lie outside the trajectory "
+            f"span {r0:.3f}–{r1:.3f} s and will be left where they are")
+    cause = partial_overlap_cause(overlap)
+    _warn(notes, f"{text}; {cause}" if cause else text)
+
+
+def _note(notes: list[str], text: str) -> None:
+    notes.append(text)
+    logger.info("%s", text)
+
+
+def _warn(notes: list[str], text: str) -> None:
+    """A note worth the user's attention: also a logged warning."""
+    notes.append(text)
+    logger.warning("%s", text)
