@@ -6,6 +6,7 @@ The public API, one function per job:
 >>> stems = forestslam.detect_stems("survey.laz")                                # doctest: +SKIP
 >>> result = forestslam.correct("survey.laz", "trajectory.csv", "out/")         # doctest: +SKIP
 >>> forestslam.load_config("configs/default.toml").graph.gnss_rate_hz            # doctest: +SKIP
+>>> forestslam.accuracy_report("out/", reference="reference_stems.csv").to_dict()  # doctest: +SKIP
 """
 
 __version__ = "0.1.0"
@@ -15,5 +16,7 @@ from .correction import CorrectionResult, correct
 from .errors import ForestSlamError
 from .frontend import detect_stems
 from .pose import Trajectory
+from .report import AccuracyReport, accuracy_report
 
-__all__ = ["Config", "CorrectionResult", "ForestSlamError", "Trajectory", "correct", "detect_stems", "load_config"]
+__all__ = ["AccuracyReport", "Config", "CorrectionResult", "ForestSlamError", "Trajectory", "accuracy_report", "correct",
+           "detect_stems", "load_config"]

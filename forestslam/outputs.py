@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 
 from .config import config_to_toml
 from .io.atomic import write_text
@@ -15,12 +16,33 @@ from .io.trajectory import write_trajectory
 from .pose import Trajectory
 from .reproject import reproject_cloud
 
-OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "stems.csv", "report.json", "config.toml")
+OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "stems.csv", "stems_input.csv", "report_data.npz",
+                "report.json", "config.toml")
+
+
+def _inputs_record(survey_path: Path, trajectory_path: Path) -> dict:
+    """What ``forestslam report`` needs to find the inputs again: paths (as given and absolute), extent, CRS."""
+    from .io.geojson import epsg_from_wkt
+    from .io.las import read_las_info
+
+    info = read_las_info(survey_path)
+    return {"survey": str(survey_path), "trajectory": str(trajectory_path),
+            "survey_absolute": str(Path(survey_path).resolve()),
+            "trajectory_absolute": str(Path(trajectory_path).resolve()),
+            "survey_extent_m": {"min": info.mins, "max": info.maxs}, "epsg": epsg_from_wkt(info.crs_wkt)}
 
 
 def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path,
                              progress: Callable[[str, float, float], None] | None = None):
-    """Write every output of :func:`forestslam.correction.correct`; the report goes last."""
+    """Write every output of :func:`forestslam.correction.correct`; the report goes last.
+
+    Besides the cloud, trajectory, stems and config: ``stems_input.csv`` (the stems of the uncorrected
+    cloud) and ``report_data.npz`` (double stems' slice points before and after, a few hundred kB), so
+    ``forestslam report`` can measure the run against a reference from this folder and the inputs alone.
+    """
+    from .report.folder import write_report_data
+    from .report.passes import report_data
+
     inputs = (Path(survey_path), Path(trajectory_path))
     paths = {name: out_dir / name for name in OUTPUT_FILES}
     total = result.frontend.points
@@ -38,8 +60,17 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     out_traj = Trajectory(c.time_s - offset, c.xyz_m, c.quat_xyzw, c.origin_m)
     write_trajectory(paths["trajectory_corrected.csv"], out_traj, include_sigmas=False, protect=inputs)
     write_stem_table(paths["stems.csv"], result.stems.columns(), origin_m=result.stems.origin_m, protect=inputs)
+    fe = result.frontend
+    write_stem_table(paths["stems_input.csv"], fe.stems.columns(), origin_m=fe.stems.origin_m, protect=inputs)
+    # Double stems before and after: the slice points are gone once this run ends, so keep a few.
+    sl = fe.dbh_slice
+    has_times = sl is not None and sl.gps_time_s is not None
+    data = report_data(sl.xyz_m if has_times else np.empty((0, 3)), sl.gps_time_s if has_times else np.empty(0),
+                       result.input_trajectory, result.corrected_trajectory, result.stems, fe.stems,
+                       gap_s=result.config.observations.gap_s)
+    write_report_data(paths["report_data.npz"], data, protect=inputs)
     write_text(paths["config.toml"], config_to_toml(result.config), protect=inputs)
     result = dataclasses.replace(result, reprojection=reprojection,
                                  outputs={k: str(v) for k, v in paths.items()})
-    write_json(paths["report.json"], result.report())
+    write_json(paths["report.json"], {**result.report(), "inputs": _inputs_record(*inputs)})
     return result

@@ -41,6 +41,8 @@ class StemTable:
     dbh_m : (n,) diameter at 1.3 m above ground, metres.
     origin_m : (3,) local origin in world metres.
     extra : the other columns by (lower-case) name, each (n,) str, as written in the file.
+    line : (n,) int64 1-based line of each row in the file it was read from (None when not read
+        from a file), so later checks can name the row.
     """
 
     id: NDArray[np.str_]
@@ -49,6 +51,7 @@ class StemTable:
     dbh_m: NDArray[np.float64]
     origin_m: NDArray[np.float64]
     extra: dict[str, NDArray[np.str_]] = field(default_factory=dict)
+    line: NDArray[np.int64] | None = None
 
     def __len__(self) -> int:
         return int(self.id.shape[0])
@@ -60,7 +63,8 @@ class StemTable:
 
 
 # --- reading -------------------------------------------------------------------------------------------
-def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None) -> StemTable:
+def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None,
+                         allow_empty: bool = False) -> StemTable:
     """Read a stem table and check every row.
 
     Parameters
@@ -68,6 +72,8 @@ def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None)
     path : CSV file with columns ``id,x,y,dbh`` and optionally ``z`` (world metres, dbh in metres).
     origin_m : (3,) local origin in world metres subtracted from x, y, z (use the trajectory's);
         None → the first stem floored to 100 m (z: floored too, or 0 without a z column).
+    allow_empty : a header without rows gives an empty table instead of an error (a survey in
+        which no stem was found writes such a table).
 
     Returns
     -------
@@ -93,6 +99,8 @@ def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None)
             f"(header found: {','.join(header)!r}; expected {','.join(REQUIRED_COLUMNS)}[,z] in any order)"
         )
     if not rows:
+        if allow_empty:  # origin None → zeros: there is no first stem to floor
+            return _empty_table(names, local_origin(np.zeros(3), origin_m))
         raise InputFormatError(f"stem table {path} has a header but no stems")
     for fields, line in zip(rows, line_no):
         if len(fields) != len(names):
@@ -119,6 +127,50 @@ def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None)
         dbh_m=numbers["dbh"],
         origin_m=origin,
         extra=extra,
+        line=lines,
+    )
+
+
+def _empty_table(names: list[str], origin: NDArray[np.float64]) -> StemTable:
+    extra = {name: np.empty(0, dtype=str) for name in names if name not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS}
+    return StemTable(np.empty(0, dtype=str), np.empty((0, 2)), np.empty(0) if "z" in names else None,
+                     np.empty(0), origin, extra, np.empty(0, np.int64))
+
+
+def check_stems_in_extent(table: StemTable, path: str | Path, extent_min_xy_m: ArrayLike,
+                          extent_max_xy_m: ArrayLike, *, margin_m: float, what: str = "the survey") -> None:
+    """Raise when a stem lies farther than ``margin_m`` outside a rectangle, naming its row.
+
+    A stem far outside the scanned area is a wrong coordinate (a typo, swapped x and y, another CRS),
+    not a tree the survey missed: left in, it would count as missed and lower completeness.
+
+    Parameters
+    ----------
+    table : stems as read by :func:`read_reference_stems` (its ``line`` names the rows).
+    path : the file, for the message.
+    extent_min_xy_m, extent_max_xy_m : (2,) corners of the rectangle, world metres (easting, northing).
+    margin_m : how far outside the rectangle a stem may lie, metres.
+    what : what the rectangle is, for the message.
+
+    Raises
+    ------
+    InputFormatError
+        Naming the first offending line, its id, coordinates and distance, and how many rows are out.
+    """
+    lo = np.asarray(extent_min_xy_m, dtype=np.float64).reshape(2)
+    hi = np.asarray(extent_max_xy_m, dtype=np.float64).reshape(2)
+    xy = table.world_xy_m
+    outside_by = np.hypot(*np.maximum(np.maximum(lo - xy, xy - hi), 0.0).T) if len(xy) else np.empty(0)
+    bad = np.flatnonzero(outside_by > margin_m)
+    if not bad.size:
+        return
+    i = bad[0]
+    line = f"line {int(table.line[i])}" if table.line is not None else f"row {i + 1}"
+    others = f"; {len(bad) - 1} more row(s) lie that far out" if len(bad) > 1 else ""
+    raise InputFormatError(
+        f"{path}, {line}: stem {str(table.id[i])!r} at ({xy[i, 0]:.2f}, {xy[i, 1]:.2f}) lies {outside_by[i]:.1f} m "
+        f"outside {what} ({lo[0]:.1f}–{hi[0]:.1f} E, {lo[1]:.1f}–{hi[1]:.1f} N; {margin_m:g} m allowed){others}. "
+        "Check its coordinates (same CRS as the cloud, x easting, y northing) or remove the row"
     )
 
 

@@ -1,0 +1,66 @@
+"""Child process of :func:`forestslam.report.figures.slice_3d_png`: npz on stdin → PNG on stdout.
+
+Run as ``python -m forestslam.report.render3d``. Kept apart so that a VTK that cannot open an
+off-screen context (and aborts) takes only this process down.
+"""
+
+from __future__ import annotations
+
+import io
+import sys
+
+import numpy as np
+
+WINDOW_PX = (1400, 640)
+
+
+def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray) -> bytes:
+    """Two views side by side, before | after, points coloured by time since the survey start."""
+    import pyvista as pv
+
+    pv.OFF_SCREEN = True
+    try:  # VTK's own log lines (e.g. "bad X server connection") are noise here
+        import vtk
+
+        vtk.vtkLogger.SetStderrVerbosity(vtk.vtkLogger.VERBOSITY_OFF)
+    except Exception:  # noqa: BLE001 - an older VTK without vtkLogger renders just as well
+        pass
+    plotter = pv.Plotter(off_screen=True, shape=(1, 2), window_size=WINDOW_PX, border=False)
+    plotter.set_background("white")
+    views = ((before_xyz_m, "before the correction"), (after_xyz_m, "after the correction"))
+    for col, (xyz, title) in enumerate(views):
+        plotter.subplot(0, col)
+        cloud = pv.PolyData(np.asarray(xyz, dtype=np.float64))
+        cloud["time since start (s)"] = np.asarray(time_s, dtype=np.float64)
+        plotter.add_points(cloud, scalars="time since start (s)", cmap="turbo", point_size=4.5,
+                           render_points_as_spheres=True, show_scalar_bar=col == 1,
+                           scalar_bar_args={"title": "point time since the start (s): one colour per pass",
+                                            "vertical": False, "position_x": 0.2, "position_y": 0.03,
+                                            "width": 0.6, "height": 0.06, "title_font_size": 15,
+                                            "label_font_size": 13, "fmt": "%.0f", "color": "black"})
+        plotter.add_text(f"DBH slice, {title}", font_size=13, position="upper_left", color="black")
+        plotter.add_axes(color="black", line_width=2, labels_off=False)
+        # Oblique from the south-south-east, above: the stems stand up, the passes' arcs show side by side.
+        plotter.view_vector((0.35, -1.0, 1.2), viewup=(0, 0, 1))
+        plotter.reset_camera()
+        plotter.camera.zoom(1.2)
+    plotter.link_views()
+    image = plotter.screenshot(return_img=True)
+    plotter.close()
+    from PIL import Image
+
+    out = io.BytesIO()
+    Image.fromarray(image).save(out, format="PNG", optimize=True)
+    return out.getvalue()
+
+
+def main() -> int:
+    arrays = np.load(io.BytesIO(sys.stdin.buffer.read()))
+    png = render(arrays["before"], arrays["after"], arrays["time"])
+    sys.stdout.buffer.write(png)
+    sys.stdout.buffer.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
