@@ -1,7 +1,7 @@
 """Command line: translate arguments, call the API, print a summary. Errors are caught once, here.
 
 Exit codes: 0 success, 1 internal error (a bug: run with --verbose and report it), 2 bad input,
-configuration or output location, 3 nothing to correct, 130 interrupted.
+configuration or output location, 3 nothing to correct, 4 some surveys of a batch failed, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ app = typer.Typer(
     help="Correct forest MLS trajectories with stems as Graph-SLAM landmarks.\n\n"
          "Examples:\n\n"
          "  forestslam simulate out/sparse --scene sparse_pine --seed 1\n\n"
-         "  forestslam correct out/sparse/survey.laz --trajectory out/sparse/trajectory.csv --out out/sparse/fixed",
+         "  forestslam correct out/sparse/survey.laz --trajectory out/sparse/trajectory.csv --out out/sparse/fixed\n\n"
+         "  forestslam report out/sparse/fixed --reference out/sparse/reference_stems.csv",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -218,20 +219,32 @@ def correct(
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; must be empty unless --overwrite)."),
     config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
     overwrite: bool = typer.Option(False, help="Replace files in a non-empty output folder."),
+    reference: Optional[Path] = typer.Option(None, "--reference", help="Reference stems (CSV id,x,y,dbh[,z]) to "
+                                             "measure the stem map against; adds report.html and the accuracy "
+                                             "section of report.json."),
+    truth_trajectory: Optional[Path] = typer.Option(None, "--truth-trajectory", help="True trajectory (same format "
+                                                    "and time base as --trajectory) to measure trajectory errors."),
 ):
     """Correct the trajectory with the stems as landmarks and reproject the cloud.
 
     Writes OUT/corrected.laz (identical to the input but for x, y, z), OUT/trajectory_corrected.csv
-    (the input's timestamps), OUT/stems.csv (stems in the corrected cloud, at 1.3 m), OUT/report.json
-    (what was done: observations, associations, rounds, errors, timings) and OUT/config.toml.
+    (the input's timestamps), OUT/stems.csv (stems in the corrected cloud, at 1.3 m), OUT/stems_input.csv
+    (stems in the input cloud), OUT/report_data.npz (double stems' slice points, for the report),
+    OUT/report.json (what was done: observations, associations, rounds, errors, timings) and
+    OUT/config.toml. With --reference or --truth-trajectory also the accuracy report (see
+    `forestslam report`). The reference and the truth are checked before the correction starts.
 
-    Example: forestslam correct survey.laz --trajectory trajectory.csv --out corrected/
+    Example: forestslam correct survey.laz --trajectory trajectory.csv --out corrected/ --reference reference_stems.csv
     """
     from .config import load_config
     from .correction import correct as run_correction
 
     cfg = load_config(config)
     prepare_output_dir(out, overwrite, inputs=(survey, trajectory))
+    if reference is not None or truth_trajectory is not None:
+        from .report import check_report_inputs
+
+        check_report_inputs(survey, reference=reference, truth_trajectory=truth_trajectory)
     progress = StagedProgress({"ground": "ground (pass 1/3)", "slices": "slices (pass 2/3)",
                                "optimize": "pose graph (rounds)", "reproject": "reproject (pass 3/3)"})
     try:
@@ -250,13 +263,117 @@ def correct(
     typer.echo(f"  horizontal correction: mean {c['mean']:.3f} m, max {c['max']:.3f} m; "
                f"{rep['stems_detected']} stems in the corrected cloud")
     typer.echo(f"  done in {rep['timings_s']['total']:.1f} s -> {out}")
+    if reference is not None or truth_trajectory is not None:
+        from .report import accuracy_report
+
+        for line in accuracy_report(out, reference=reference, truth_trajectory=truth_trajectory).summary_lines():
+            typer.echo(line)
+
+
+def _metres(text: str, option: str) -> tuple[float, ...]:
+    """'0.1,0.2,0.3' → (0.1, 0.2, 0.3); a ConfigError naming the option otherwise."""
+    from .errors import ConfigError
+
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{option} takes comma-separated diameters in metres, e.g. 0.1,0.2,0.3,0.4; "
+                          f"got {text!r}") from None
+
+
+@app.command()
+def report(
+    folder: Path = typer.Argument(..., help="Output folder of `forestslam correct`."),
+    reference: Optional[Path] = typer.Option(None, "--reference", help="Reference stems (CSV id,x,y,dbh[,z], world "
+                                             "metres, DBH in metres)."),
+    truth_trajectory: Optional[Path] = typer.Option(None, "--truth-trajectory", help="True trajectory (same format "
+                                                    "and time base as the input trajectory)."),
+    trajectory: Optional[Path] = typer.Option(None, "--trajectory", "-t", help="Input trajectory (default: the "
+                                              "path FOLDER/report.json records)."),
+    gate_m: float = typer.Option(0.5, "--gate-m", help="Largest distance of a detected–reference stem pair (m)."),
+    detection_limit_m: float = typer.Option(0.10, "--detection-limit-m", help="Reference stems thinner than this "
+                                            "DBH (m) are left out of completeness."),
+    dbh_classes_m: str = typer.Option("0.1,0.2,0.3,0.4", "--dbh-classes-m", help="Lower edges of the DBH classes "
+                                      "(m), comma-separated; the last class is open."),
+    arrow_scale: Optional[float] = typer.Option(None, "--arrow-scale", help="Exaggeration of the stem-map arrows "
+                                                "(default: chosen from the errors and the stem spacing)."),
+):
+    """Build the accuracy report of a correction from its output folder.
+
+    Writes FOLDER/report.html (one self-contained page: tables, figures, parameters, software
+    versions, warnings) and the `accuracy` section of FOLDER/report.json; with --reference also
+    stems.csv / stems_input.csv with the columns ref_id, dx, dy, error_m, dbh_error_m, and
+    stems.geojson. Stems are matched one-to-one to the reference within the gate; completeness,
+    correctness, position and DBH errors before and after, overall and per DBH class; with a truth
+    trajectory the trajectory errors before and after, overall and in the stand.
+
+    Example: forestslam report corrected/ --reference reference_stems.csv --truth-trajectory truth_trajectory.csv
+    """
+    from .report import ReportParams, accuracy_report
+
+    params = ReportParams(gate_m=gate_m, detection_limit_m=detection_limit_m,
+                          dbh_class_edges_m=_metres(dbh_classes_m, "--dbh-classes-m"), arrow_scale=arrow_scale)
+    result = accuracy_report(folder, reference=reference, truth_trajectory=truth_trajectory, trajectory=trajectory,
+                             params=params)
+    typer.echo(f"{folder}: accuracy report rebuilt")
+    for line in result.summary_lines():
+        typer.echo(line)
+
+
+@app.command()
+def batch(
+    manifest: Path = typer.Argument(..., help="CSV manifest (header name,survey,trajectory[,config][,reference]; "
+                                              "paths relative to it) or a folder of survey folders."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder: one subfolder per survey, plus "
+                                                      "batch_summary.csv and batch_summary.json."),
+    config: Optional[Path] = typer.Option(None, help="Config TOML for every survey (a manifest's config column "
+                                                     "replaces it for its row; default: built-in defaults)."),
+    scheduler: Optional[str] = typer.Option(None, help="Address of a running Dask scheduler, e.g. "
+                                                       "tcp://10.0.0.5:8786 (default: a local cluster)."),
+    workers: Optional[int] = typer.Option(None, min=1, help="Worker processes of the local cluster (default 1: one "
+                                                            "survey at a time, with all the cores)."),
+    overwrite: bool = typer.Option(False, help="Replace the results of an earlier batch in --out."),
+):
+    """Correct many surveys as tasks on Dask; a failing survey does not stop the others.
+
+    Each survey is corrected as by `forestslam correct` into OUT/NAME/. A folder manifest takes every
+    subfolder holding one *.laz/*.las and its trajectory.csv (or its only other *.csv/*.txt). The table at
+    the end gives per survey its status, stems, landmarks, observations used, correction and time.
+
+    Exit codes: 0 when no survey failed (one with nothing to correct is reported, not failed), 4 when some
+    failed, 2 for a bad manifest, output folder or scheduler address.
+
+    Example: forestslam batch campaign/manifest.csv --out campaign/corrected --workers 2
+    """
+    from .batch import read_manifest, run_batch
+    from .config import load_config
+    from .errors import BatchFailedError
+
+    cfg = load_config(config)
+    jobs = read_manifest(manifest)
+    typer.echo(f"{len(jobs)} surveys from {manifest} -> {out} on {scheduler or 'a local cluster'}")
+
+    def progress(row, done: int, total: int) -> None:
+        took = f" in {row.time_s:.1f} s" if row.time_s is not None else ""
+        typer.echo(f"  [{done}/{total}] {row.name}: {row.status}{took}")
+
+    summary = run_batch(jobs, out, cfg, scheduler=scheduler, workers=workers, overwrite=overwrite,
+                        progress=progress)
+    typer.echo(summary.to_text())
+    typer.echo(f"summary written to {out / 'batch_summary.csv'} and {out / 'batch_summary.json'}")
+    failed = [r.name for r in summary.rows if r.status == "failed"]
+    if failed:
+        raise BatchFailedError(f"{len(failed)} of {len(summary.rows)} surveys failed ({', '.join(failed)}); "
+                               f"their messages are in the table above and in {out / 'batch_summary.csv'}")
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, map errors to exit codes and one-line messages."""
     try:
-        app(args=argv, standalone_mode=False)
-        return 0
+        code = app(args=argv, standalone_mode=False)
+        if code == 130:  # typer turns KeyboardInterrupt into Exit(130) and, non-standalone, returns it
+            typer.echo("interrupted: no output was finished; partial files were removed", err=True)
+        return code if isinstance(code, int) else 0
     except ForestSlamError as exc:
         if _state["verbose"]:
             logging.exception("error")

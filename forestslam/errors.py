@@ -45,3 +45,15 @@ class OptimizationError(ForestSlamError):
     """The pose-graph optimization failed or diverged."""
 
     exit_code = 1
+
+
+class ClusterError(ForestSlamError):
+    """The Dask scheduler cannot be reached or the local cluster cannot start."""
+
+    exit_code = 2
+
+
+class BatchFailedError(ForestSlamError):
+    """Every survey of a batch ran but some failed (the summary holds their messages)."""
+
+    exit_code = 4
