@@ -22,12 +22,13 @@ from .config import AssociationConfig
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
-UNMATCHED, AMBIGUOUS = -1, -2
+UNMATCHED, AMBIGUOUS, INCONSISTENT = -1, -2, -3
 
 
 @dataclass(frozen=True)
 class Association:
-    """landmark : (m,) landmark index per observation; -1 no partner, -2 left out as ambiguous."""
+    """landmark : (m,) landmark index per observation; -1 no partner, -2 left out as ambiguous, -3 left
+    out because its offset from its partners disagrees with its neighbours' (a wrong tree)."""
 
     landmark: I64
     gate_m: float
@@ -39,7 +40,8 @@ class Association:
     def counts(self) -> dict[str, int]:
         used = self.landmark >= 0
         return {"used": int(used.sum()), "unmatched": int(np.sum(self.landmark == UNMATCHED)),
-                "ambiguous": int(np.sum(self.landmark == AMBIGUOUS)), "landmarks": self.n_landmarks}
+                "ambiguous": int(np.sum(self.landmark == AMBIGUOUS)),
+                "inconsistent": int(np.sum(self.landmark == INCONSISTENT)), "landmarks": self.n_landmarks}
 
 
 class _Clusters:
@@ -113,6 +115,7 @@ def associate(centre_xy_m: F64, radius_m: F64, t_start_s: F64, t_end_s: F64, gat
     for r in roots:
         label[clusters.members[r]] = root_label[r]
     label = _drop_ambiguous(centre_xy_m, t_start_s, t_end_s, label, tree, gate_m, cfg)
+    label = _drop_inconsistent(centre_xy_m, 0.5 * (t_start_s + t_end_s), label, cfg)
     return Association(_relabel(label), gate_m)
 
 
@@ -138,6 +141,119 @@ def _drop_ambiguous(centre_xy_m, t0, t1, label, tree, gate_m, cfg) -> I64:
         if len(members) < 2:
             label[members] = UNMATCHED
     return label
+
+
+def _drop_inconsistent(centre_xy_m: F64, t_mid_s: F64, label: I64, cfg: AssociationConfig) -> I64:
+    """Leave out observations whose offsets from their partners disagree with their neighbours'.
+
+    The drift is coherent over seconds: two passes that meet over several trees are offset by about
+    the same vector at each of them. A pair of observations whose offset differs from the median
+    offset of the other pairs seen at about the same two times (within ``consistency_window_s`` on
+    both sides) by more than ``consistency_tolerance_m`` joins the wrong tree, typically a
+    neighbour standing where the drift put the right one. An observation is dropped when most of its
+    judged pairs are such outliers; pairs without neighbours cannot be judged and stay.
+    """
+    if cfg.consistency_window_s <= 0:
+        return label
+    a_list, b_list = [], []
+    for k in np.unique(label[label >= 0]):
+        members = np.flatnonzero(label == k)
+        members = members[np.argsort(t_mid_s[members])]
+        ia, ib = np.triu_indices(len(members), 1)
+        a_list.append(members[ia])
+        b_list.append(members[ib])
+    if not a_list:
+        return label
+    a, b = np.concatenate(a_list), np.concatenate(b_list)      # t_mid[a] <= t_mid[b]
+    offset = centre_xy_m[b] - centre_xy_m[a]
+    times = np.column_stack([t_mid_s[a], t_mid_s[b]])
+    near = cKDTree(times).query_ball_point(times, cfg.consistency_window_s, p=np.inf)
+    bad = np.zeros(len(a), bool)
+    judged = np.zeros(len(a), bool)
+    for i, nb in enumerate(near):
+        others = [j for j in nb if j != i and label[a[j]] != label[a[i]]]   # other trees only
+        if len(others) < 2:
+            continue
+        judged[i] = True
+        ref = np.median(offset[others], axis=0)
+        bad[i] = np.hypot(*(offset[i] - ref)) > cfg.consistency_tolerance_m
+    label = label.copy()
+    obs = np.concatenate([a, b])
+    n_judged = np.bincount(obs, np.concatenate([judged, judged]), minlength=len(label))
+    n_bad = np.bincount(obs, np.concatenate([bad, bad]), minlength=len(label))
+    drop = (n_judged > 0) & (n_bad > 0.5 * n_judged)
+    label[drop & (label >= 0)] = INCONSISTENT
+    for k in np.unique(label[label >= 0]):
+        members = np.flatnonzero(label == k)
+        if len(members) < 2:
+            label[members] = UNMATCHED
+    return label
+
+
+def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: F64,
+                     cfg: AssociationConfig) -> F64:
+    """Per-observation shifts (m, 2) that undo most of the drift before the first association.
+
+    The drift is coherent over seconds: over a stretch of ``consensus_segment_s``, every tree of a
+    pass is offset by about the same vector from where another pass saw it. So for each pair of
+    stretches, the offsets between their observations within ``consensus_radius_m`` pile up at the
+    true relative drift (one vote per tree) while pairings with neighbours scatter. Where a pile has
+    ``consensus_min_support`` votes and no rival pile of comparable size, it is that pair's relative
+    drift. One 2-D shift per stretch then follows by least squares from these relative drifts, held
+    towards zero by the trajectory's reported 1-σ (the road stays put). This finds drifts larger
+    than the gap between neighbours, where nearest-centre association would lock onto the wrong tree.
+    """
+    m = len(radius_m)
+    shifts = np.zeros((m, 2))
+    if cfg.consensus_segment_s <= 0 or m < 2:
+        return shifts
+    seg = np.floor((t_mid_s - t_mid_s.min()) / cfg.consensus_segment_s).astype(np.int64)
+    n_seg = int(seg.max()) + 1
+    pairs = cKDTree(centre_xy_m).query_pairs(cfg.consensus_radius_m, output_type="ndarray")
+    if len(pairs) == 0:
+        return shifts
+    a, b = pairs[:, 0], pairs[:, 1]
+    swap = seg[a] > seg[b]
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    r_a, r_b = radius_m[a], radius_m[b]
+    tol = np.maximum(cfg.radius_tolerance_m, cfg.radius_tolerance_fraction * 0.5 * (r_a + r_b))
+    keep = (seg[a] != seg[b]) & (np.abs(r_a - r_b) <= tol)
+    a, b = a[keep], b[keep]
+    rows, rhs, weights = [], [], []
+    key = seg[a] * n_seg + seg[b]
+    for k in np.unique(key):
+        sel = np.flatnonzero(key == k)
+        if len(sel) < cfg.consensus_min_support:
+            continue
+        delta = centre_xy_m[b[sel]] - centre_xy_m[a[sel]]
+        votes = cKDTree(delta).query_ball_point(delta, cfg.consensus_tolerance_m, return_length=True)
+        # One vote per observation of the earlier stretch: a tree may pair with several neighbours.
+        best = int(np.argmax(votes))
+        close = np.hypot(*(delta - delta[best]).T) <= cfg.consensus_tolerance_m
+        support = len(np.unique(a[sel][close]))
+        if support < cfg.consensus_min_support:
+            continue
+        rival = votes[~(np.hypot(*(delta - delta[best]).T) <= 2 * cfg.consensus_tolerance_m)]
+        if len(rival) and rival.max() >= 0.6 * votes[best]:
+            continue  # two piles of comparable size: a lattice-like stand, no consensus
+        rows.append((int(k // n_seg), int(k % n_seg)))
+        rhs.append(-delta[close].mean(axis=0))    # shift_b - shift_a undoes the relative drift
+        weights.append(float(support))
+    if not rows:
+        return shifts
+    # Least squares over stretches: relative drifts (weighted by votes, ~5 cm each) and a prior of
+    # each stretch's reported 1-sigma towards no shift.
+    sig_seg = np.array([np.median(sigma_xy_m[seg == j]) if np.any(seg == j) else 1.0 for j in range(n_seg)])
+    n_rows = len(rows) + n_seg
+    A = np.zeros((n_rows, n_seg))
+    y = np.zeros((n_rows, 2))
+    for i, ((sa, sb), d, w) in enumerate(zip(rows, rhs, weights)):
+        sw = np.sqrt(w) / 0.05
+        A[i, sb], A[i, sa] = sw, -sw
+        y[i] = sw * d
+    A[len(rows) + np.arange(n_seg), np.arange(n_seg)] = 1.0 / np.maximum(sig_seg, 0.01)
+    x = np.linalg.lstsq(A, y, rcond=None)[0]
+    return x[seg]
 
 
 def _relabel(label: I64) -> I64:

@@ -122,6 +122,12 @@ class AssociationConfig:
     radius_tolerance_fraction: float = param(0.3, "1", "... or this fraction of the radius, whichever is larger", 0.0, 5.0)
     ambiguity_ratio: float = param(1.5, "1", "another tree's observation closer than this many times the partner's distance makes an observation ambiguous", 1.0, 100.0)
     min_separation_m: float = param(0.05, "m", "partner distances below this count as this (noise floor of the ambiguity test)", 0.0, 5.0)
+    consensus_segment_s: float = param(10.0, "s", "first round: stretches of this length whose relative drift is found by consensus of their stems' offsets (0: off)", 0.0, 600.0)
+    consensus_radius_m: float = param(2.0, "m", "first round: largest drift between two passes the consensus looks for", 0.1, 20.0)
+    consensus_tolerance_m: float = param(0.15, "m", "first round: offsets this close vote for the same relative drift", 0.01, 5.0)
+    consensus_min_support: int = param(3, "trees", "first round: fewest trees agreeing on a relative drift", 2, 1000)
+    consistency_window_s: float = param(5.0, "s", "an associated pair is judged against the pairs seen within this time of both its observations (0: off)", 0.0, 600.0)
+    consistency_tolerance_m: float = param(0.15, "m", "a pair whose offset differs more than this from its neighbours' median offset joins the wrong tree", 0.01, 10.0)
 
     def __post_init__(self) -> None:
         if len(self.gates_m) == 0 or len(self.gates_m) != len(self.kernels_m):
@@ -154,7 +160,7 @@ class GraphConfig:
     gnss_rate_hz: float = param(1.0, "Hz", "independent model: rate of the absolute anchors", 0.01, 200.0)
     gnss_sigma_scale: float = param(10.0, "1", "independent model: anchors are this much weaker than the reported 1-sigma (errors are correlated)", 0.1, 1000.0)
     gnss_sigma_floor_m: float = param(0.05, "m", "independent model: no anchor is tighter than this", 0.0, 10.0)
-    gnss_huber_k: float = param(2.0, "sigma", "independent model: Huber threshold of the anchors (GNSS jumps)", 0.1, 100.0)
+    gnss_huber_k: float = param(2.0, "sigma", "Huber threshold of the GNSS-IMU error against jumps: of each anchor (independent model) or, per dimension, of each transition of the smooth prior", 0.1, 100.0)
     point_sigma_m: float = param(0.01, "m", "1-sigma of a stem point about its circle", 0.0005, 1.0)
     point_huber_m: float = param(0.02, "m", "per-point Huber threshold inside a circularity factor", 0.001, 1.0)
     max_points_per_observation: int = param(30, "points", "an observation weighs at most this many independent points", 1, 100000)

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from .association import associate
+from .association import associate, consensus_shifts
 from .config import Config, config_to_dict
 from .errors import NothingToCorrectError
 from .frontend import FrontEnd
@@ -135,6 +135,13 @@ def attach_observations(obs: Observations, trajectory: Trajectory) -> _Attached:
                      np.asarray(obs.t_end_s))
 
 
+def _sigma_xy(trajectory: Trajectory) -> F64:
+    """(n,) horizontal 1-σ per sample: the trajectory's own, else the configured-default stand-in."""
+    if trajectory.sigma_xyz_m is None:
+        return np.full(len(trajectory), 0.3)
+    return np.hypot(*trajectory.sigma_xyz_m[:, :2].T) / np.sqrt(2)
+
+
 def _world_centres(att: _Attached, trajectory: Trajectory) -> F64:
     return trajectory.rotations[att.node].apply(att.centre_body_m) + trajectory.xyz_m[att.node]
 
@@ -178,7 +185,12 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     n_rounds = len(a_cfg.gates_m)
     for r, (gate, kernel) in enumerate(zip(a_cfg.gates_m, a_cfg.kernels_m)):
         centres = _world_centres(att, current)
-        assoc = associate(centres[:, :2], att.radius_m, att.t_start_s, att.t_end_s, gate, a_cfg)
+        xy = centres[:, :2]
+        if r == 0:
+            # Undo most of the drift first, so the loose first gate finds the right trees in dense stands.
+            xy = xy + consensus_shifts(xy, att.radius_m, 0.5 * (att.t_start_s + att.t_end_s),
+                                       _sigma_xy(trajectory)[att.node], a_cfg)
+        assoc = associate(xy, att.radius_m, att.t_start_s, att.t_end_s, gate, a_cfg)
         if assoc.n_landmarks == 0:
             if r == 0:
                 raise NothingToCorrectError(

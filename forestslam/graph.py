@@ -34,7 +34,6 @@ F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 LANDMARK_DIM = 5  # cx, cy, r, lean_x, lean_y
 SMOOTH_TIE_SIGMA = 1e-3  # how exactly a knot's state u equals its pose's error / σ (u is unit-variance)
-SMOOTH_CHAIN_LOOSENESS = float(__import__("os").environ.get("FS_LOOSE", "3"))
 
 
 @dataclass(frozen=True)
@@ -111,9 +110,6 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
                                           cfg.default_sigma_yaw_deg, cfg.default_sigma_roll_pitch_deg)
         source = "graph.default_sigma_* (the trajectory has no 1-sigma columns) over drift_time_s"
     root_tau = np.sqrt(cfg.drift_time_s) / cfg.motion_stiffness
-    if cfg.gnss_error_model == "smooth":
-        # The error process carries the stiffness between knots; the chain only has to interpolate.
-        root_tau /= SMOOTH_CHAIN_LOOSENESS
     return MotionModel(max(sig_xy, 0.01) / root_tau, max(sig_z, 0.005) / root_tau,
                        max(sig_yaw, 0.005) / root_tau, max(sig_rp, 0.001) / root_tau, source)
 
@@ -321,7 +317,7 @@ def error_knots(n_poses: int, time_s: F64, extra_nodes: I64, interval_s: float) 
 
 
 def _add_smooth_error_prior(gtsam, graph, values, trajectory: Trajectory, input_poses, start_poses, knots: I64,
-                            cfg: GraphConfig) -> None:
+                            cfg: GraphConfig) -> "ErrorTransitions":
     """The GNSS-IMU error as a smooth process: e(t) = σ(t)·u(t), u a unit second-order Gauss–Markov process.
 
     σ(t) is the trajectory's own 1-σ (centimetres on open road, decimetres under canopy), so the road
@@ -358,6 +354,8 @@ def _add_smooth_error_prior(gtsam, graph, values, trajectory: Trajectory, input_
     # The first state starts from the stationary spread; then one transition per pair of knots.
     L0 = np.linalg.cholesky(np.linalg.inv(np.kron(_stationary_covariance(cfg.drift_time_s), np.eye(6)))).T
     graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(0), L0, np.zeros(12), unit), lin_point))
+    A_a = np.empty((len(knots) - 1, 12, 12))
+    A_b = np.empty_like(A_a)
     cache: dict[float, tuple[F64, F64]] = {}
     for j in range(len(knots) - 1):
         h = round(float(t[j + 1] - t[j]), 6)
@@ -365,9 +363,36 @@ def _add_smooth_error_prior(gtsam, graph, values, trajectory: Trajectory, input_
             phi, Q = smooth_error_transition(h, cfg.drift_time_s)
             L = np.linalg.cholesky(np.linalg.inv(np.kron(Q, np.eye(6)) + 1e-12 * np.eye(12))).T
             cache[h] = (-L @ np.kron(phi, np.eye(6)), L)
-        A_a, A_b = cache[h]
-        graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(j), A_a, S(j + 1), A_b, np.zeros(12), unit),
-                                              lin_point))
+        A_a[j], A_b[j] = cache[h]
+    return ErrorTransitions(A_a, A_b)
+
+
+@dataclass(frozen=True)
+class ErrorTransitions:
+    """Whitened transitions of the smooth error prior between consecutive knot states S_j, S_j+1:
+    residual A_a[j]·S_j + A_b[j]·S_j+1. Kept out of the fixed graph because they are robust: a GNSS
+    jump (decimetres within a second) is an outlier of the smooth process, reweighted (Huber) each
+    relinearisation like the stems."""
+
+    A_a: F64
+    A_b: F64
+
+    def factors(self, gtsam, states: F64, huber_k: float) -> tuple[list, int]:
+        """LinearContainerFactors weighted at the current states (k, 12); and how many were down-weighted."""
+        from gtsam.symbol_shorthand import S
+
+        r = np.einsum("jab,jb->ja", self.A_a, states[:-1]) + np.einsum("jab,jb->ja", self.A_b, states[1:])
+        norm = np.sqrt(np.einsum("ja,ja->j", r, r))
+        k = huber_k * np.sqrt(12.0)
+        w = np.sqrt(np.where(norm <= k, 1.0, k / np.maximum(norm, 1e-12)))
+        unit = gtsam.noiseModel.Unit.Create(12)
+        lin_point = gtsam.Values()
+        for j in range(len(states)):
+            lin_point.insert(S(j), np.zeros(12))
+        out = [gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(j), w[j] * self.A_a[j], S(j + 1), w[j] * self.A_b[j],
+                                                                np.zeros(12), unit), lin_point)
+               for j in range(len(w))]
+        return out, int(np.count_nonzero(w < 1.0))
 
 
 def _add_independent_anchors(gtsam, graph, trajectory: Trajectory, input_poses, dt_s: float, cfg: GraphConfig) -> None:
@@ -393,8 +418,9 @@ def _poses_from_trajectory(gtsam, trajectory: Trajectory):
 
 def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphConfig,
                 initial_poses=None, initial_landmarks: F64 | None = None):
-    """Steps 1-4: the graph without its stem factors, and initial values (``initial_poses`` warm-starts
-    a re-association round). Every factor here is evaluated in C++."""
+    """Steps 1-4: the graph without its stem factors, initial values (``initial_poses`` warm-starts a
+    re-association round), the motion model, and the smooth prior's transitions (None for independent
+    anchors). Every factor is evaluated in C++."""
     import gtsam
     from gtsam.symbol_shorthand import L, X
 
@@ -423,9 +449,10 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
     #    1-σ (default), or independent absolute anchors at gnss_rate_hz, weak and robust.
     if cfg.gnss_error_model == "smooth":
         knots = error_knots(n, trajectory.time_s, constraints.node, cfg.error_knot_interval_s)
-        _add_smooth_error_prior(gtsam, graph, values, trajectory, input_poses, start, knots, cfg)
+        transitions = _add_smooth_error_prior(gtsam, graph, values, trajectory, input_poses, start, knots, cfg)
     else:
         _add_independent_anchors(gtsam, graph, trajectory, input_poses, shared_dt, cfg)
+        transitions = None
     # 4. Landmarks. Priors: the radius near the observations' own arc fits (two opposite arcs offset
     #    along the line of sight fit a bigger circle just as well), and little lean.
     lms = constraints.landmark_init if initial_landmarks is None else initial_landmarks
@@ -434,8 +461,9 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
     for j in range(constraints.n_landmarks):
         values.insert(L(j), np.asarray(lms[j], dtype=np.float64))
         graph.add(gtsam.PriorFactorVector(L(j), np.asarray(constraints.landmark_init[j], dtype=np.float64), lean_prior))
-    # 5. The stem factors are linearised by the optimizer's outer loop (:func:`optimize`).
-    return graph, values, motion
+    # 5. The stem factors (and the error prior's robust transitions) are linearised by the
+    #    optimizer's outer loop (:func:`optimize`).
+    return graph, values, motion, transitions
 
 
 def _run_with_big_stack(fn, stack_mb: int = 512):
@@ -490,7 +518,7 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
     from gtsam.symbol_shorthand import L, X
 
     t0 = time.perf_counter()
-    base, values, motion = build_graph(trajectory, constraints, cfg, initial_poses, initial_landmarks)
+    base, values, motion, transitions = build_graph(trajectory, constraints, cfg, initial_poses, initial_landmarks)
     kernel_m = cfg.observation_kernel_m if kernel_m is None else kernel_m
     t_build = time.perf_counter() - t0
     params = gtsam.LevenbergMarquardtParams()
@@ -511,6 +539,13 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
         graph = base.clone()
         for f in _stem_factors(gtsam, terms, constraints, values):
             graph.add(f)
+        if transitions is not None:
+            from gtsam.symbol_shorthand import S
+
+            states = np.array([values.atVector(S(j)) for j in range(len(transitions.A_a) + 1)])
+            prior_factors, jumps = transitions.factors(gtsam, states, cfg.gnss_huber_k)
+            for f in prior_factors:
+                graph.add(f)
         if outer == 1:
             initial_error = float(graph.error(values))
 
@@ -544,6 +579,7 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
              "observation_rms_m": {"median": float(np.median(terms.rms_m)) if len(terms.rms_m) else None,
                                    "p90": float(np.percentile(terms.rms_m, 90)) if len(terms.rms_m) else None},
              "observations_downweighted": int(np.count_nonzero(terms.weight < 0.5)),
+             "error_transitions_downweighted": jumps if transitions is not None else None,
              "build_s": round(t_build, 3), "solve_s": round(t_solve, 3)}
     logger.info("graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
                 n, stats["factors"], initial_error, final_error, outer, inner, t_solve)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from forestslam.association import AMBIGUOUS, UNMATCHED, associate
+from forestslam.association import AMBIGUOUS, INCONSISTENT, UNMATCHED, associate, consensus_shifts
 from forestslam.config import AssociationConfig
 
 
@@ -28,7 +28,7 @@ def test_sparse_stand_all_pairs_found():
     c, r, t0, t1, truth = _two_passes(trees, np.full(10, 0.12), [0.0, 0.0], [0.35, -0.25], rng)
     a = associate(c, r, t0, t1, 0.8, AssociationConfig())
     _landmarks_are_pure(a.landmark, truth)
-    assert a.counts() == {"used": 20, "unmatched": 0, "ambiguous": 0, "landmarks": 10}
+    assert a.counts() == {"used": 20, "unmatched": 0, "ambiguous": 0, "inconsistent": 0, "landmarks": 10}
 
 
 def test_dense_stand_never_merges_neighbours():
@@ -64,3 +64,46 @@ def test_radius_gate(r_b, joined):
 def test_empty_input():
     a = associate(np.empty((0, 2)), np.empty(0), np.empty(0), np.empty(0), 0.8, AssociationConfig())
     assert a.counts()["landmarks"] == 0
+
+
+def _dense_stand(rng, n=80, size=11.0, spacing=0.9):
+    xy = []
+    while len(xy) < n:
+        p = rng.uniform(0, size, 2)
+        if all(np.hypot(*(p - q)) > spacing for q in xy):
+            xy.append(p)
+    return np.array(xy)
+
+
+def test_pair_disagreeing_with_its_neighbours_offsets_is_left_out():
+    # Passes offset by (0.3, 0) everywhere; one tree's second observation sits 0.35 m off that
+    # (where a neighbour would be): its offset disagrees with the pairs seen at the same times.
+    rng = np.random.default_rng(2)
+    trees = np.column_stack([np.arange(8) * 2.5, np.zeros(8)])
+    c, r, t0, t1, truth = _two_passes(trees, np.full(8, 0.12), [0.0, 0.0], [0.3, 0.0], rng, noise=0.005)
+    t0[8:] = 50 + np.linspace(0, 4, 8)   # pass B over all eight trees within 4 s
+    t0[:8] = np.linspace(0, 4, 8)
+    t1 = t0 + 0.2
+    c[8 + 3] += [0.0, 0.35]
+    a = associate(c, r, t0, t1, 0.8, AssociationConfig())
+    assert a.landmark[8 + 3] == INCONSISTENT
+    assert a.counts()["used"] == 14
+
+
+def test_consensus_finds_drift_larger_than_the_spacing_of_neighbours():
+    """A 1.1 m drift in a stand 0.9-1.5 m apart: nearest centres pick neighbours; the consensus of
+    the offsets over each stretch finds the drift, and the association becomes right."""
+    rng = np.random.default_rng(3)
+    trees = _dense_stand(rng)
+    c, r, t0, t1, truth = _two_passes(trees, rng.uniform(0.08, 0.2, len(trees)), [0.0, 0.0], [0.9, -0.65], rng,
+                                      noise=0.01)
+    sigma = np.full(len(c), 0.5)
+    sigma[: len(trees)] = 0.02      # pass A on open road: good GNSS, pass B under canopy
+    cfg = AssociationConfig()
+    shifts = consensus_shifts(c, r, 0.5 * (t0 + t1), sigma, cfg)
+    # Pass A stays; pass B is shifted back by its drift.
+    assert np.abs(shifts[: len(trees)]).max() < 0.05
+    np.testing.assert_allclose(np.median(shifts[len(trees):], axis=0), [-0.9, 0.65], atol=0.05)
+    a = associate(c + shifts, r, t0, t1, 0.8, cfg)
+    _landmarks_are_pure(a.landmark, truth)
+    assert a.counts()["used"] >= 0.8 * len(c)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from forestslam.config import GraphConfig
-from forestslam.graph import (SMOOTH_CHAIN_LOOSENESS, StemConstraints, _centre_residuals, _circle_residuals,
+from forestslam.graph import (StemConstraints, _centre_residuals, _circle_residuals,
                               motion_model, optimize, smooth_error_transition)
 from forestslam.pose import Trajectory, rotation_from_rpy_deg
 
@@ -177,11 +177,8 @@ def test_small_graph_recovers_injected_drift(gnss_error_model):
 def test_motion_model_comes_from_sigma_columns_or_config():
     rng = np.random.default_rng(1)
     _, nav, _, _, _ = _synthetic_survey(rng)
-    m = motion_model(nav, dataclasses.replace(GraphConfig(), gnss_error_model="independent"))
+    m = motion_model(nav, GraphConfig())
     assert m.position_m_per_sqrt_s == pytest.approx(0.3 / np.sqrt(30.0), rel=1e-6)
-    # With the smooth error prior carrying the stiffness, the chain only interpolates between knots.
-    m_smooth = motion_model(nav, GraphConfig())
-    assert m_smooth.position_m_per_sqrt_s == pytest.approx(SMOOTH_CHAIN_LOOSENESS * 0.3 / np.sqrt(30.0), rel=1e-6)
     assert "1-sigma" in m.source
     m2 = motion_model(nav, dataclasses.replace(GraphConfig(), position_random_walk_m_per_sqrt_s=0.02))
     assert m2.position_m_per_sqrt_s == 0.02 and m2.source == "configured"
