@@ -8,7 +8,7 @@ STAMP := $(VENV)/.forestslam-installed
 SAMPLE := sample_clouds/boreal_sample
 PYTEST_WORKERS ?= 2
 
-.PHONY: setup demo test bench sample clean
+.PHONY: setup demo test bench sample clean report-example
 
 $(STAMP): pyproject.toml
 	@bash scripts/check_system_deps.sh
@@ -20,7 +20,12 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/forestslam correct $(SAMPLE)/survey.laz --trajectory $(SAMPLE)/trajectory.csv --out reports/demo --overwrite
+	$(BIN)/forestslam correct $(SAMPLE)/survey.laz --trajectory $(SAMPLE)/trajectory.csv --out reports/demo --overwrite \
+		--reference $(SAMPLE)/reference_stems.csv --truth-trajectory $(SAMPLE)/truth_trajectory.csv
+
+# The committed example report (reports/example/) is the demo's report.html and report.json.
+report-example: demo
+	mkdir -p reports/example && cp reports/demo/report.html reports/demo/report.json reports/example/
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) -q

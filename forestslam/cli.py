@@ -260,6 +260,8 @@ def correct(
     typer.echo(f"  {len(rep['rounds'])} rounds; graph {last['graph']['poses']:,} poses, {last['graph']['factors']:,} "
                f"factors, error {rep['rounds'][0]['graph']['initial_error']:.4g} -> {last['graph']['final_error']:.4g}; "
                f"{100 * rep['constrained_fraction']:.0f} % of the survey constrained by stems")
+    for line in rep.get("verdict", {}).get("summary", [])[1:]:
+        typer.echo(f"  {line}")
     typer.echo(f"  horizontal correction: mean {c['mean']:.3f} m, max {c['max']:.3f} m; "
                f"{rep['stems_detected']} stems in the corrected cloud")
     typer.echo(f"  done in {rep['timings_s']['total']:.1f} s -> {out}")

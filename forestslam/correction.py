@@ -55,6 +55,7 @@ class BackEnd:
     motion: MotionModel
     rounds: tuple[RoundReport, ...]
     constrained_fraction: float
+    verdict: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,7 @@ class CorrectionResult:
             "rounds": [dataclasses.asdict(r) for r in be.rounds],
             "motion_model": dataclasses.asdict(be.motion),
             "constrained_fraction": round(be.constrained_fraction, 4),
+            "verdict": be.verdict,
             "correction": {
                 "horizontal_m": {"mean": float(dh.mean()), "p95": float(np.percentile(dh, 95)), "max": float(dh.max())},
                 "vertical_m": {"mean": float(np.abs(delta[:, 2]).mean()), "max": float(np.abs(delta[:, 2]).max())},
@@ -163,13 +165,55 @@ def _constraints(att: _Attached, landmark: I64, centres_world: F64) -> StemConst
     return StemConstraints(att.node[use], lm, offsets, pts, init, z_ref, att.centre_body_m[use])
 
 
-def _constrained_fraction(trajectory: Trajectory, times_s: F64) -> float:
+def _constrained_mask(trajectory: Trajectory, times_s: F64) -> NDArray[np.bool_]:
+    """Samples within CONSTRAINED_WINDOW_S of an associated observation."""
     if len(times_s) == 0:
-        return 0.0
+        return np.zeros(len(trajectory), bool)
     t = np.sort(times_s)
     i = np.clip(np.searchsorted(t, trajectory.time_s), 1, len(t) - 1)
     nearest = np.minimum(np.abs(trajectory.time_s - t[i - 1]), np.abs(trajectory.time_s - t[i]))
-    return float(np.mean(nearest <= CONSTRAINED_WINDOW_S))
+    return nearest <= CONSTRAINED_WINDOW_S
+
+
+def _stretches(mask: NDArray[np.bool_], time_s: F64, min_s: float) -> list[list[float]]:
+    """[start, end] (s from the first sample) of the runs of ``mask`` lasting at least ``min_s``."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    out = []
+    for a, b in zip(edges[::2], edges[1::2]):
+        if time_s[b - 1] - time_s[a] >= min_s:
+            out.append([round(float(time_s[a] - time_s[0]), 1), round(float(time_s[b - 1] - time_s[0]), 1)])
+    return out
+
+
+def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64) -> dict:
+    """What was and was not constrained, and whether the correction stays within what the input's
+    own 1-σ allows; plain-words ``summary`` lines for the report and the command line.
+
+    A correction beyond 3× the reported 1-σ is not impossible (a reported σ can be optimistic), but it
+    is where a wrong association would show: those stretches are listed for a look.
+    """
+    constrained = _constrained_mask(source, used_times_s)
+    free = _stretches(~constrained, source.time_s, 10.0)
+    dh = np.hypot(*(target.xyz_m - source.xyz_m)[:, :2].T)
+    out: dict = {"constrained_fraction": round(float(constrained.mean()), 4), "unconstrained_stretches_s": free}
+    lines = [f"{100 * constrained.mean():.0f} % of the survey lies within {CONSTRAINED_WINDOW_S:.0f} s of a stem "
+             f"seen on two passes; elsewhere the trajectory keeps its input shape, bent only smoothly"]
+    if free:
+        lines.append(f"{len(free)} stretch(es) of 10 s or more without such stems, e.g. {free[0][0]}-{free[0][1]} s")
+    if source.sigma_xyz_m is not None:
+        sig = np.maximum(np.hypot(*source.sigma_xyz_m[:, :2].T) / np.sqrt(2), 1e-3)
+        ratio = dh / sig
+        beyond = _stretches(ratio > 3.0, source.time_s, 0.5)
+        out.update(correction_over_sigma={"p95": round(float(np.percentile(ratio, 95)), 2),
+                                          "max": round(float(ratio.max()), 2)},
+                   beyond_3_sigma_stretches_s=beyond)
+        if beyond:
+            lines.append(f"the correction exceeds 3x the trajectory's reported 1-sigma in {len(beyond)} stretch(es), "
+                         f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there")
+        else:
+            lines.append(f"the correction stays within 3x the trajectory's reported 1-sigma (p95 {np.percentile(ratio, 95):.1f}x)")
+    out["summary"] = lines
+    return out
 
 
 def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
@@ -213,8 +257,9 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
             progress("optimize", r + 1, n_rounds)
     assert result is not None
     used_t = obs.t_mid_s[landmark >= 0]
+    verdict = correction_verdict(trajectory, current, used_t)
     return BackEnd(current, result.landmarks, landmark, result.motion, tuple(rounds),
-                   _constrained_fraction(trajectory, used_t))
+                   verdict["constrained_fraction"], verdict)
 
 
 def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str | Path | None = None,

@@ -95,3 +95,26 @@ def test_survey_without_revisits_is_refused(tmp_path):
     save_survey(tmp_path, survey)
     with pytest.raises(NothingToCorrectError, match="two passes"):
         correct(tmp_path / "survey.laz", tmp_path / "trajectory.csv", None)
+
+
+def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_reported_sigma():
+    from forestslam.correction import correction_verdict
+    from forestslam.pose import Trajectory
+
+    t = np.arange(0, 100, 0.005)
+    xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
+    rpy = np.zeros((len(t), 3))
+    sigma = np.column_stack([np.full_like(t, 0.1)] * 3)
+    source = Trajectory.from_rpy(t, xyz, rpy, sigma_xyz_m=sigma, sigma_rpy_deg=np.full((len(t), 3), 0.1))
+    moved = xyz.copy()
+    moved[(t > 20) & (t < 30), 1] += 0.5          # 0.5 m against a 0.1 m 1-sigma: 5x
+    moved[(t >= 30) & (t < 40), 1] += 0.05
+    target = Trajectory.from_rpy(t, moved, rpy)
+    used = np.concatenate([np.arange(0, 40, 2.0), [70.0]])   # stems until 38 s, then one at 70 s
+    v = correction_verdict(source, target, used)
+    assert v["constrained_fraction"] == pytest.approx(0.53, abs=0.01)      # 0-43 s and 65-75 s
+    assert v["unconstrained_stretches_s"] == [[43.0, 65.0], [75.0, 100.0]]
+    assert len(v["beyond_3_sigma_stretches_s"]) == 1
+    start, end = v["beyond_3_sigma_stretches_s"][0]
+    assert start == pytest.approx(20.0, abs=0.01) and end == pytest.approx(30.0, abs=0.01)
+    assert any("exceeds 3x" in line for line in v["summary"])
