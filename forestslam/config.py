@@ -147,7 +147,7 @@ class GraphConfig:
     vertical_random_walk_m_per_sqrt_s: float = param(0.0, "m/sqrt(s)", "vertical drift density (used when position_random_walk is set)", 0.0, 10.0)
     heading_random_walk_deg_per_sqrt_s: float = param(0.0, "deg/sqrt(s)", "heading drift density (used when position_random_walk is set)", 0.0, 10.0)
     roll_pitch_random_walk_deg_per_sqrt_s: float = param(0.0, "deg/sqrt(s)", "roll/pitch drift density (used when position_random_walk is set)", 0.0, 10.0)
-    drift_time_s: float = param(30.0, "s", "time over which GNSS-IMU errors decorrelate; sets the derived densities", 1.0, 3600.0)
+    drift_time_s: float = param(15.0, "s", "correlation time of the GNSS-IMU error (smooth model) and time over which it decorrelates (derived chain densities)", 1.0, 3600.0)
     motion_stiffness: float = param(1.0, "1", "multiplies the derived stiffness of the motion chain (>1 stiffer)", 0.01, 100.0)
     default_sigma_xy_m: float = param(0.3, "m", "horizontal 1-sigma assumed when the trajectory has no sigma columns", 0.001, 10.0)
     default_sigma_z_m: float = param(0.15, "m", "vertical 1-sigma assumed without sigma columns", 0.001, 10.0)
