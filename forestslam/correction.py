@@ -22,7 +22,7 @@ from .errors import NothingToCorrectError
 from .frontend import FrontEnd
 from .graph import GraphResult, MotionModel, StemConstraints, optimize
 from .observations import Observations
-from .pose import Trajectory, inverse_transform_points, reproject_points
+from .pose import CorrectionField, Trajectory, inverse_transform_points
 from .stems import StemFits
 
 logger = logging.getLogger(__name__)
@@ -330,6 +330,6 @@ def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Conf
     t0, t1 = source.span_s
     inside = (sl.gps_time_s >= t0) & (sl.gps_time_s <= t1)
     xyz = sl.xyz_m.copy()
-    xyz[inside] = reproject_points(sl.xyz_m[inside], sl.gps_time_s[inside], source, target)
+    xyz[inside] = CorrectionField.between(source, target).apply(sl.xyz_m[inside], sl.gps_time_s[inside])
     moved = SlicePoints(xyz, sl.gps_time_s, fe.ground.height_above_ground(xyz), sl.index)
     return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m)

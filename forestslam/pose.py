@@ -220,6 +220,47 @@ def inverse_transform_points(xyz_m: Points3, rotation: Rotation, points: Points3
     return rotation.apply(points - xyz_m, inverse=True)
 
 
+@dataclass(frozen=True)
+class CorrectionField:
+    """The correction C(t) = T'(t)·T(t)⁻¹ between a trajectory and its corrected version, sampled at
+    their common times as a world-frame rotation vector and a translation, linear in between.
+
+    The correction varies over seconds; between 200 Hz samples it is linear far below a micrometre
+    (checked against :func:`reproject_points` in the tests). Moving a point then costs a few vector
+    operations instead of two slerps and two rotations: what makes streaming tens of millions of
+    points cheap.
+    """
+
+    time_s: Times
+    rotvec: Points3          # (n, 3) rotation vector of R'·Rᵀ, world frame
+    translation_m: Points3   # (n, 3) t' − R'·Rᵀ·t
+
+    @classmethod
+    def between(cls, source: "Trajectory", target: "Trajectory") -> "CorrectionField":
+        if len(source) != len(target) or not np.array_equal(source.time_s, target.time_s):
+            raise ValueError("a correction field needs two trajectories with the same timestamps")
+        if not np.allclose(source.origin_m, target.origin_m):
+            raise ValueError("a correction field needs trajectories around the same local origin")
+        rc = target.rotations * source.rotations.inv()
+        return cls(source.time_s, rc.as_rotvec(), target.xyz_m - rc.apply(np.array(source.xyz_m)))
+
+    def apply(self, points: Points3, times_s: Times) -> Points3:
+        """p' = C(t)·p for points georeferenced with the source trajectory (times inside its span)."""
+        t = np.asarray(times_s, dtype=np.float64)
+        i = np.clip(np.searchsorted(self.time_s, t, side="right") - 1, 0, len(self.time_s) - 2)
+        w = ((t - self.time_s[i]) / (self.time_s[i + 1] - self.time_s[i]))[:, None]
+        phi = self.rotvec[i] + w * (self.rotvec[i + 1] - self.rotvec[i])
+        trans = self.translation_m[i] + w * (self.translation_m[i + 1] - self.translation_m[i])
+        theta2 = np.einsum("ij,ij->i", phi, phi)
+        small = theta2 < 1e-8
+        theta = np.sqrt(theta2)
+        # Rodrigues: p + a·(φ×p) + b·φ×(φ×p), with the series where θ is tiny (corrections are < 1°).
+        a = np.where(small, 1.0 - theta2 / 6.0, np.sin(theta) / np.where(small, 1.0, theta))
+        b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(theta)) / np.where(small, 1.0, theta2))
+        cross = np.cross(phi, points)
+        return points + a[:, None] * cross + b[:, None] * np.cross(phi, cross) + trans
+
+
 def reproject_points(points: Points3, times_s: Times, source: Trajectory, target: Trajectory) -> Points3:
     """Move points georeferenced with ``source`` to ``target``: p' = T_target(t) · T_source(t)⁻¹ · p.
 

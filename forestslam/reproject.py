@@ -8,19 +8,19 @@ from typing import Callable
 import numpy as np
 
 from .io.las import PointBlock, rewrite_xyz
-from .pose import Points3, Times, Trajectory, reproject_points
+from .pose import CorrectionField, Points3, Times, Trajectory
 
 
-def reproject_block(xyz_m: Points3, gps_time_s: Times, source: Trajectory, target: Trajectory) -> tuple[Points3, int]:
+def reproject_block(xyz_m: Points3, gps_time_s: Times, correction: CorrectionField) -> tuple[Points3, int]:
     """Reproject points at their times; points outside the trajectory span stay where they are.
 
     Returns the new points and how many were left unchanged.
     """
-    t0, t1 = source.span_s
+    t0, t1 = correction.time_s[0], correction.time_s[-1]
     inside = (gps_time_s >= t0) & (gps_time_s <= t1)
     out = np.array(xyz_m, dtype=np.float64, copy=True)
     if inside.any():
-        out[inside] = reproject_points(xyz_m[inside], gps_time_s[inside], source, target)
+        out[inside] = correction.apply(xyz_m[inside], gps_time_s[inside])
     return out, int(np.count_nonzero(~inside))
 
 
@@ -33,10 +33,11 @@ def reproject_cloud(src_path: str | Path, dst_path: str | Path, source: Trajecto
     around the same local origin. Returns point counts.
     """
     left = 0
+    correction = CorrectionField.between(source, target)
 
     def new_xyz(block: PointBlock) -> Points3:
         nonlocal left
-        xyz, n_out = reproject_block(block.xyz_m, block.gps_time_s, source, target)
+        xyz, n_out = reproject_block(block.xyz_m, block.gps_time_s, correction)
         left += n_out
         return xyz
 

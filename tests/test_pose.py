@@ -229,3 +229,27 @@ def test_interpolated_positions_lie_within_the_bracketing_samples(traj, fraction
     low = np.minimum(traj.xyz_m[i], traj.xyz_m[i + 1]) - 1e-9
     high = np.maximum(traj.xyz_m[i], traj.xyz_m[i + 1]) + 1e-9
     assert np.all((xyz >= low) & (xyz <= high))
+
+
+def test_correction_field_matches_exact_reprojection():
+    """Linear interpolation of the correction between 200 Hz samples agrees with composing the two
+    interpolated poses to well below a micrometre, for decimetre drifts and tenths of a degree."""
+    from forestslam.pose import CorrectionField
+
+    rng = np.random.default_rng(11)
+    t = np.arange(0.0, 60.0, 0.005)
+    xyz = np.column_stack([1.5 * t, 8 * np.sin(t / 9), 0.2 * np.sin(t)])
+    rpy = np.column_stack([2 * np.sin(t / 3), 3 * np.cos(t / 5), 40 * np.sin(t / 20)])
+    source = Trajectory.from_rpy(t, xyz, rpy)
+    drift = np.column_stack([0.4 * np.sin(t / 11), 0.3 * np.cos(t / 7), 0.1 * np.sin(t / 5)])
+    drpy = np.column_stack([0.02 * np.sin(t / 4), 0.02 * np.cos(t / 6), 0.3 * np.sin(t / 13)])
+    target = Trajectory.from_rpy(t, xyz + drift, rpy + drpy)
+    times = rng.uniform(t[0], t[-1], 20000)
+    pos, rot = source.interpolate(times)
+    points = pos + rot.apply(rng.normal(0, 25, (20000, 3)))      # scanned up to ~75 m away
+    exact = reproject_points(points, times, source, target)
+    fast = CorrectionField.between(source, target).apply(points, times)
+    assert np.abs(fast - exact).max() < 1e-6
+    # At the samples themselves the field is the correction exactly.
+    at = CorrectionField.between(source, target).apply(xyz[:5] + 1.0, t[:5])
+    np.testing.assert_allclose(at, reproject_points(xyz[:5] + 1.0, t[:5], source, target), atol=1e-9)
