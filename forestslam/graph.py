@@ -521,10 +521,13 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
     base, values, motion, transitions = build_graph(trajectory, constraints, cfg, initial_poses, initial_landmarks)
     kernel_m = cfg.observation_kernel_m if kernel_m is None else kernel_m
     t_build = time.perf_counter() - t0
-    params = gtsam.LevenbergMarquardtParams()
-    params.setOrderingType("METIS")  # COLAMD on a 100k+ chain recurses past the default stack
-    params.setMaxIterations(cfg.lm_iterations)
-    params.setRelativeErrorTol(cfg.relative_error_tol)
+    # With the stems linearised, each solve is nearly linear: Gauss-Newton converges in a few steps and
+    # costs one elimination each; Levenberg-Marquardt takes over if a step ever raises the error.
+    params_gn, params_lm = gtsam.GaussNewtonParams(), gtsam.LevenbergMarquardtParams()
+    for params in (params_gn, params_lm):
+        params.setOrderingType("METIS")  # COLAMD on a 100k+ chain recurses past the default stack
+        params.setMaxIterations(cfg.lm_iterations)
+        params.setRelativeErrorTol(cfg.relative_error_tol)
     nodes = constraints.node
     t1 = time.perf_counter()
     initial_error = final_error = float("nan")
@@ -549,8 +552,20 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
         if outer == 1:
             initial_error = float(graph.error(values))
 
+        if outer == 1:
+            # One METIS ordering per round: the graph's structure is the same in every relinearisation.
+            ordering = gtsam.Ordering.MetisNonlinearFactorGraph(graph)
+            params_gn.setOrdering(ordering)
+            params_lm.setOrdering(ordering)
+
         def solve(graph=graph, values=values):
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            start_error = graph.error(values)
+            if cfg.solver == "gauss_newton":
+                opt = gtsam.GaussNewtonOptimizer(graph, values, params_gn)
+                out = opt.optimize()
+                if graph.error(out) <= start_error:
+                    return out, opt.iterations()
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params_lm)
             return opt.optimize(), opt.iterations()
 
         values, iterations = _run_with_big_stack(solve)
