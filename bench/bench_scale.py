@@ -57,6 +57,9 @@ from pathlib import Path
 
 import numpy as np
 
+# The stem matching of the short-scene benchmark (this script's folder is on sys.path when it runs).
+from bench_correct import stem_error  # noqa: E402
+
 GB = 1e9
 MIN_POINTS_10MIN = 20_000_000
 CHILD_STAGES = ("simulate", "correct")
@@ -324,26 +327,6 @@ def check_read_back(src: Path, out: Path, chunk_points: int) -> dict:
             problems.append(f"header bounds are not the points' bounds (off by up to {stale.max():.3f} m)")
     return {"points": n, "problems": problems, "moved_mean_m": moved_sum / max(n, 1), "moved_max_m": moved_max,
             "seconds": time.perf_counter() - t0}
-
-
-def match(det_xy, ref_xy, gate=0.5):
-    """One-to-one matches within ``gate`` metres (as bench/bench_correct.py)."""
-    from scipy.optimize import linear_sum_assignment
-    from scipy.spatial.distance import cdist
-
-    if len(det_xy) == 0 or len(ref_xy) == 0:
-        return np.empty(0, int), np.empty(0, int)
-    d = cdist(det_xy, ref_xy)
-    r, c = linear_sum_assignment(np.where(d < gate, d, 1e6))
-    ok = d[r, c] < gate
-    return r[ok], c[ok]
-
-
-def stem_error(stems_xy, ref_xy, ref_dbh):
-    big = ref_dbh >= 0.10
-    r, c = match(stems_xy, ref_xy[big])
-    err = np.hypot(*(stems_xy[r] - ref_xy[big][c]).T)
-    return float(err.mean()) if len(err) else float("nan"), len(r), int(big.sum())
 
 
 def rigid_aligned_rmse_m(xy_m, truth_xy_m) -> float:

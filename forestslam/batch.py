@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 from .config import Config, load_config
-from .errors import BatchFailedError, ClusterError, ForestSlamError, InputFormatError, NothingToCorrectError, OutputError
+from .errors import ClusterError, ForestSlamError, InputFormatError, NothingToCorrectError, OutputError
 
 logger = logging.getLogger(__name__)
 
