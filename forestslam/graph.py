@@ -1,15 +1,18 @@
-"""The pose graph (GTSAM): a 200 Hz chain of poses, weak GNSS anchors, stems that must look circular.
+"""The pose graph (GTSAM): a 200 Hz chain of poses, a smooth GNSS-IMU error, stems that must look circular.
 
 Built as numbered steps, as the GTSAM examples do:
 
 1. one ``Pose3`` node per trajectory sample, initialised with the input trajectory;
 2. motion factors between consecutive poses: the input's relative motion, with a random-walk noise
    whose density comes from the data (the trajectory's own 1-σ columns over the drift time scale);
-3. absolute (GNSS-IMU) anchors at a low rate, weak and robust, because GNSS errors are correlated;
+3. where the trajectory really is: the GNSS-IMU error as a smooth second-order Gauss–Markov process
+   scaled by the reported 1-σ (knot states, linear, Huber-robust transitions against jumps), or
+   independent absolute anchors at a low rate, weak and robust;
 4. one landmark per associated stem: circle centre, radius and lean (cx, cy, r, lean_x, lean_y);
-5. circularity factors: every point of an observation, held in the body frame of its pose, must lie on
-   the landmark's circle seen from above; per-point Huber weights inside the factor, a Cauchy kernel
-   over the whole factor so one wrong association cannot bend the trajectory.
+5. circularity terms: every point of an observation, held in the body frame of its pose, must lie on
+   the landmark's circle seen from above; per-point Huber weights, a Cauchy kernel per observation so
+   one wrong association cannot bend the trajectory. They are linearised in numpy at the current
+   estimate and re-solved until nothing moves (:func:`optimize`): no Python runs inside GTSAM.
 
 GTSAM's CamelCase stays in this module.
 """
