@@ -240,15 +240,21 @@ def correct(
     from .correction import correct as run_correction
 
     cfg = load_config(config)
+    created = not out.exists()
     prepare_output_dir(out, overwrite, inputs=(survey, trajectory))
-    if reference is not None or truth_trajectory is not None:
-        from .report import check_report_inputs
-
-        check_report_inputs(survey, reference=reference, truth_trajectory=truth_trajectory)
     progress = StagedProgress({"ground": "ground (pass 1/3)", "slices": "slices (pass 2/3)",
                                "optimize": "pose graph (rounds)", "reproject": "reproject (pass 3/3)"})
     try:
+        if reference is not None or truth_trajectory is not None:
+            from .report import check_report_inputs
+
+            check_report_inputs(survey, reference=reference, truth_trajectory=truth_trajectory)
         result = run_correction(survey, trajectory, out, cfg, progress=progress)
+    except BaseException:
+        # A run that fails leaves no trace: the folder it created goes too, if nothing is in it.
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        raise
     finally:
         progress.close()
     rep = result.report()

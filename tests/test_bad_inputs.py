@@ -583,7 +583,7 @@ def test_correct_interrupted_mid_write_exits_130_and_leaves_no_file(surveys, tmp
     assert code == 130, err
     assert calls == ["corrected.laz", "corrected.laz"]
     assert "interrupted" in err and "Traceback" not in err
-    assert sorted(p.name for p in out.iterdir()) == []  # neither corrected.laz nor its temporary file
+    assert not out.exists()  # neither corrected.laz nor its temporary file: the folder the run made is gone
     assert (sha(surveys.laz), sha(surveys.csv)) == before
 
 
@@ -597,7 +597,7 @@ def test_correct_on_a_full_disk_exits_2_and_leaves_no_file(surveys, tmp_path, mo
     message = err.strip().splitlines()[-1]
     assert "corrected.laz" in message and "no space left on the device" in message and "free some space" in message
     assert "Traceback" not in err
-    assert sorted(p.name for p in out.iterdir()) == []
+    assert not out.exists()  # the folder the failed run created is gone with its temporary file
     assert (sha(surveys.laz), sha(surveys.csv)) == before
 
 

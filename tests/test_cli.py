@@ -116,3 +116,14 @@ def test_correct_on_a_survey_without_revisits_exits_3(tiny_survey, tmp_path, cap
     assert code == 3, err
     assert "nothing" in err and "Traceback" not in err
     assert not (out / "corrected.laz").exists()
+
+
+def test_failed_correct_leaves_no_output_folder_it_created(tmp_path, capsys):
+    bad = tmp_path / "missing.laz"
+    traj = tmp_path / "t.csv"
+    traj.write_text("time,x,y,z,roll,pitch,yaw\n0,0,0,0,0,0,0\n1,1,0,0,0,0,0\n")
+    out = tmp_path / "fixed"
+    code = main(["correct", str(bad), "--trajectory", str(traj), "--out", str(out)])
+    assert code == 2
+    assert "missing.laz" in capsys.readouterr().err
+    assert not out.exists()
