@@ -170,7 +170,7 @@ class GraphConfig:
     lean_prior_sigma: float = param(0.05, "m/m", "prior 1-sigma of stem lean (tan of the angle)", 0.001, 10.0)
     max_iterations: int = param(8, "1", "relinearisations of the stem terms per round, each a Levenberg-Marquardt solve", 1, 1000)
     solver: str = param("gauss_newton", "-", "solver of each relinearised graph: gauss_newton (one elimination per step; Levenberg-Marquardt takes over if a step raises the error) or levenberg_marquardt", choices=("gauss_newton", "levenberg_marquardt"))
-    lm_iterations: int = param(5, "1", "solver iterations per relinearisation", 1, 1000)
+    lm_iterations: int = param(1, "1", "solver iterations per relinearisation (the stems are relinearised anyway; one step is enough)", 1, 1000)
     convergence_m: float = param(0.0005, "m", "a round ends when no pose moves more than this in a relinearisation", 0.0, 1.0)
     relative_error_tol: float = param(1e-5, "1", "stop when the error changes less than this fraction", 0.0, 1.0)
 

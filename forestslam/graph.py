@@ -36,6 +36,7 @@ logger = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 LANDMARK_DIM = 5  # cx, cy, r, lean_x, lean_y
+COARSE_CONVERGENCE_FACTOR = 20.0  # coarse round: converged at 20 × graph.convergence_m (1 cm by default)
 SMOOTH_TIE_SIGMA = 1e-3  # how exactly a knot's state u equals its pose's error / σ (u is unit-variance)
 
 
@@ -582,7 +583,8 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
         R_all, t_all = R_new, t_new
         logger.debug("relinearisation %d: %d LM iterations, error %.4g, largest pose update %.2e m",
                      outer, iterations, final_error, step)
-        if step < cfg.convergence_m:
+        # The coarse round only has to bring the passes within the next, tighter gate.
+        if step < cfg.convergence_m * (COARSE_CONVERGENCE_FACTOR if coarse else 1.0):
             break
     t_solve = time.perf_counter() - t1
     n = len(trajectory)
