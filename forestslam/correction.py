@@ -137,10 +137,10 @@ def attach_observations(obs: Observations, trajectory: Trajectory) -> _Attached:
                      np.asarray(obs.t_end_s))
 
 
-def _sigma_xy(trajectory: Trajectory) -> F64:
-    """(n,) horizontal 1-σ per sample: the trajectory's own, else the configured-default stand-in."""
+def _sigma_xy(trajectory: Trajectory, default_m: float) -> F64:
+    """(n,) horizontal 1-σ per sample: the trajectory's own, else the configured default."""
     if trajectory.sigma_xyz_m is None:
-        return np.full(len(trajectory), 0.3)
+        return np.full(len(trajectory), default_m)
     return np.hypot(*trajectory.sigma_xyz_m[:, :2].T) / np.sqrt(2)
 
 
@@ -233,7 +233,7 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
         if r == 0:
             # Undo most of the drift first, so the loose first gate finds the right trees in dense stands.
             xy = xy + consensus_shifts(xy, att.radius_m, 0.5 * (att.t_start_s + att.t_end_s),
-                                       _sigma_xy(trajectory)[att.node], a_cfg)
+                                       _sigma_xy(trajectory, cfg.graph.default_sigma_xy_m)[att.node], a_cfg)
         assoc = associate(xy, att.radius_m, att.t_start_s, att.t_end_s, gate, a_cfg)
         if assoc.n_landmarks == 0:
             if r == 0:
