@@ -94,7 +94,11 @@ def simulate(
     """
     from .simulate import load_scene, save_survey, simulate_survey
 
+    from .simulate.survey import scene_for_duration
+
     scene_cfg = load_scene(scene)
+    if duration is not None:
+        scene_for_duration(scene_cfg, duration)  # a duration the scene cannot fit fails before any folder exists
     prepare_output_dir(outdir, overwrite)
     bar = None
 

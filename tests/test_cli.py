@@ -127,3 +127,11 @@ def test_failed_correct_leaves_no_output_folder_it_created(tmp_path, capsys):
     assert code == 2
     assert "missing.laz" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_simulate_too_short_a_duration_is_a_clear_error_before_any_folder(tmp_path, capsys):
+    out = tmp_path / "short"
+    assert main(["simulate", str(out), "--scene", "sample", "--duration", "20"]) == 2
+    err = capsys.readouterr().err
+    assert "too short" in err and "--duration of at least" in err and "Traceback" not in err
+    assert not out.exists()

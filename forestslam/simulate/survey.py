@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from ..errors import ConfigError
 from ..pose import Trajectory, reproject_points, rotation_from_rpy_deg
 from .forest import Stand, Terrain, make_stand, make_terrain, reference_stems
 from .gnss import navigation_solution
@@ -66,8 +67,8 @@ def scene_for_duration(scene: Scene, duration_s: float) -> Scene:
     ta, tb = (path_duration_s(with_length(x), plan_path(with_length(x))) for x in (a, b))
     lx = a + (duration_s - ta) * (b - a) / (tb - ta)
     if lx < 5.0:
-        raise ValueError(f"a survey of {duration_s:.0f} s is too short for scene {scene.name!r}: "
-                         f"at least {ta - (a - 5.0) * (tb - ta) / (b - a):.0f} s")
+        raise ConfigError(f"a survey of {duration_s:.0f} s is too short for scene {scene.name!r}: "
+                          f"give --duration of at least {ta - (a - 5.0) * (tb - ta) / (b - a):.0f} s")
     return with_length(float(lx))
 
 
