@@ -222,8 +222,7 @@ def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: 
         A = np.concatenate([Jp, Jl], axis=2) / cfg.centre_sigma_m           # (m, 2, 11)
         r = e / cfg.centre_sigma_m
         norm = np.sqrt(np.einsum("mk,mk->m", r, r))
-        w = np.where(norm <= kernel_m / cfg.centre_sigma_m, 1.0,
-                     (kernel_m / cfg.centre_sigma_m) / np.maximum(norm, 1e-12))  # Huber on the centre
+        w = _huber_sqrt_weights(norm, kernel_m / cfg.centre_sigma_m) ** 2  # Huber on the centre
         info = np.einsum("mki,mkj->mij", A, A) * w[:, None, None]
         vec = -np.einsum("mki,mk->mi", A, r) * w[:, None]
         const = np.einsum("mk,mk->m", r, r) * w
@@ -387,8 +386,7 @@ class ErrorTransitions:
 
         r = np.einsum("jab,jb->ja", self.A_a, states[:-1]) + np.einsum("jab,jb->ja", self.A_b, states[1:])
         norm = np.sqrt(np.einsum("ja,ja->j", r, r))
-        k = huber_k * np.sqrt(12.0)
-        w = np.sqrt(np.where(norm <= k, 1.0, k / np.maximum(norm, 1e-12)))
+        w = _huber_sqrt_weights(norm, huber_k * np.sqrt(12.0))
         unit = gtsam.noiseModel.Unit.Create(12)
         lin_point = gtsam.Values()
         for j in range(len(states)):
