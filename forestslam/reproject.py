@@ -5,9 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from .io.las import PointBlock, rewrite_xyz
+from .io.timebase import count_outside
 from .pose import CorrectionField, Points3, Times, Trajectory
 
 
@@ -16,12 +15,8 @@ def reproject_block(xyz_m: Points3, gps_time_s: Times, correction: CorrectionFie
 
     Returns the new points and how many were left unchanged.
     """
-    t0, t1 = correction.time_s[0], correction.time_s[-1]
-    inside = (gps_time_s >= t0) & (gps_time_s <= t1)
-    out = np.array(xyz_m, dtype=np.float64, copy=True)
-    if inside.any():
-        out[inside] = correction.apply(xyz_m[inside], gps_time_s[inside])
-    return out, int(np.count_nonzero(~inside))
+    span_s = (float(correction.time_s[0]), float(correction.time_s[-1]))
+    return correction.apply(xyz_m, gps_time_s), count_outside(gps_time_s, span_s)
 
 
 def reproject_cloud(src_path: str | Path, dst_path: str | Path, source: Trajectory, target: Trajectory, *,

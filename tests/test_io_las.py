@@ -400,12 +400,13 @@ def test_failure_mid_stream_leaves_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src.laz"]
 
 
-def test_rewrite_out_of_int32_range_names_points_and_coordinate(tmp_path):
+@pytest.mark.parametrize("push_m", [3_000_000.0, np.nan, -np.inf])  # beyond offset ± 2147 km at scale 0.001
+def test_rewrite_out_of_int32_range_names_points_and_coordinate(tmp_path, push_m):
     src = _random_source(tmp_path / "src.las", 3, "1.2", "adjusted_standard", n=100)
 
     def push_some_far(block):
         xyz = block.xyz_m.copy()
-        xyz[:7, 1] += 3_000_000.0  # beyond offset + 2147 km at scale 0.001
+        xyz[:7, 1] += push_m
         return xyz
 
     with pytest.raises(OutputError, match=r"7 of 100 points have new y outside"):

@@ -231,6 +231,16 @@ def test_interpolated_positions_lie_within_the_bracketing_samples(traj, fraction
     assert np.all((xyz >= low) & (xyz <= high))
 
 
+def _drifted_pair(t, drift_scale=1.0):
+    """A trajectory and a corrected version of it, decimetres and tenths of a degree apart (times ``t``)."""
+    xyz = np.column_stack([1.5 * t, 8 * np.sin(t / 9), 0.2 * np.sin(t)])
+    rpy = np.column_stack([2 * np.sin(t / 3), 3 * np.cos(t / 5), 40 * np.sin(t / 20)])
+    drift = np.column_stack([0.4 * np.sin(t / 11), 0.3 * np.cos(t / 7), 0.1 * np.sin(t / 5)])
+    drpy = np.column_stack([0.02 * np.sin(t / 4), 0.02 * np.cos(t / 6), 0.3 * np.sin(t / 13)])
+    return Trajectory.from_rpy(t, xyz, rpy), Trajectory.from_rpy(t, xyz + drift_scale * drift,
+                                                                 rpy + drift_scale * drpy)
+
+
 def test_correction_field_matches_exact_reprojection():
     """Linear interpolation of the correction between 200 Hz samples agrees with composing the two
     interpolated poses to well below a micrometre, for decimetre drifts and tenths of a degree."""
@@ -238,12 +248,8 @@ def test_correction_field_matches_exact_reprojection():
 
     rng = np.random.default_rng(11)
     t = np.arange(0.0, 60.0, 0.005)
-    xyz = np.column_stack([1.5 * t, 8 * np.sin(t / 9), 0.2 * np.sin(t)])
-    rpy = np.column_stack([2 * np.sin(t / 3), 3 * np.cos(t / 5), 40 * np.sin(t / 20)])
-    source = Trajectory.from_rpy(t, xyz, rpy)
-    drift = np.column_stack([0.4 * np.sin(t / 11), 0.3 * np.cos(t / 7), 0.1 * np.sin(t / 5)])
-    drpy = np.column_stack([0.02 * np.sin(t / 4), 0.02 * np.cos(t / 6), 0.3 * np.sin(t / 13)])
-    target = Trajectory.from_rpy(t, xyz + drift, rpy + drpy)
+    source, target = _drifted_pair(t)
+    xyz = source.xyz_m
     times = rng.uniform(t[0], t[-1], 20000)
     pos, rot = source.interpolate(times)
     points = pos + rot.apply(rng.normal(0, 25, (20000, 3)))      # scanned up to ~75 m away
@@ -253,3 +259,57 @@ def test_correction_field_matches_exact_reprojection():
     # At the samples themselves the field is the correction exactly.
     at = CorrectionField.between(source, target).apply(xyz[:5] + 1.0, t[:5])
     np.testing.assert_allclose(at, reproject_points(xyz[:5] + 1.0, t[:5], source, target), atol=1e-9)
+
+
+def test_correction_field_does_not_depend_on_the_order_of_the_points():
+    """Sorted times (the interval search starts from the previous point's) and shuffled ones (binary
+    search) give the same bits; uneven sample spacing, the first and last sample included."""
+    from forestslam.pose import CorrectionField
+
+    rng = np.random.default_rng(12)
+    t = np.cumsum(rng.uniform(0.002, 0.008, 3000))
+    field = CorrectionField.between(*_drifted_pair(t))
+    times = np.sort(np.concatenate([rng.uniform(t[0], t[-1], 20000), t]))
+    points = rng.normal(0, 30, (len(times), 3))
+    moved = field.apply(points, times)
+    order = rng.permutation(len(times))
+    np.testing.assert_array_equal(field.apply(points[order], times[order]), moved[order])
+    at_samples = np.isin(times, t)
+    np.testing.assert_allclose(moved[at_samples], reproject_points(points[at_samples], times[at_samples],
+                                                                   *_drifted_pair(t)), atol=1e-9)
+
+
+def test_correction_field_leaves_points_outside_the_span_unchanged():
+    from forestslam.pose import CorrectionField
+
+    t = np.arange(10.0, 20.0, 0.005)
+    field = CorrectionField.between(*_drifted_pair(t))
+    points = np.arange(15.0).reshape(5, 3)
+    times = np.array([9.999, np.nan, 15.0, 20.001, -np.inf])
+    moved = field.apply(points, times)
+    np.testing.assert_array_equal(moved[[0, 1, 3, 4]], points[[0, 1, 3, 4]])
+    assert np.abs(moved[2] - points[2]).max() > 1e-3
+
+
+def test_correction_field_tiny_rotations_use_the_series():
+    """Corrections below 1e-4 rad take the series branch of Rodrigues' formula; still exact to 1e-9 m."""
+    from forestslam.pose import CorrectionField
+
+    rng = np.random.default_rng(13)
+    t = np.arange(0.0, 30.0, 0.005)
+    source, target = _drifted_pair(t, drift_scale=1e-4)
+    field = CorrectionField.between(source, target)
+    assert np.max(np.linalg.norm(field.rotvec, axis=1)) < 1e-4
+    times = rng.uniform(t[0], t[-1], 5000)
+    points = rng.normal(0, 30, (5000, 3))
+    np.testing.assert_allclose(field.apply(points, times), reproject_points(points, times, source, target),
+                               atol=1e-9)
+
+
+def test_correction_field_checks_shapes():
+    from forestslam.pose import CorrectionField
+
+    t = np.arange(0.0, 1.0, 0.005)
+    field = CorrectionField.between(*_drifted_pair(t))
+    with pytest.raises(ValueError, match=r"\(n, 3\) points and \(n,\) times"):
+        field.apply(np.zeros((4, 3)), np.zeros(3))

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import BinaryIO, Callable, Iterator, Mapping
 
 import laspy
+import numba as nb
 import numpy as np
 from laspy.errors import LaspyException
 from laspy.header import GpsTimeType
@@ -395,9 +396,34 @@ def _local_xyz(points: laspy.ScaleAwarePointRecord, header: laspy.LasHeader, ori
     """(n, 3) float64 local coordinates from the stored integers: X · scale + (offset − origin)."""
     xyz = np.empty((len(points), 3), dtype=np.float64)
     shift = np.asarray(header.offsets, dtype=np.float64) - origin_m
-    for i, name in enumerate("XYZ"):
-        xyz[:, i] = points.array[name] * header.scales[i] + shift[i]
+    _scale_counts(_xyz_fields(points), np.asarray(header.scales, dtype=np.float64), shift, xyz)
     return xyz
+
+
+def _xyz_fields(points: laspy.ScaleAwarePointRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Views of the record's X, Y, Z int32 fields: writing into them changes the record."""
+    return points.array["X"], points.array["Y"], points.array["Z"]
+
+
+@nb.njit(cache=True, nogil=True)
+def _scale_counts(counts, scales, shift_m, out):  # pragma: no cover - numba
+    """out[k, i] = counts[i][k] · scales[i] + shift_m[i], one pass over the strided record fields."""
+    for k in range(out.shape[0]):
+        for i in range(3):
+            out[k, i] = counts[i][k] * scales[i] + shift_m[i]
+
+
+@nb.njit(cache=True, nogil=True)
+def _store_counts(xyz_m, shift_m, scales, counts) -> bool:  # pragma: no cover - numba
+    """counts[i][k] = rint((xyz_m[k, i] + shift_m[i]) / scales[i]) as int32, the float operations of
+    :func:`_integers_from_shifted`; False as soon as one is not finite or does not fit int32."""
+    for k in range(xyz_m.shape[0]):
+        for i in range(3):
+            v = np.rint((xyz_m[k, i] + shift_m[i]) / scales[i])
+            if not (v >= _INT32_MIN and v <= _INT32_MAX):  # NaN fails too
+                return False
+            counts[i][k] = np.int32(v)
+    return True
 
 
 def _block(
@@ -800,9 +826,11 @@ def rewrite_xyz(
                     raise ValueError(
                         f"new_xyz returned shape {xyz_new.shape} for a block of shape {block.xyz_m.shape}"
                     )
-                counts = _integers_from_shifted(xyz_new + shift_m, scales, header.offsets, dst, "new ")
-                for i, name in enumerate("XYZ"):
-                    points.array[name] = counts[:, i]
+                # Straight into the record; the numpy path only to name what does not fit (it raises).
+                if not _store_counts(xyz_new, shift_m, scales, _xyz_fields(points)):
+                    counts = _integers_from_shifted(xyz_new + shift_m, scales, header.offsets, dst, "new ")
+                    for i, name in enumerate("XYZ"):
+                        points.array[name] = counts[:, i]
                 _write_record(writer, points, dst)
                 done += len(points)
                 if progress is not None:
