@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable, Iterator, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +32,8 @@ from .stems import StemFits, fit_stems
 __all__ = ["FrontEnd", "detect_stems", "run_frontend", "run_frontend_points"]
 
 logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 #: progress(stage, done, total): stage "ground" or "slices", counts in points.
 Progress = Callable[[str, int, int], None]
@@ -110,7 +112,7 @@ def run_frontend(las_path: str | os.PathLike, config: Config | None = None, traj
     origin = info.default_origin()
 
     def chunks() -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]:
-        for block in iter_point_chunks(las_path, cfg.io.chunk_points, origin_m=origin):
+        for block in _read_ahead(iter_point_chunks(las_path, cfg.io.chunk_points, origin_m=origin)):
             yield block.xyz_m, block.gps_time_s, block.start
 
     return _frontend(chunks, info.point_count, origin, cfg, trajectory, progress,
@@ -181,6 +183,24 @@ def _frontend(chunks: Callable[[], Iterable[tuple]], total: int, origin: NDArray
     logger.info("front-end: %d points, %d stems, %s observations", total, len(stems),
                 "no" if observations is None else len(observations))
     return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice)
+
+
+def _read_ahead(items: Iterable[T]) -> Iterator[T]:
+    """The items of ``items``, each next one produced in a thread while the caller works on this one.
+
+    LAZ decompression releases the GIL, so reading the next chunk overlaps the DTM and slice work on
+    the current one; at most two chunks are in memory. Errors of the reader surface where the item
+    would have been.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    it = iter(items)
+    end = object()
+    with ThreadPoolExecutor(1, thread_name_prefix="forestslam-read") as pool:
+        pending = pool.submit(next, it, end)
+        while (item := pending.result()) is not end:
+            pending = pool.submit(next, it, end)
+            yield item
 
 
 def _recut(points: SlicePoints, model: GroundModel, lo_m: float, hi_m: float) -> SlicePoints:

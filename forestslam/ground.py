@@ -144,31 +144,65 @@ class GroundModel:
 
 
 def _bilinear(grid: Grid, x0: float, y0: float, cell: float, x, y) -> NDArray[np.float64]:
-    """Bilinear interpolation between cell-centre nodes, clamped to the edge nodes."""
+    """Bilinear interpolation between cell-centre nodes, clamped to the edge nodes (NaN where x or y is)."""
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+    out = np.empty(x.shape)
+    _bilinear_kernel(np.ascontiguousarray(grid, dtype=np.float64), float(x0), float(y0), float(cell),
+                     x.ravel(), y.ravel(), out.reshape(-1))
+    return out
+
+
+# In numba: the front-end interpolates every point of the cloud once, and numpy's dozen temporaries
+# per call cost more than the arithmetic.
+@nb.njit(cache=True, nogil=True)
+def _bilinear_kernel(grid, x0, y0, cell, x, y, out):  # pragma: no cover - numba
     ny, nx = grid.shape
-    fx = np.clip((np.asarray(x, dtype=np.float64) - x0) / cell - 0.5, 0.0, max(nx - 1, 0))
-    fy = np.clip((np.asarray(y, dtype=np.float64) - y0) / cell - 0.5, 0.0, max(ny - 1, 0))
-    j = np.minimum(fx.astype(np.int64), max(nx - 2, 0))
-    i = np.minimum(fy.astype(np.int64), max(ny - 2, 0))
-    wx, wy = fx - j, fy - i
-    j1, i1 = np.minimum(j + 1, nx - 1), np.minimum(i + 1, ny - 1)
-    return ((grid[i, j] * (1 - wx) + grid[i, j1] * wx) * (1 - wy)
-            + (grid[i1, j] * (1 - wx) + grid[i1, j1] * wx) * wy)
+    for k in range(x.shape[0]):
+        if not (np.isfinite(x[k]) and np.isfinite(y[k])):
+            out[k] = np.nan
+            continue
+        fx = min(max((x[k] - x0) / cell - 0.5, 0.0), max(nx - 1, 0))
+        fy = min(max((y[k] - y0) / cell - 0.5, 0.0), max(ny - 1, 0))
+        j = min(int(fx), max(nx - 2, 0))
+        i = min(int(fy), max(ny - 2, 0))
+        wx, wy = fx - j, fy - i
+        j1, i1 = min(j + 1, nx - 1), min(i + 1, ny - 1)
+        out[k] = ((grid[i, j] * (1 - wx) + grid[i, j1] * wx) * (1 - wy)
+                  + (grid[i1, j] * (1 - wx) + grid[i1, j1] * wx) * wy)
 
 
 # --- streaming statistics -----------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _keep_lowest(ix, iy, x, y, z, low_x, low_y, low_z, count):  # pragma: no cover - numba
-    """Per seed cell: the lowest point so far (strictly lower wins, so the first of equals stays)."""
-    for k in range(ix.shape[0]):
-        i, j = iy[k], ix[k]
+@nb.njit(cache=True, nogil=True)
+def _cell_range(xyz, cell):  # pragma: no cover - numba
+    """(i_min, i_max, j_min, j_max, n) of the global cells of the finite rows of (n, 3) points (n: their count)."""
+    i_min = j_min = np.iinfo(np.int64).max
+    i_max = j_max = np.iinfo(np.int64).min
+    n = 0
+    for k in range(xyz.shape[0]):
+        if not (np.isfinite(xyz[k, 0]) and np.isfinite(xyz[k, 1]) and np.isfinite(xyz[k, 2])):
+            continue
+        j, i = int(np.floor(xyz[k, 0] / cell)), int(np.floor(xyz[k, 1] / cell))
+        i_min, i_max, j_min, j_max = min(i_min, i), max(i_max, i), min(j_min, j), max(j_max, j)
+        n += 1
+    return i_min, i_max, j_min, j_max, n
+
+
+@nb.njit(cache=True, nogil=True)
+def _keep_lowest(xyz, cell, i0, j0, low_x, low_y, low_z, count):  # pragma: no cover - numba
+    """Per seed cell: the lowest point so far (strictly lower wins, so the first of equals stays);
+    non-finite rows are skipped."""
+    for k in range(xyz.shape[0]):
+        x, y, z = xyz[k, 0], xyz[k, 1], xyz[k, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        i, j = int(np.floor(y / cell)) - i0, int(np.floor(x / cell)) - j0
         count[i, j] += 1
-        if z[k] < low_z[i, j]:
-            low_z[i, j] = z[k]
-            low_x[i, j] = x[k]
-            low_y[i, j] = y[k]
+        if z < low_z[i, j]:
+            low_z[i, j] = z
+            low_x[i, j] = x
+            low_y[i, j] = y
 
 
 class DtmAccumulator:
@@ -198,16 +232,15 @@ class DtmAccumulator:
         xyz_m = np.asarray(xyz_m, dtype=np.float64)
         if xyz_m.ndim != 2 or xyz_m.shape[1] != 3:
             raise ValueError(f"points must have shape (n, 3), got {xyz_m.shape}")
-        xyz_m = xyz_m[np.all(np.isfinite(xyz_m), axis=1)]
-        if len(xyz_m) == 0:
+        xyz_m = np.ascontiguousarray(xyz_m)
+        i_min, i_max, j_min, j_max, n = _cell_range(xyz_m, self.seed_cell_m)
+        if n == 0:
             return
-        gj = np.floor(xyz_m[:, 0] / self.seed_cell_m).astype(np.int64)
-        gi = np.floor(xyz_m[:, 1] / self.seed_cell_m).astype(np.int64)
-        self._ensure(int(gi.min()), int(gi.max()), int(gj.min()), int(gj.max()))
+        self._ensure(i_min, i_max, j_min, j_max)
         low = self._low
-        _keep_lowest(gj - self._j0, gi - self._i0, xyz_m[:, 0], xyz_m[:, 1], xyz_m[:, 2],
-                     low[..., 0], low[..., 1], low[..., 2], self._count)
-        self.points_seen += len(xyz_m)
+        _keep_lowest(xyz_m, self.seed_cell_m, self._i0, self._j0, low[..., 0], low[..., 1], low[..., 2],
+                     self._count)
+        self.points_seen += n
 
     def _ensure(self, i_min: int, i_max: int, j_min: int, j_max: int) -> None:
         """Grow the grid (in steps of whole blocks) until it holds the given global cell range."""
@@ -278,25 +311,10 @@ class DtmRefiner:
         ``height_above_ground_m`` may pass the chunk's heights above the first model, if already known.
         """
         m = self.model
-        xyz_m = np.asarray(xyz_m, dtype=np.float64)
+        xyz_m = np.ascontiguousarray(xyz_m, dtype=np.float64)
         hag = m.height_above_ground(xyz_m) if height_above_ground_m is None else height_above_ground_m
-        ny, nx = m.shape
-        j = np.floor((xyz_m[:, 0] - m.x0_m) / m.cell_m)
-        i = np.floor((xyz_m[:, 1] - m.y0_m) / m.cell_m)
-        band = self.cfg.refine_band_m
-        with np.errstate(invalid="ignore"):
-            keep = (i >= 0) & (i < ny) & (j >= 0) & (j < nx) & (np.abs(hag) <= band)
-        if not keep.any():
-            return
-        i, j, p = i[keep].astype(np.int64), j[keep].astype(np.int64), xyz_m[keep]
-        # Coordinates relative to the node keep the sums well conditioned far from the origin.
-        dx = p[:, 0] - (m.x0_m + (j + 0.5) * m.cell_m)
-        dy = p[:, 1] - (m.y0_m + (i + 0.5) * m.cell_m)
-        z = p[:, 2]
-        k = i * nx + j
-        for row, v in enumerate((None, dx, dy, z, dx * dx, dx * dy, dy * dy, dx * z, dy * z)):
-            self._sums[row] += np.bincount(k, v, minlength=nx * ny).reshape(ny, nx)
-        self.points_used += len(p)
+        self.points_used += _add_moments(xyz_m, np.ascontiguousarray(hag, dtype=np.float64), m.x0_m, m.y0_m,
+                                         m.cell_m, self.cfg.refine_band_m, self._sums)
 
     def finish(self) -> GroundModel:
         """The refined model (same grid as the first)."""
@@ -310,6 +328,35 @@ class DtmRefiner:
                     "3 x 3 cells", self.points_used, 100 * np.isfinite(own).mean(),
                     100 * (np.isfinite(wide) & ~np.isfinite(own)).mean())
         return GroundModel(m.x0_m, m.y0_m, m.cell_m, heights, valid)
+
+
+@nb.njit(cache=True, nogil=True)
+def _add_moments(xyz, hag, x0, y0, cell, band, sums):  # pragma: no cover - numba
+    """Add the moments 1, x, y, z, xx, xy, yy, xz, yz (x, y relative to the node) of the points within
+    ``band`` of the surface to ``sums`` (9, ny, nx) of their node cells; return how many counted."""
+    ny, nx = sums.shape[1], sums.shape[2]
+    used = 0
+    for k in range(xyz.shape[0]):
+        jf = np.floor((xyz[k, 0] - x0) / cell)
+        i_f = np.floor((xyz[k, 1] - y0) / cell)
+        if not (i_f >= 0 and i_f < ny and jf >= 0 and jf < nx and abs(hag[k]) <= band):  # NaN: not kept
+            continue
+        i, j = int(i_f), int(jf)
+        # Coordinates relative to the node keep the sums well conditioned far from the origin.
+        dx = xyz[k, 0] - (x0 + (j + 0.5) * cell)
+        dy = xyz[k, 1] - (y0 + (i + 0.5) * cell)
+        z = xyz[k, 2]
+        sums[0, i, j] += 1.0
+        sums[1, i, j] += dx
+        sums[2, i, j] += dy
+        sums[3, i, j] += z
+        sums[4, i, j] += dx * dx
+        sums[5, i, j] += dx * dy
+        sums[6, i, j] += dy * dy
+        sums[7, i, j] += dx * z
+        sums[8, i, j] += dy * z
+        used += 1
+    return used
 
 
 def _planes_from_moments(sums: NDArray[np.float64], cell: float, half_cells: int, min_points: int) -> Grid:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
@@ -246,19 +247,45 @@ def build_observations(correction_slice: SlicePoints, cfg: ObservationConfig | N
 
 
 def _connected_parts(xy: NDArray[np.float64], eps_m: float) -> list[NDArray[np.int64]]:
-    """Index sets of the points linked by chains of neighbours closer than ``eps_m`` (single linkage)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
+    """Index sets of the points linked by chains of neighbours closer than ``eps_m`` (single linkage),
+    in the order of their first point."""
+    if len(xy) == 0:
+        return []
     pairs = cKDTree(xy).query_pairs(eps_m, output_type="ndarray")
-    if len(pairs) == 0:
-        return [np.arange(len(xy))] if len(xy) == 1 else [np.array([i]) for i in range(len(xy))]
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(xy), len(xy)))
-    n, label = connected_components(graph, directed=False)
-    if n == 1:
+    label = _component_labels(len(xy), pairs.astype(np.int64).reshape(-1, 2))
+    if label.max(initial=0) == 0:
         return [np.arange(len(xy))]
     order = np.argsort(label, kind="stable")
     return np.split(order, np.flatnonzero(np.diff(label[order])) + 1)
+
+
+# Union-find in numba: building a sparse graph for scipy's connected_components cost more than the
+# neighbour search, for thousands of small passes.
+@nb.njit(cache=True, nogil=True)
+def _component_labels(n, pairs):  # pragma: no cover - numba
+    """(n,) component of every node of the graph with edges ``pairs`` (m, 2), numbered by first node."""
+    parent = np.arange(n)
+    for e in range(pairs.shape[0]):
+        a, b = pairs[e, 0], pairs[e, 1]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a != b:
+            parent[max(a, b)] = min(a, b)
+    label = np.full(n, -1)
+    count = 0
+    for i in range(n):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        if label[r] < 0:
+            label[r] = count
+            count += 1
+        label[i] = label[r]
+    return label
 
 
 def _claim(found: list, candidate: int, idx: NDArray[np.int64], fit: CircleFit, pts: SlicePoints,

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
@@ -177,57 +178,113 @@ def fit_circle_geometric(xy_m: Points2, centre_xy_m: NDArray[np.float64], radius
     tilted = height_m is not None
     h = np.asarray(height_m, dtype=np.float64) if tilted else np.zeros(len(xy))
     p = np.concatenate([np.asarray(centre_xy_m, dtype=np.float64) - mean, [radius_m], np.zeros(2 if tilted else 0)])
+    p = _lm_circle(np.ascontiguousarray(d0), np.ascontiguousarray(h), p, tilted,
+                   -1.0 if huber_m is None else float(huber_m), int(iterations), bool(fix_radius))
+    tilt = p[3:5].copy() if tilted else np.zeros(2)
+    return p[:2] + mean, float(abs(p[2])), tilt
 
-    def residuals(q):
-        c = q[:2] + (np.outer(h, q[3:5]) if tilted else 0.0)
-        diff = d0 - c
-        rho = np.maximum(np.hypot(diff[:, 0], diff[:, 1]), 1e-12)
-        return rho - q[2], diff, rho
 
-    def weights(res):
-        if huber_m is None:
-            return np.ones_like(res)
-        a = np.abs(res)
-        return np.where(a <= huber_m, 1.0, huber_m / np.maximum(a, 1e-15))
-
-    def cost(res, w):
-        return float(np.sum(w * res * res))
-
-    res, diff, rho = residuals(p)
-    w = weights(res)
-    lam = 1e-3
-    for _ in range(iterations):
-        u = diff / rho[:, None]
-        cols = [-u[:, 0], -u[:, 1], np.zeros(len(xy)) if fix_radius else -np.ones(len(xy))]
+# The LM loop in numba: thousands of fits of a few hundred points each, where numpy's per-call
+# overhead cost more than the arithmetic (40 % of fit_stems before).
+@nb.njit(cache=True, nogil=True)
+def _lm_residuals(d0, h, q, tilted, huber, res, ux, uy, w):  # pragma: no cover - numba
+    """Residuals, unit directions and Huber weights (1 without ``huber`` > 0) at q; returns the cost."""
+    cost = 0.0
+    for i in range(d0.shape[0]):
+        cx, cy = q[0], q[1]
         if tilted:
-            cols += [-u[:, 0] * h, -u[:, 1] * h]
-        J = np.column_stack(cols)
-        JtW = J.T * w
-        A = JtW @ J
+            cx += h[i] * q[3]
+            cy += h[i] * q[4]
+        dx, dy = d0[i, 0] - cx, d0[i, 1] - cy
+        rho = max(np.hypot(dx, dy), 1e-12)
+        r = rho - q[2]
+        a = abs(r)
+        wi = 1.0 if huber <= 0.0 or a <= huber else huber / max(a, 1e-15)
+        res[i], ux[i], uy[i], w[i] = r, dx / rho, dy / rho, wi
+        cost += wi * r * r
+    return cost
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve_small(a, b):  # pragma: no cover - numba
+    """x with a·x = b by Gaussian elimination with partial pivoting (a, b copied); ok False if singular."""
+    k = b.shape[0]
+    m = a.copy()
+    x = b.copy()
+    for c in range(k):
+        piv = c
+        for r in range(c + 1, k):
+            if abs(m[r, c]) > abs(m[piv, c]):
+                piv = r
+        if m[piv, c] == 0.0:
+            return x, False
+        if piv != c:
+            for j in range(k):
+                m[c, j], m[piv, j] = m[piv, j], m[c, j]
+            x[c], x[piv] = x[piv], x[c]
+        for r in range(c + 1, k):
+            f = m[r, c] / m[c, c]
+            for j in range(c, k):
+                m[r, j] -= f * m[c, j]
+            x[r] -= f * x[c]
+    for c in range(k - 1, -1, -1):
+        acc = x[c]
+        for j in range(c + 1, k):
+            acc -= m[c, j] * x[j]
+        x[c] = acc / m[c, c]
+    return x, True
+
+
+@nb.njit(cache=True, nogil=True)
+def _lm_circle(d0, h, p, tilted, huber, iterations, fix_radius):  # pragma: no cover - numba
+    """Levenberg–Marquardt on the parameters p = (cx, cy, r[, tilt_x, tilt_y]) of centred points d0."""
+    n, k = d0.shape[0], p.shape[0]
+    res, ux, uy, w = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    res_q, ux_q, uy_q, w_q = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    p = p.copy()
+    current = _lm_residuals(d0, h, p, tilted, huber, res, ux, uy, w)
+    lam = 1e-3
+    jrow = np.zeros(k)
+    step = np.zeros(k)
+    for _ in range(iterations):
+        A = np.zeros((k, k))
+        g = np.zeros(k)
+        for i in range(n):
+            jrow[0], jrow[1] = -ux[i], -uy[i]
+            jrow[2] = 0.0 if fix_radius else -1.0
+            if tilted:
+                jrow[3], jrow[4] = -ux[i] * h[i], -uy[i] * h[i]
+            for a in range(k):
+                wa = w[i] * jrow[a]
+                g[a] += wa * res[i]
+                for b in range(k):
+                    A[a, b] += wa * jrow[b]
         if fix_radius:
             A[2, 2] = 1.0  # the radius column is zero: pin it
-        g = JtW @ res
-        current = cost(res, w)
         improved = False
         for _ in range(10):
-            try:
-                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-            except np.linalg.LinAlgError:
+            damped = A.copy()
+            for a in range(k):
+                damped[a, a] += lam * (A[a, a] + 1e-12)
+            step, ok = _solve_small(damped, -g)
+            if not ok:
                 lam *= 10
                 continue
             q = p + step
-            res_q, diff_q, rho_q = residuals(q)
-            w_q = weights(res_q)
-            if cost(res_q, w_q) <= current:
-                p, res, diff, rho, w = q, res_q, diff_q, rho_q, w_q
+            cost_q = _lm_residuals(d0, h, q, tilted, huber, res_q, ux_q, uy_q, w_q)
+            if cost_q <= current:
+                p, current = q, cost_q
+                res, res_q = res_q, res
+                ux, ux_q = ux_q, ux
+                uy, uy_q = uy_q, uy
+                w, w_q = w_q, w
                 lam = max(lam / 10, 1e-9)
                 improved = True
                 break
             lam *= 10
-        if not improved or np.linalg.norm(step) < _STEP_TOLERANCE_M:
+        if not improved or np.sqrt(np.sum(step * step)) < _STEP_TOLERANCE_M:
             break
-    tilt = p[3:5].copy() if tilted else np.zeros(2)
-    return p[:2] + mean, float(abs(p[2])), tilt
+    return p
 
 
 def arc_fraction(xy_m: Points2, centre_xy_m: NDArray[np.float64], bin_deg: float = 10.0) -> float:
@@ -248,18 +305,40 @@ def arc_fraction(xy_m: Points2, centre_xy_m: NDArray[np.float64], bin_deg: float
     return float(np.clip(1.0 - gaps[gaps > np.radians(bin_deg)].sum() / (2 * np.pi), 0.0, 1.0))
 
 
-def _circumcircles(a: Points2, b: Points2, c: Points2) -> tuple[Points2, NDArray[np.float64]]:
-    """Centres (k, 2) and radii (k,) of the circles through point triples (inf for collinear ones)."""
-    ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
-    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
-    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
-        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
-    centre = np.column_stack([ux, uy])
-    r = np.hypot(ax - ux, ay - uy)
-    r[~np.isfinite(r)] = np.inf
-    return centre, r
+@nb.njit(cache=True, nogil=True)
+def _best_hypothesis(d, triples, score_idx, lo, hi, threshold, inside_penalty):  # pragma: no cover - numba
+    """(k, centre, radius) of the triple whose circumcircle (radius in [lo, hi]) has the least MSAC cost
+    on the points ``score_idx`` (k = −1: none in range). A hypothesis stops being scored once its
+    partial cost reaches the best so far: costs are non-negative, so it could not win (the first of
+    equal costs wins, as with argmin)."""
+    best, best_cost = -1, np.inf
+    centre = np.zeros(2)
+    radius = 0.0
+    inside_cost = inside_penalty * threshold * threshold
+    for k in range(triples.shape[0]):
+        ax, ay = d[triples[k, 0], 0], d[triples[k, 0], 1]
+        bx, by = d[triples[k, 1], 0], d[triples[k, 1], 1]
+        cx, cy = d[triples[k, 2], 0], d[triples[k, 2], 1]
+        den = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+        if den == 0.0:
+            continue  # collinear: no circle
+        a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / den
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / den
+        r = np.hypot(ax - ux, ay - uy)
+        if not (r >= lo and r <= hi):  # also drops NaN
+            continue
+        cost = 0.0
+        for m in score_idx:
+            ex, ey = d[m, 0] - ux, d[m, 1] - uy
+            e = np.sqrt(ex * ex + ey * ey) - r  # not hypot: 3x slower, and no overflow to guard against here
+            cost += inside_cost if e < -threshold else min(abs(e), threshold) ** 2
+            if cost >= best_cost:
+                break
+        if cost < best_cost:
+            best, best_cost, radius = k, cost, r
+            centre[0], centre[1] = ux, uy
+    return best, centre, radius
 
 
 def fit_circle(xy_m: Points2, *, threshold_m: float = 0.02, iterations: int = 200,
@@ -296,25 +375,15 @@ def fit_circle(xy_m: Points2, *, threshold_m: float = 0.02, iterations: int = 20
     # 1. RANSAC: circumcircles of random triples, scored (MSAC) on a subset of the points.
     score_idx = rng.choice(n, _RANSAC_SCORE_POINTS, replace=False) if n > _RANSAC_SCORE_POINTS else np.arange(n)
     triples = rng.integers(0, n, size=(iterations, 3))
-    centres, radii = _circumcircles(d[triples[:, 0]], d[triples[:, 1]], d[triples[:, 2]])
-    ok = (radii >= lo) & (radii <= hi)
-    if not ok.any():
-        if n <= 5:
-            return None
-        centre0, r0 = fit_circle_algebraic(d)
-        if not (np.all(np.isfinite(centre0)) and lo <= r0 <= hi):
-            return None
-        centres, radii = centre0[None, :], np.array([r0])
-    else:
-        centres, radii = centres[ok], radii[ok]
-    ds = d[score_idx]
-    res_signed = np.hypot(ds[None, :, 0] - centres[:, None, 0], ds[None, :, 1] - centres[:, None, 1]) - radii[:, None]
     # MSAC cost; points inside the circle cost more than other outliers: a stem is opaque, so a
     # circle drawn through a blob of foliage or shrub returns (points on both sides) scores badly.
-    cost = np.where(res_signed < -threshold_m, _INSIDE_PENALTY * threshold_m ** 2,
-                    np.minimum(np.abs(res_signed), threshold_m) ** 2)
-    best = int(np.argmin(cost.sum(axis=1)))
-    centre, radius = centres[best], float(radii[best])
+    best, centre, radius = _best_hypothesis(d, triples, score_idx, lo, hi, threshold_m, _INSIDE_PENALTY)
+    if best < 0:  # no circumcircle within the radius range
+        if n <= 5:
+            return None
+        centre, radius = fit_circle_algebraic(d)
+        if not (np.all(np.isfinite(centre)) and lo <= radius <= hi):
+            return None
     # 2. Algebraic fit on the consensus, then geometric refinement; inliers re-chosen each round,
     #    with the threshold following the measured noise (bark and scanners differ: 5 mm to 3 cm).
     tilt = np.zeros(2)
@@ -377,18 +446,103 @@ def cluster_xy(xy_m: Points2, eps_m: float, min_samples: int) -> NDArray[np.int6
 
     Each cell counts with its number of points, so ``min_samples`` still counts points; merging points
     2 cm apart changes neighbourhoods by at most a cell diagonal (2.8 cm), small against ``eps_m``.
-    """
-    from sklearn.cluster import DBSCAN
+    Cells are neighbours when their centres lie within ``eps_m``; labels are numbered in the order of
+    each cluster's first core cell (cells sorted by x, then y), as scikit-learn's DBSCAN numbers them.
 
+    >>> cluster_xy(np.array([[0.0, 0.0], [0.05, 0.0], [0.1, 0.0], [5.0, 5.0]]), 0.1, 2).tolist()
+    [0, 0, 0, -1]
+    """
     xy = np.asarray(xy_m, dtype=np.float64)
     if len(xy) == 0:
         return np.empty(0, dtype=np.int64)
     cell = min(_CLUSTER_CELL_M, eps_m / 3)
     keys = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64)
-    cells, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    labels = DBSCAN(eps=eps_m, min_samples=min_samples).fit(
-        (cells + 0.5) * cell, sample_weight=counts).labels_
-    return labels[inverse.ravel()].astype(np.int64)
+    ny = int(keys[:, 1].max()) + 1
+    cells, inverse, counts = np.unique(keys[:, 0] * ny + keys[:, 1], return_inverse=True, return_counts=True)
+    labels = _grid_dbscan(cells // ny, cells % ny, counts.astype(np.float64), eps_m / cell, float(min_samples))
+    return labels[inverse.ravel()]
+
+
+# DBSCAN on the occupied cells in numba: the cells lie on a grid, so a cell's neighbours are found by
+# integer offsets within the sorted cells; scikit-learn's ball queries and per-cell neighbour lists
+# were 60 % of the clustering time.
+@nb.njit(cache=True, nogil=True)
+def _cell_neighbours(i, ix, iy, row_start, reach, out):  # pragma: no cover - numba
+    """Fill ``out`` with the cells whose (ix, iy) lie within ``reach`` cells of cell i; return their count."""
+    n_rows = row_start.shape[0] - 1
+    r = int(np.floor(reach))
+    k = 0
+    for di in range(-r, r + 1):
+        x = ix[i] + di
+        lo_row, hi_row = 0, n_rows  # the row holding x, by bisection over the rows' first cells
+        while lo_row < hi_row:
+            mid = (lo_row + hi_row) // 2
+            if ix[row_start[mid]] < x:
+                lo_row = mid + 1
+            else:
+                hi_row = mid
+        if lo_row == n_rows or ix[row_start[lo_row]] != x:
+            continue
+        half = int(np.floor(np.sqrt(max(reach * reach - di * di, 0.0))))
+        y0 = iy[i] - half
+        lo, hi = row_start[lo_row], row_start[lo_row + 1]
+        while lo < hi:  # first cell of the row at y >= y0
+            mid = (lo + hi) // 2
+            if iy[mid] < y0:
+                lo = mid + 1
+            else:
+                hi = mid
+        end = row_start[lo_row + 1]
+        while lo < end and iy[lo] <= iy[i] + half:
+            out[k] = lo
+            k += 1
+            lo += 1
+    return k
+
+
+@nb.njit(cache=True, nogil=True)
+def _grid_dbscan(ix, iy, weight, reach, min_weight):  # pragma: no cover - numba
+    """DBSCAN labels of grid cells sorted by (ix, iy), weighted, neighbours within ``reach`` cells."""
+    n = ix.shape[0]
+    reach = reach * (1.0 + 1e-9)  # offsets exactly at eps count (DBSCAN: distance <= eps), whatever the rounding
+    starts = [0]
+    for i in range(1, n):
+        if ix[i] != ix[i - 1]:
+            starts.append(i)
+    starts.append(n)
+    row_start = np.array(starts)
+    r = int(np.floor(reach))
+    buf = np.empty((2 * r + 1) ** 2, dtype=np.int64)
+    core = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        k = _cell_neighbours(i, ix, iy, row_start, reach, buf)
+        total = 0.0
+        for m in range(k):
+            total += weight[buf[m]]
+        core[i] = total >= min_weight
+    labels = np.full(n, -1, dtype=np.int64)
+    stack = np.empty(n, dtype=np.int64)
+    label = 0
+    for i in range(n):
+        if labels[i] != -1 or not core[i]:
+            continue
+        labels[i] = label
+        stack[0] = i
+        top = 1
+        while top > 0:  # grow the cluster from its core cells; border cells join the first cluster reaching them
+            top -= 1
+            j = stack[top]
+            if not core[j]:
+                continue
+            k = _cell_neighbours(j, ix, iy, row_start, reach, buf)
+            for m in range(k):
+                v = buf[m]
+                if labels[v] == -1:
+                    labels[v] = label
+                    stack[top] = v
+                    top += 1
+        label += 1
+    return labels
 
 
 # --- stems --------------------------------------------------------------------------------------
