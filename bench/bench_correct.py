@@ -1,18 +1,24 @@
 """Correction benchmark against the simulator's truth (run on demand, not a test).
 
-  .venv/bin/python bench/bench_correct.py [--scenes sparse_pine,sloped_mixed,dense_spruce] [--seed 1]
-                                          [--duration 180] [--config F]
+  .venv/bin/python bench/bench_correct.py [--scenes sparse_pine,sloped_mixed,dense_spruce] [--seeds 1,2]
+                                          [--duration 180] [--config F] [--open-sigma-xy 0.005]
 
 Per scene it simulates a survey, runs `correct` on its files, and prints, before and after:
 - mean absolute stem-position error at 1.3 m (detected stems matched one-to-one to reference, 0.5 m gate);
 - horizontal trajectory RMSE over the stretch where stems are in view (platform inside the plot);
 - radial RMS of double stems' points about their true surface, and the truth cloud's for comparison;
+  "own": the same after moving each tree's true surface by the one horizontal shift that fits its
+  corrected points best, i.e. whether the passes make one sharp circle wherever the block now stands;
+- the absolute error budget: the input's own horizontal error where its GNSS is open (reported
+  1-sigma <= 5 cm: the only absolute information the survey holds), the corrected stand's common
+  offset (mean error inside the plot) and the stem error once the mean stem offset is removed;
 - the largest step of the correction between consecutive 200 Hz samples; constrained fraction; timings.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -37,25 +43,55 @@ def match(det_xy, ref_xy, gate=0.5):
     return r[ok], c[ok]
 
 
-def stem_error(stems_xy, ref_xy, ref_dbh):
+def stem_error(stems_xy, ref_xy, ref_dbh, relative=False):
+    """Mean stem-position error, matched, eligible; ``relative``: after removing the mean offset."""
     big = ref_dbh >= 0.10
     r, c = match(stems_xy, ref_xy[big])
-    err = np.hypot(*(stems_xy[r] - ref_xy[big][c]).T)
+    d = stems_xy[r] - ref_xy[big][c]
+    if relative and len(d):
+        d = d - d.mean(axis=0)
+    err = np.hypot(*d.T)
     return float(err.mean()) if len(err) else float("nan"), len(r), int(big.sum())
+
+
+def radial_rms(stand, tree_of, points, own_shift=False, reach_m=0.15):
+    """RMS distance of stem points from their tree's true surface; ``own_shift``: after moving each
+    tree's points by the horizontal shift (within ``reach_m``) that fits them best: a coarse-to-fine
+    grid, since bark relief and partial arcs make the cost too rough for Gauss-Newton."""
+    p = points.copy()
+    if own_shift:
+        trees, inv = np.unique(tree_of, return_inverse=True)
+        best = np.zeros((len(trees), 2))
+        for step in (reach_m / 3, reach_m / 15, reach_m / 75):
+            offsets = step * np.array([(i, j) for i in range(-3, 4) for j in range(-3, 4)], dtype=float)
+            cost = np.empty((len(offsets), len(trees)))
+            for k, o in enumerate(offsets):
+                q = p.copy()
+                q[:, :2] += (best + o)[inv]
+                cost[k] = np.bincount(inv, stem_surface_residual_m(stand, tree_of, q) ** 2, len(trees))
+            best = best + offsets[np.argmin(cost, axis=0)]
+        p[:, :2] += best[inv]
+    return float(np.sqrt(np.mean(stem_surface_residual_m(stand, tree_of, p) ** 2)))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="sparse_pine,sloped_mixed,dense_spruce")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", default="1", help="comma-separated simulator seeds, one row per scene and seed")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--config", default=None)
+    ap.add_argument("--open-sigma-xy", type=float, default=None, metavar="M",
+                    help="replace the scenes' open-road GNSS 1-sigma (m): the survey's only absolute reference; "
+                         "with the same seed every other error is the same, so this isolates its share")
     args = ap.parse_args()
     cfg = load_config(args.config)
     rows = []
-    for name in args.scenes.split(","):
+    for name, seed in [(n, int(k)) for k in args.seeds.split(",") for n in args.scenes.split(",")]:
         t0 = time.perf_counter()
-        survey = simulate_survey(load_scene(name), args.seed, duration_s=args.duration)
+        scene = load_scene(name)
+        if args.open_sigma_xy is not None:
+            scene = dataclasses.replace(scene, gnss=dataclasses.replace(scene.gnss, open_sigma_xy_m=args.open_sigma_xy))
+        survey = simulate_survey(scene, seed, duration_s=args.duration)
         t_sim = time.perf_counter() - t0
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
@@ -78,6 +114,11 @@ def main() -> None:
         e_in = np.hypot(*(res.input_trajectory.xyz_m - truth_local)[inside, :2].T)
         e_out = np.hypot(*(res.corrected_trajectory.xyz_m - truth_local)[inside, :2].T)
         rmse_in, rmse_out = float(np.sqrt(np.mean(e_in ** 2))), float(np.sqrt(np.mean(e_out ** 2)))
+        block = float(np.hypot(*(res.corrected_trajectory.xyz_m - truth_local)[inside, :2].mean(axis=0)))
+        sig = res.input_trajectory.sigma_xyz_m
+        open_sky = sig[:, 0] <= 0.05 if sig is not None else np.zeros(len(inside), bool)
+        e_open = np.hypot(*(res.input_trajectory.xyz_m - truth_local)[open_sky, :2].T)
+        open_err = float(np.sqrt(np.mean(e_open ** 2))) if open_sky.any() else float("nan")
         # Double stems: radial RMS about the true surface, corrected vs truth-georeferenced.
         passes = stem_passes(survey)
         trees = {}
@@ -89,16 +130,20 @@ def main() -> None:
         nav_local = res.input_trajectory
         p_err_local = survey.xyz_m[idx] - shift
         p_cor = reproject_points(p_err_local, t_pts, nav_local, res.corrected_trajectory) + shift
-        rms = lambda p: float(np.sqrt(np.mean(stem_surface_residual_m(survey.stand, tree_of, p) ** 2)))
-        rms_true, rms_in, rms_cor = rms(survey.true_xyz_m(idx)), rms(survey.xyz_m[idx]), rms(p_cor)
+        p_true = survey.true_xyz_m(idx)
+        rms_true, rms_in, rms_cor = (radial_rms(survey.stand, tree_of, p) for p in (p_true, survey.xyz_m[idx], p_cor))
+        own_true, own_cor = (radial_rms(survey.stand, tree_of, p, own_shift=True) for p in (p_true, p_cor))
         step = float(np.max(np.linalg.norm(np.diff(res.corrected_trajectory.xyz_m - res.input_trajectory.xyz_m,
                                                    axis=0), axis=1)))
         rep = res.report()
-        rows.append(dict(scene=name, points=survey.summary["points"], duration_s=survey.summary["duration_s"],
+        rows.append(dict(scene=name, seed=seed, points=survey.summary["points"], duration_s=survey.summary["duration_s"],
                          stem_err_before_m=before[0], stem_err_after_m=after[0], matched=f"{after[1]}/{after[2]}",
+                         stem_err_relative_after_m=stem_error(res.stems.xy_m, ref_xy, ref_dbh, relative=True)[0],
+                         open_gnss_err_m=open_err, stand_offset_after_m=block,
                          traj_rmse_before_m=rmse_in, traj_rmse_after_m=rmse_out,
                          reduction_pct=100 * (1 - rmse_out / rmse_in),
                          radial_rms_true_m=rms_true, radial_rms_before_m=rms_in, radial_rms_after_m=rms_cor,
+                         radial_rms_own_true_m=own_true, radial_rms_own_after_m=own_cor,
                          max_step_m=step, constrained=rep["constrained_fraction"],
                          landmarks=rep["rounds"][-1]["association"]["landmarks"],
                          sim_s=t_sim, correct_s=t_corr))
