@@ -34,6 +34,7 @@ I64 = NDArray[np.int64]
 Progress = Callable[[str, float, float], None]
 
 CONSTRAINED_WINDOW_S = 5.0  # a pose within this of an associated observation counts as constrained
+OPEN_SKY_SIGMA_M = 0.05  # reported horizontal 1-sigma of a GNSS fix good enough to hold the stand in place
 
 
 @dataclass(frozen=True)
@@ -212,7 +213,37 @@ def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64
                          f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there")
         else:
             lines.append(f"the correction stays within 3x the trajectory's reported 1-sigma (p95 {np.percentile(ratio, 95):.1f}x)")
+        absolute = _absolute_reference(source.time_s, sig, used_times_s)
+        out["absolute_reference"] = absolute
+        lines.append(absolute["summary"])
     out["summary"] = lines
+    return out
+
+
+def _absolute_reference(time_s: F64, sigma_h_m: F64, used_times_s: F64) -> dict:
+    """Where the stand's absolute position comes from. Stems tie the passes to each other, not to the
+    map: the block they form sits where the GNSS puts it, held mostly by the open-sky stretches on
+    either side. Measured on the simulator (bench_correct), the corrected stand's common offset is about
+    the open-sky GNSS's own error, so that is the honest expectation to state."""
+    open_sky = sigma_h_m <= OPEN_SKY_SIGMA_M
+    dt = np.diff(time_s, append=time_s[-1])
+    t0, t1 = (float(used_times_s.min()), float(used_times_s.max())) if len(used_times_s) else (np.inf, -np.inf)
+    before = float(dt[open_sky & (time_s < t0)].sum())
+    after = float(dt[open_sky & (time_s > t1)].sum())
+    stand = (time_s >= t0) & (time_s <= t1)
+    canopy_sigma = float(np.median(sigma_h_m[stand])) if stand.any() else float(np.median(sigma_h_m))
+    out = {"open_sky_sigma_m": OPEN_SKY_SIGMA_M, "open_sky_before_s": round(before, 1),
+           "open_sky_after_s": round(after, 1), "median_sigma_among_stems_m": round(canopy_sigma, 3)}
+    if before + after > 0:
+        best = float(np.median(sigma_h_m[open_sky]))
+        out["summary"] = (f"absolute position: held by {before:.0f} s of open-sky GNSS before the stems and {after:.0f} s "
+                          f"after (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm, median {100 * best:.1f} cm); "
+                          "stems fix the passes to each other, so the stand's absolute error is about that GNSS's")
+    else:
+        out["summary"] = (f"absolute position: no open-sky GNSS (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm) "
+                          f"before or after the stems: the stand rests on GNSS under canopy (median 1-sigma "
+                          f"{canopy_sigma:.2f} m), so expect an absolute offset of that order; start and end the "
+                          "survey in the open")
     return out
 
 

@@ -118,3 +118,23 @@ def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_report
     start, end = v["beyond_3_sigma_stretches_s"][0]
     assert start == pytest.approx(20.0, abs=0.01) and end == pytest.approx(30.0, abs=0.01)
     assert any("exceeds 3x" in line for line in v["summary"])
+    # A 0.1 m 1-sigma throughout: nothing open-sky holds the stand in place, and the verdict says so.
+    assert v["absolute_reference"]["open_sky_before_s"] == 0 and v["absolute_reference"]["open_sky_after_s"] == 0
+    assert any("no open-sky GNSS" in line for line in v["summary"])
+
+
+def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
+    from forestslam.correction import correction_verdict
+    from forestslam.pose import Trajectory
+
+    t = np.arange(0, 100, 0.005)
+    xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
+    rpy = np.zeros((len(t), 3))
+    s = np.where((t < 20) | (t >= 90), 0.02, 0.3)     # open road 0-20 s and 90-100 s, canopy between
+    source = Trajectory.from_rpy(t, xyz, rpy, sigma_xyz_m=np.column_stack([s, s, s]),
+                                 sigma_rpy_deg=np.full((len(t), 3), 0.1))
+    a = correction_verdict(source, source, np.arange(30, 80, 2.0))["absolute_reference"]
+    assert a["open_sky_before_s"] == pytest.approx(20.0, abs=0.01)
+    assert a["open_sky_after_s"] == pytest.approx(10.0, abs=0.01)
+    assert a["median_sigma_among_stems_m"] == pytest.approx(0.3)
+    assert "held by 20 s of open-sky GNSS before the stems and 10 s after" in a["summary"]
