@@ -358,9 +358,6 @@ def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Conf
     sl = fe.dbh_slice
     if sl is None or len(sl) == 0 or sl.gps_time_s is None:
         return fe.stems
-    t0, t1 = source.span_s
-    inside = (sl.gps_time_s >= t0) & (sl.gps_time_s <= t1)
-    xyz = sl.xyz_m.copy()
-    xyz[inside] = CorrectionField.between(source, target).apply(sl.xyz_m[inside], sl.gps_time_s[inside])
+    xyz = CorrectionField.between(source, target).apply(sl.xyz_m, sl.gps_time_s)  # outside the span: unchanged
     moved = SlicePoints(xyz, sl.gps_time_s, fe.ground.height_above_ground(xyz), sl.index)
     return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m)
