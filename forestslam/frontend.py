@@ -1,6 +1,7 @@
 """The front-end, streamed: a cloud in, its DTM, stems (DBH) and stem observations out.
 
-Two passes over the cloud, one chunk in memory at a time (a cloud larger than memory is fine):
+Two passes over the cloud, one chunk in memory at a time (a cloud larger than memory is fine), each
+decompressing only what it uses (x, y, z; then x, y, z and gps_time):
 
 1. ground candidates → first DTM (:class:`~forestslam.ground.DtmAccumulator`);
 2. DTM refinement with every ground point (:class:`~forestslam.ground.DtmRefiner`), and, in the same
@@ -37,6 +38,8 @@ T = TypeVar("T")
 
 #: progress(stage, done, total): stage "ground" or "slices", counts in points.
 Progress = Callable[[str, int, int], None]
+#: chunks(with_time) -> iterable of (xyz_m (n, 3), gps_time_s (n,) or None, start); times None unless with_time.
+Chunks = Callable[[bool], Iterable[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]]
 
 _SLICE_MARGIN_M = 0.1   # slices are gathered this much wider than asked, then cut on the final DTM
 _DBH_MARGIN_M = 0.3     # ... the DBH slice wider still: each stem cuts it again at its own ground
@@ -111,8 +114,10 @@ def run_frontend(las_path: str | os.PathLike, config: Config | None = None, traj
         raise InputFormatError(f"{info.path} holds no points")
     origin = info.default_origin()
 
-    def chunks() -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]:
-        for block in _read_ahead(iter_point_chunks(las_path, cfg.io.chunk_points, origin_m=origin)):
+    def chunks(with_time: bool) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]:
+        # Only the layers asked for are decompressed: x, y, z always, gps_time with_time.
+        blocks = iter_point_chunks(las_path, cfg.io.chunk_points, origin_m=origin, gps_time=with_time)
+        for block in _read_ahead(blocks):
             yield block.xyz_m, block.gps_time_s, block.start
 
     return _frontend(chunks, info.point_count, origin, cfg, trajectory, progress,
@@ -128,21 +133,21 @@ def run_frontend_points(xyz_m: NDArray[np.float64], gps_time_s: NDArray[np.float
     origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
     step = cfg.io.chunk_points
 
-    def chunks():
+    def chunks(with_time: bool):
         for start in range(0, len(xyz_m), step):
-            t = None if gps_time_s is None else gps_time_s[start:start + step]
+            t = None if gps_time_s is None or not with_time else gps_time_s[start:start + step]
             yield xyz_m[start:start + step], t, start
 
     return _frontend(chunks, len(xyz_m), origin, cfg, trajectory, progress, observe and gps_time_s is not None)
 
 
-def _frontend(chunks: Callable[[], Iterable[tuple]], total: int, origin: NDArray[np.float64], cfg: Config,
+def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Config,
               trajectory: Trajectory | None, progress: Progress | None, observe: bool) -> FrontEnd:
     sl = cfg.slices
-    # 1. Ground candidates, streamed.
+    # 1. Ground candidates, streamed (coordinates only).
     acc = DtmAccumulator(cfg.ground)
     done = 0
-    for xyz, _, _ in chunks():
+    for xyz, _, _ in chunks(False):
         acc.add(xyz)
         done += len(xyz)
         if progress is not None:
@@ -151,12 +156,12 @@ def _frontend(chunks: Callable[[], Iterable[tuple]], total: int, origin: NDArray
         first = acc.finish()
     except ValueError as exc:  # no point, or none a ground surface can rest on
         raise InputFormatError(f"no ground surface could be built from the {total:,} points: {exc}") from None
-    # 2. The DTM refined, and the two slices, in one more pass.
+    # 2. The DTM refined, and the two slices (with their times), in one more pass.
     refine = cfg.ground.refine_band_m > 0
     refiner = DtmRefiner(first, cfg.ground) if refine else None
     dbh_parts, corr_parts = [], []
     done = 0
-    for xyz, t, start in chunks():
+    for xyz, t, start in chunks(True):
         hag = first.height_above_ground(xyz)  # once per chunk, for the refinement and both slices
         if refiner is not None:
             refiner.add(xyz, hag)

@@ -293,6 +293,112 @@ def test_rewrite_reports_progress(tmp_path):
     assert done == [1_000, 2_000, 2_500]
 
 
+# --- selective decompression ----------------------------------------------------------------------
+
+BACKENDS = [laspy.LazBackend.Lazrs, laspy.LazBackend.LazrsParallel]
+
+
+def _full_read(path: Path) -> laspy.LasData:
+    """Every dimension decompressed, by laspy alone: the reference for selected reads."""
+    with laspy.open(path, decompression_selection=laspy.DecompressionSelection.all()) as reader:
+        return reader.read()
+
+
+def _same_bytes(a, b) -> bool:
+    """Equal to the bit (random bytes hold NaN floats, which == never matches)."""
+    return np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+def _record_selections(monkeypatch) -> list:
+    """The decompression_selection (None: laspy's default, all) of every file opened for reading from here on."""
+    seen = []
+    real_open = laspy.open
+
+    def spy(*args, **kwargs):
+        if kwargs.get("mode", "r") == "r":
+            seen.append(kwargs.get("decompression_selection"))
+        return real_open(*args, **kwargs)
+
+    monkeypatch.setattr(laspy, "open", spy)
+    return seen
+
+
+@pytest.mark.parametrize("backend", BACKENDS, ids=lambda b: b.name)
+def test_selected_read_gives_the_xyz_and_gps_time_of_a_full_read(tmp_path, monkeypatch, backend):
+    src = _random_source(tmp_path / "pf6.laz", 6, "1.4", "adjusted_standard", n=25_013)
+    full = _full_read(src)
+    monkeypatch.setattr(las, "_laz_backends", lambda: (backend,))
+    seen = _record_selections(monkeypatch)
+
+    blocks = list(iter_point_chunks(src, 10_000, origin_m=ORIGIN_M))
+
+    # The read really skipped layers (else this test would prove nothing) ...
+    Layer = laspy.DecompressionSelection
+    assert seen[-1] == Layer.XY_RETURNS_CHANNEL | Layer.Z | Layer.GPS_TIME
+    with laspy.open(src, laz_backend=backend, decompression_selection=seen[-1]) as reader:
+        skipped = reader.read()
+    assert not _same_bytes(skipped.intensity, full.intensity)  # each chunk's first value, repeated
+    assert len(np.unique(skipped.intensity)) == 1
+    # ... and gave the very same coordinates and times.
+    xyz = np.concatenate([b.xyz_m for b in blocks])
+    expected = np.column_stack([full.X * 0.001, full.Y * 0.001, full.Z * 0.001]) + (full.header.offsets - ORIGIN_M)
+    np.testing.assert_array_equal(xyz, expected)
+    assert _same_bytes(np.concatenate([b.gps_time_s for b in blocks]), full.gps_time)
+
+
+@pytest.mark.parametrize("backend", BACKENDS, ids=lambda b: b.name)
+@pytest.mark.parametrize("pf", [6, 7, 8, 9, 10])
+def test_each_requested_field_is_decompressed(tmp_path, monkeypatch, backend, pf):
+    """Every dimension, asked for alone, equals the full read: the layer table misses none."""
+    src = _random_source(tmp_path / f"pf{pf}.laz", pf, "1.4", "adjusted_standard", n=4_000)
+    full = _full_read(src)
+    monkeypatch.setattr(las, "_laz_backends", lambda: (backend,))
+    for name in full.point_format.dimension_names:
+        block = read_points(src, origin_m=ORIGIN_M, fields=(name,), gps_time=False)
+        assert _same_bytes(block.fields[name], full[name]), name
+
+
+def test_unrequested_fields_are_not_exposed(tmp_path):
+    src = _random_source(tmp_path / "pf6.laz", 6, "1.4", "adjusted_standard", n=5_000)
+
+    block = next(iter_point_chunks(src, 2_000, origin_m=ORIGIN_M, fields=("classification",), gps_time=False))
+    whole = read_points(src, origin_m=ORIGIN_M, gps_time=False)
+
+    assert block.gps_time_s is None and whole.gps_time_s is None  # not zeros from a skipped layer
+    assert set(block.fields) == {"classification"} and whole.fields == {}
+    assert _same_bytes(block.fields["classification"], _full_read(src).classification[:2_000])
+
+
+@pytest.mark.parametrize("pf, version", [(0, "1.2"), (1, "1.2"), (3, "1.2"), (3, "1.4")])
+def test_legacy_point_formats_are_read_whole_under_a_selection(tmp_path, monkeypatch, pf, version):
+    """Formats 0–5 have no layers: the selection is ignored and every dimension still reads right."""
+    src = _random_source(tmp_path / f"pf{pf}.laz", pf, version, "week_seconds", n=7_000)
+    full = _full_read(src)
+    seen = _record_selections(monkeypatch)
+
+    blocks = list(iter_point_chunks(src, 3_000, origin_m=ORIGIN_M, fields=("intensity", "beam")))
+    xyz_only = read_points(src, origin_m=ORIGIN_M, gps_time=False)
+
+    assert seen[-1] is not None and not seen[-1].is_set(laspy.DecompressionSelection.INTENSITY)
+    assert _same_bytes(np.concatenate([b.fields["intensity"] for b in blocks]), full.intensity)
+    assert _same_bytes(np.concatenate([b.fields["beam"] for b in blocks]), full.beam)
+    np.testing.assert_array_equal(np.concatenate([b.xyz_m for b in blocks]), xyz_only.xyz_m)
+    if pf == 0:
+        assert blocks[0].gps_time_s is None
+    else:
+        assert _same_bytes(np.concatenate([b.gps_time_s for b in blocks]), full.gps_time)
+    assert xyz_only.gps_time_s is None
+
+
+def test_rewrite_decompresses_every_field(tmp_path, monkeypatch):
+    """rewrite_xyz copies every byte but X, Y, Z, so it must not skip a layer."""
+    src = _random_source(tmp_path / "src.laz", 6, "1.4", "adjusted_standard", n=3_000)
+    seen = _record_selections(monkeypatch)
+    rewrite_xyz(src, tmp_path / "dst.laz", lambda b: b.xyz_m, origin_m=ORIGIN_M)
+    assert seen == [None]
+    _assert_same_file_content(src, tmp_path / "dst.laz")
+
+
 # --- header facts -------------------------------------------------------------------------------
 
 

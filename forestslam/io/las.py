@@ -18,7 +18,7 @@ import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterator, Mapping
+from typing import BinaryIO, Callable, Collection, Iterable, Iterator, Mapping
 
 import laspy
 import numba as nb
@@ -64,6 +64,26 @@ _VLR_HEADER_BYTES = 54
 _EVLR_HEADER_BYTES = 60
 _ORIGIN_ROUNDING_M = 100.0
 _CHUNKED_LAZ_COMPRESSORS = (2, 3)  # LASzip point-wise chunked (LAS ≤ 1.3) and layered chunked (1.4)
+
+_Layer = laspy.DecompressionSelection
+#: The LAZ 1.4 layer (point formats 6–10) holding each standard dimension. Extra bytes share one layer.
+_LAYER_OF_DIMENSION: dict[str, laspy.DecompressionSelection] = {
+    **dict.fromkeys(("X", "Y", "return_number", "number_of_returns", "scanner_channel"),
+                    _Layer.XY_RETURNS_CHANNEL),
+    "Z": _Layer.Z,
+    "classification": _Layer.CLASSIFICATION,
+    **dict.fromkeys(("synthetic", "key_point", "withheld", "overlap", "scan_direction_flag",
+                     "edge_of_flight_line"), _Layer.FLAGS),
+    "intensity": _Layer.INTENSITY,
+    "scan_angle": _Layer.SCAN_ANGLE,
+    "user_data": _Layer.USER_DATA,
+    "point_source_id": _Layer.POINT_SOURCE_ID,
+    "gps_time": _Layer.GPS_TIME,
+    **dict.fromkeys(("red", "green", "blue"), _Layer.RGB),
+    "nir": _Layer.NIR,
+    **dict.fromkeys(("wavepacket_index", "wavepacket_offset", "wavepacket_size", "return_point_wave_location",
+                     "x_t", "y_t", "z_t"), _Layer.WAVEPACKET),
+}
 
 try:  # lazrs' own error class; the tuple below still catches it as RuntimeError without this import
     from lazrs import LazrsError as _LazrsError
@@ -151,8 +171,9 @@ class PointBlock:
     ----------
     xyz_m : (n, 3) float64 coordinates relative to the local origin (world − origin_m), metres.
     gps_time_s : (n,) float64 GPS time as stored (see :attr:`LasInfo.gps_time_type`), None when the
-        file has no ``gps_time``.
-    fields : further requested dimensions by name, each (n,) (or (n, k) for array extra bytes).
+        file has no ``gps_time`` or it was not asked for (then it was not decompressed either).
+    fields : further requested dimensions by name, each (n,) (or (n, k) for array extra bytes); only
+        these, the dimensions decompressed besides x, y, z and gps_time.
     start : index in the file of the block's first point.
     """
 
@@ -173,8 +194,10 @@ def _open_reader(path: Path, selection: laspy.DecompressionSelection | None = No
                  backends: tuple[laspy.LazBackend, ...] | None = None) -> Iterator[laspy.LasReader]:
     """Open ``path`` with laspy, turning every way it can fail into one InputFormatError.
 
-    ``selection`` limits which LAZ 1.4 layers are decompressed (the others read as zeros); ``backends``
-    replaces the default LAZ backends.
+    ``selection`` limits which LAZ 1.4 layers are decompressed (other files ignore it). A skipped
+    layer's dimensions read as plausible garbage, each LAZ chunk's first value repeated, so only the
+    dimensions it covers may be used (:func:`_decompression_selection`); ``backends`` replaces the
+    default LAZ backends.
     """
     if not path.is_file():
         what = "is a folder, not a file" if path.is_dir() else "does not exist"
@@ -359,6 +382,35 @@ def _check_fields(path: Path, header: laspy.LasHeader, fields: tuple[str, ...]) 
     return fields
 
 
+def _decompression_selection(names: Iterable[str],
+                             extra_names: Collection[str] = ()) -> laspy.DecompressionSelection:
+    """The LAZ 1.4 layers that hold the dimensions ``names`` (X, Y and the return numbers always).
+
+    ``extra_names`` are the file's extra-bytes dimensions; a name of neither kind selects every layer.
+    Only the dimensions of the layers selected may be read: the others hold each chunk's first value.
+
+    >>> sel = _decompression_selection(("X", "Y", "Z", "gps_time"))
+    >>> [sel.is_set(layer) for layer in (_Layer.Z, _Layer.GPS_TIME, _Layer.INTENSITY)]
+    [True, True, False]
+    """
+    selection = laspy.DecompressionSelection.base()
+    for name in names:
+        if name in extra_names:
+            selection |= _Layer.ALL_EXTRA_BYTES
+        elif name in _LAYER_OF_DIMENSION:
+            selection |= _LAYER_OF_DIMENSION[name]
+        else:
+            return laspy.DecompressionSelection.all()
+    return selection
+
+
+def _selection_for(header: laspy.LasHeader, fields: tuple[str, ...],
+                   gps_time: bool) -> laspy.DecompressionSelection:
+    """What a :class:`PointBlock` with ``fields`` (and gps_time when asked) needs decompressed."""
+    names = ("X", "Y", "Z", *(("gps_time",) if gps_time else ()), *fields)
+    return _decompression_selection(names, tuple(header.point_format.extra_dimension_names))
+
+
 def _resolve_origin(header: laspy.LasHeader, origin_m) -> NDArray[np.float64]:
     if origin_m is None:
         return _round_down(np.asarray(header.mins, dtype=np.float64))
@@ -428,9 +480,11 @@ def _store_counts(xyz_m, shift_m, scales, counts) -> bool:  # pragma: no cover -
 
 def _block(
     points: laspy.ScaleAwarePointRecord, header: laspy.LasHeader, origin_m: NDArray[np.float64],
-    fields: tuple[str, ...], start: int,
+    fields: tuple[str, ...], start: int, gps_time: bool,
 ) -> PointBlock:
-    has_time = "gps_time" in points.array.dtype.names
+    """The block of a record, with only x, y, z, ``fields`` and (when ``gps_time``) the times: exactly
+    what :func:`_selection_for` decompressed, so a skipped layer's stale values never leave this module."""
+    has_time = gps_time and "gps_time" in points.array.dtype.names
     # Copies, so a block does not pin the whole structured chunk in memory.
     gps_time_s = np.array(points.array["gps_time"], dtype=np.float64) if has_time else None
     values = {name: np.array(points[name]) for name in fields}
@@ -457,8 +511,13 @@ def iter_point_chunks(
     chunk_points: int,
     origin_m=None,
     fields: tuple[str, ...] = (),
+    *,
+    gps_time: bool = True,
 ) -> Iterator[PointBlock]:
     """Stream a LAS/LAZ file as consecutive blocks of at most ``chunk_points`` points.
+
+    Only what is asked for is decompressed: x, y, z, ``fields`` and, with ``gps_time``, the times
+    (LAZ 1.4 point formats 6–10 store these in separate layers; other files are read whole).
 
     Parameters
     ----------
@@ -466,6 +525,8 @@ def iter_point_chunks(
     chunk_points : maximum points per block; memory stays bounded by it.
     origin_m : (3,) local origin in world metres; default :meth:`LasInfo.default_origin`.
     fields : further dimensions to return in :attr:`PointBlock.fields`, e.g. ``("intensity",)``.
+    gps_time : read ``gps_time`` (when the file stores it); False leaves every block's
+        ``gps_time_s`` None and skips its decompression.
 
     Yields
     ------
@@ -480,19 +541,27 @@ def iter_point_chunks(
     path = Path(path)
     chunk_points = _check_chunk_points(chunk_points)
     # Check the file and the fields now, so a bad call fails here and not at the first next().
+    fields, origin, selection = _plan_read(path, origin_m, fields, gps_time)
+    return _iter_blocks(path, chunk_points, origin, fields, gps_time, selection)
+
+
+def _plan_read(path: Path, origin_m, fields: tuple[str, ...],
+               gps_time: bool) -> tuple[tuple[str, ...], NDArray[np.float64], laspy.DecompressionSelection]:
+    """(fields, origin, selection) of a read, from the header; a bad file or field fails here."""
     with _open_reader(path) as reader:
         fields = _check_fields(path, reader.header, fields)
-        origin = _resolve_origin(reader.header, origin_m)
-    return _iter_blocks(path, chunk_points, origin, fields)
+        return fields, _resolve_origin(reader.header, origin_m), _selection_for(reader.header, fields, gps_time)
 
 
-def _iter_blocks(path: Path, chunk_points: int, origin_m, fields: tuple[str, ...]) -> Iterator[PointBlock]:
-    with _open_reader(path) as reader:
+def _iter_blocks(path: Path, chunk_points: int, origin_m, fields: tuple[str, ...], gps_time: bool,
+                 selection: laspy.DecompressionSelection) -> Iterator[PointBlock]:
+    with _open_reader(path, selection) as reader:
         for start, points in _iter_records(reader, path, chunk_points):
-            yield _block(points, reader.header, origin_m, fields, start)
+            yield _block(points, reader.header, origin_m, fields, start, gps_time)
 
 
-def read_points(path: str | os.PathLike, origin_m=None, fields: tuple[str, ...] = ()) -> PointBlock:
+def read_points(path: str | os.PathLike, origin_m=None, fields: tuple[str, ...] = (), *,
+                gps_time: bool = True) -> PointBlock:
     """Read a whole LAS/LAZ file into one :class:`PointBlock` (see :func:`iter_point_chunks`).
 
     Parameters
@@ -500,6 +569,7 @@ def read_points(path: str | os.PathLike, origin_m=None, fields: tuple[str, ...] 
     path : a ``.las`` or ``.laz`` file.
     origin_m : (3,) local origin in world metres; default :meth:`LasInfo.default_origin`.
     fields : further dimensions to return, e.g. ``("intensity", "classification")``.
+    gps_time : read ``gps_time`` (when the file stores it); False leaves ``gps_time_s`` None.
 
     Returns
     -------
@@ -507,12 +577,10 @@ def read_points(path: str | os.PathLike, origin_m=None, fields: tuple[str, ...] 
         ``start == 0``; ``xyz_m`` (n, 3) relative to ``origin_m``.
     """
     path = Path(path)
-    with _open_reader(path) as reader:
-        header = reader.header
-        fields = _check_fields(path, header, fields)
-        origin = _resolve_origin(header, origin_m)
-        points = _read_chunk(reader, path, header.point_count)
-        return _block(points, header, origin, fields, 0)
+    fields, origin, selection = _plan_read(path, origin_m, fields, gps_time)
+    with _open_reader(path, selection) as reader:
+        points = _read_chunk(reader, path, reader.header.point_count)
+        return _block(points, reader.header, origin, fields, 0, gps_time)
 
 
 # --- writing ------------------------------------------------------------------------------------
@@ -805,7 +873,7 @@ def rewrite_xyz(
     src, dst = Path(src_path), Path(dst_path)
     compress = _check_output_suffix(dst)
     chunk_points = _check_chunk_points(chunk_points)
-    with _open_reader(src) as reader:
+    with _open_reader(src) as reader:  # no selection: every byte but X, Y, Z is copied, so all are decoded
         header = reader.header
         fields = _check_fields(src, header, fields)
         origin = _resolve_origin(header, origin_m)
@@ -820,7 +888,7 @@ def rewrite_xyz(
         done = 0
         with atomic_output(dst, protect=(src,)) as tmp, _open_writer(tmp, header, compress, dst) as writer:
             for start, points in _iter_records(reader, src, chunk_points):
-                block = _block(points, header, origin, fields, start)
+                block = _block(points, header, origin, fields, start, gps_time=True)
                 xyz_new = np.asarray(new_xyz(block), dtype=np.float64)
                 if xyz_new.shape != block.xyz_m.shape:
                     raise ValueError(
@@ -985,8 +1053,7 @@ def scan_points(
     """
     path = Path(path)
     chunk_points = _check_chunk_points(chunk_points)
-    selection = (laspy.DecompressionSelection.XY_RETURNS_CHANNEL | laspy.DecompressionSelection.Z
-                 | laspy.DecompressionSelection.GPS_TIME)
+    selection = _decompression_selection(("X", "Y", "Z", "gps_time"))  # all _ScanAccumulator reads
     exact = read_las_info(path).point_count <= full_scan_max_points
     # Seeking is about twice as fast with the single-threaded decompressor; reading whole, threads win.
     serial = tuple(b for b in _laz_backends() if b == laspy.LazBackend.Lazrs)
