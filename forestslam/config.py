@@ -116,8 +116,8 @@ class ObservationConfig:
 
 @dataclass(frozen=True)
 class AssociationConfig:
-    gates_m: tuple = param((0.8, 0.4, 0.2), "m", "centre gate of each associate-optimize round: loose first, tighter as the trajectory improves")
-    kernels_m: tuple = param((0.5, 0.15, 0.05), "m", "robust kernel of the stem factors in each round (first round: centre factors)")
+    gates_m: tuple = param((0.8, 0.3), "m", "centre gate of each associate-optimize round: loose first, tighter as the trajectory improves")
+    kernels_m: tuple = param((0.5, 0.05), "m", "robust kernel of the stem factors in each round (first round: centre factors)")
     radius_tolerance_m: float = param(0.06, "m", "radii of one tree's observations may differ this much (partial arcs)", 0.0, 2.0)
     radius_tolerance_fraction: float = param(0.3, "1", "... or this fraction of the radius, whichever is larger", 0.0, 5.0)
     ambiguity_ratio: float = param(1.5, "1", "another tree's observation closer than this many times the partner's distance makes an observation ambiguous", 1.0, 100.0)
