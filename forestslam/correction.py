@@ -316,6 +316,12 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     # 0. Inputs, checked before the long stages.
     checked = validate_inputs(survey_path, trajectory_path, cfg)
     info, trajectory = checked.info, checked.trajectory
+    if out_dir is not None:
+        # The corrected cloud is about the input's size: find a full disk now, not after the long stages.
+        from .io.atomic import check_output_folder
+
+        needed = int(1.05 * info.path.stat().st_size + 2 * Path(trajectory_path).stat().st_size) + (10 << 20)
+        check_output_folder(out_dir, needed_bytes=needed)
     timings["validate"] = time.perf_counter() - t0
     # 1-3. Front-end: DTM, slices, stems, one observation per pass over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory,

@@ -138,3 +138,21 @@ def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
     assert a["open_sky_after_s"] == pytest.approx(10.0, abs=0.01)
     assert a["median_sigma_among_stems_m"] == pytest.approx(0.3)
     assert "held by 20 s of open-sky GNSS before the stems and 10 s after" in a["summary"]
+
+
+def test_a_full_disk_is_found_before_the_long_stages(corrected, tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from forestslam.errors import OutputError
+
+    _, _, root, _ = corrected
+    out = tmp_path / "out"
+    out.mkdir()
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10 << 30, 10 << 30, 1 << 20))
+    started = []
+    monkeypatch.setattr("forestslam.frontend.run_frontend", lambda *a, **k: started.append(1))
+    with pytest.raises(OutputError, match="MB free, but the outputs need about"):
+        correct(root / "survey.laz", root / "trajectory.csv", out)
+    assert not started and list(out.iterdir()) == []
