@@ -20,7 +20,7 @@ from .association import associate, consensus_shifts
 from .config import Config, config_to_dict
 from .errors import NothingToCorrectError
 from .frontend import FrontEnd
-from .graph import GraphResult, MotionModel, StemConstraints, optimize
+from .graph import GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
 from .observations import Observations
 from .pose import CorrectionField, Trajectory, inverse_transform_points
 from .stems import StemFits
@@ -259,13 +259,21 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     landmark = np.full(len(obs), -1, np.int64)
     n_rounds = len(a_cfg.gates_m)
     for r, (gate, kernel) in enumerate(zip(a_cfg.gates_m, a_cfg.kernels_m)):
-        centres = _world_centres(att, current)
+        # The first round pulls passes together through circle centres; later ones fit circles.
+        coarse = r == 0
+        # The coarse round finds the drift, smooth over seconds: a thinned chain holds it at a twentieth
+        # of the cost, and every round after it works on every sample again.
+        rate = cfg.graph.coarse_rate_hz
+        thin = coarse and 0 < rate < trajectory.rate_hz
+        chain = trajectory.thinned(rate) if thin else trajectory
+        a = attach_observations(obs, chain) if thin else att
+        centres = _world_centres(a, chain if thin else current)
         xy = centres[:, :2]
         if r == 0:
             # Undo most of the drift first, so the loose first gate finds the right trees in dense stands.
-            xy = xy + consensus_shifts(xy, att.radius_m, 0.5 * (att.t_start_s + att.t_end_s),
-                                       _sigma_xy(trajectory, cfg.graph.default_sigma_xy_m)[att.node], a_cfg)
-        assoc = associate(xy, att.radius_m, att.t_start_s, att.t_end_s, gate, a_cfg)
+            xy = xy + consensus_shifts(xy, a.radius_m, 0.5 * (a.t_start_s + a.t_end_s),
+                                       _sigma_xy(chain, cfg.graph.default_sigma_xy_m)[a.node], a_cfg)
+        assoc = associate(xy, a.radius_m, a.t_start_s, a.t_end_s, gate, a_cfg)
         if assoc.n_landmarks == 0:
             if r == 0:
                 raise NothingToCorrectError(
@@ -275,12 +283,13 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
             logger.warning("round %d: no associations within %.2f m; keeping the previous round", r + 1, gate)
             break
         landmark = assoc.landmark
-        constraints = _constraints(att, landmark, centres)
-        # The first round pulls passes together through circle centres; later ones fit circles.
-        coarse = r == 0
-        result, poses = optimize(trajectory, constraints, cfg.graph, initial_poses=poses, kernel_m=kernel,
-                                 coarse=coarse)
+        constraints = _constraints(a, landmark, centres)
+        result, poses = optimize(chain, constraints, cfg.graph, initial_poses=None if thin else poses,
+                                 kernel_m=kernel, coarse=coarse)
         current = result.trajectory
+        if thin:
+            current = CorrectionField.between(chain, current).apply_to_trajectory(trajectory)
+            poses = gtsam_poses(current)
         rounds.append(RoundReport(gate, kernel, coarse, assoc.counts(), result.stats))
         logger.info("round %d: gate %.2f m, %s, error %.4g -> %.4g", r + 1, gate, assoc.counts(),
                     result.stats["initial_error"], result.stats["final_error"])

@@ -413,6 +413,13 @@ def _add_independent_anchors(gtsam, graph, trajectory: Trajectory, input_poses, 
         graph.add(gtsam.PriorFactorPose3(X(int(a)), input_poses[a], noise))
 
 
+def gtsam_poses(trajectory: Trajectory) -> list:
+    """One gtsam.Pose3 per sample: a warm start for :func:`optimize`."""
+    import gtsam
+
+    return _poses_from_trajectory(gtsam, trajectory)
+
+
 def _poses_from_trajectory(gtsam, trajectory: Trajectory):
     R = trajectory.rotations.as_matrix()
     return [gtsam.Pose3(gtsam.Rot3(R[i]), trajectory.xyz_m[i]) for i in range(len(trajectory))]

@@ -149,6 +149,14 @@ class Trajectory:
         """Same times, origin and sigmas, new poses (e.g. the corrected trajectory)."""
         return Trajectory(self.time_s, xyz_m, quat_xyzw, self.origin_m, self.sigma_xyz_m, self.sigma_rpy_deg)
 
+    def thinned(self, rate_hz: float) -> "Trajectory":
+        """Every k-th sample (and the last), k such that the rate is at most ``rate_hz``; sigmas kept."""
+        step = max(1, int(np.floor(self.rate_hz / rate_hz)))
+        idx = np.unique(np.append(np.arange(0, len(self), step), len(self) - 1))
+        pick = lambda a: None if a is None else a[idx]
+        return Trajectory(self.time_s[idx], self.xyz_m[idx], self.quat_xyzw[idx], self.origin_m,
+                          pick(self.sigma_xyz_m), pick(self.sigma_rpy_deg))
+
     # --- interpolation ------------------------------------------------------------------------
     def interpolate(self, t: Times) -> tuple[Points3, Rotation]:
         """Poses at arbitrary times: linear in position, slerp in rotation.
@@ -244,6 +252,17 @@ class CorrectionField:
             raise ValueError("a correction field needs trajectories around the same local origin")
         rc = target.rotations * source.rotations.inv()
         return cls(source.time_s, rc.as_rotvec(), target.xyz_m - rc.apply(np.array(source.xyz_m)))
+
+    def apply_to_trajectory(self, trajectory: "Trajectory") -> "Trajectory":
+        """T'(t) = C(t)·T(t) for every pose of ``trajectory`` (inside this field's span; times outside keep
+        their pose): a correction found on a thinned trajectory carried to every sample."""
+        t = trajectory.time_s
+        inside = (t >= self.time_s[0]) & (t <= self.time_s[-1])
+        rotvec = np.column_stack([np.interp(t, self.time_s, self.rotvec[:, k]) for k in range(3)])
+        rotvec[~inside] = 0.0
+        xyz = self.apply(trajectory.xyz_m, t)
+        quat = (Rotation.from_rotvec(rotvec) * trajectory.rotations).as_quat()
+        return trajectory.with_poses(xyz, quat)
 
     def apply(self, points: Points3, times_s: Times) -> Points3:
         """p' = C(t)·p for points georeferenced with the source trajectory.

@@ -313,3 +313,25 @@ def test_correction_field_checks_shapes():
     field = CorrectionField.between(*_drifted_pair(t))
     with pytest.raises(ValueError, match=r"\(n, 3\) points and \(n,\) times"):
         field.apply(np.zeros((4, 3)), np.zeros(3))
+
+
+def test_a_correction_found_on_a_thinned_trajectory_carries_to_every_sample():
+    """What the coarse round relies on: the correction of a 10 Hz copy, applied to the 200 Hz poses,
+    gives the corrected 200 Hz poses (exactly at the kept samples, to well under a millimetre between)."""
+    from forestslam.pose import CorrectionField
+
+    t = np.arange(0.0, 60.0, 0.005)
+    sigma = np.column_stack([0.1 + 0.001 * t] * 3)
+    source, target = _drifted_pair(t)
+    source = Trajectory(source.time_s, source.xyz_m, source.quat_xyzw, sigma_xyz_m=sigma)
+    thin = source.thinned(10.0)
+    assert len(thin) == 601 and thin.time_s[-1] == t[-1]  # every 20th sample and the last and thin.rate_hz == pytest.approx(10.0, rel=0.05)
+    np.testing.assert_array_equal(thin.sigma_xyz_m, sigma[np.searchsorted(t, thin.time_s)])
+    kept = np.searchsorted(t, thin.time_s)
+    thin_target = Trajectory(thin.time_s, target.xyz_m[kept], target.quat_xyzw[kept])
+    carried = CorrectionField.between(thin, thin_target).apply_to_trajectory(source)
+    np.testing.assert_allclose(carried.xyz_m[kept], target.xyz_m[kept], atol=1e-9)
+    assert np.abs(carried.xyz_m - target.xyz_m).max() < 1e-3
+    angle = (carried.rotations * target.rotations.inv()).magnitude()
+    assert np.degrees(angle).max() < 1e-3
+    np.testing.assert_array_equal(carried.sigma_xyz_m, sigma)
