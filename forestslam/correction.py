@@ -375,4 +375,4 @@ def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Conf
         return fe.stems
     xyz = CorrectionField.between(source, target).apply(sl.xyz_m, sl.gps_time_s)  # outside the span: unchanged
     moved = SlicePoints(xyz, sl.gps_time_s, fe.ground.height_above_ground(xyz), sl.index)
-    return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m)
+    return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=fe.dbh_surface_mask)

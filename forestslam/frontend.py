@@ -28,7 +28,7 @@ from .errors import InputFormatError
 from .ground import DtmAccumulator, DtmRefiner, GroundModel, SlicePoints, extract_slice
 from .observations import Observations, build_observations
 from .pose import Trajectory
-from .stems import StemFits, fit_stems
+from .stems import StemFits, fit_stems, stem_surface_mask
 
 __all__ = ["FrontEnd", "detect_stems", "run_frontend", "run_frontend_points"]
 
@@ -60,6 +60,7 @@ class FrontEnd:
     dbh_slice_points, correction_slice_points : points in the two slices.
     dbh_slice : the breast-height slice itself (gathered 0.3 m wider on both sides; heights above the
         final DTM), e.g. to refit the stems after a trajectory correction moved its points.
+    dbh_surface_mask : (dbh_slice_points,) its stem-surface points, for such a refit.
     """
 
     ground: GroundModel
@@ -70,6 +71,7 @@ class FrontEnd:
     dbh_slice_points: int
     correction_slice_points: int
     dbh_slice: SlicePoints | None = None
+    dbh_surface_mask: NDArray[np.bool_] | None = None
 
 
 def detect_stems(las_path: str | os.PathLike, config: Config | None = None,
@@ -177,7 +179,9 @@ def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Conf
     dbh_slice = _recut(SlicePoints.concatenate(dbh_parts), ground, sl.dbh_min_m - _DBH_MARGIN_M,
                        sl.dbh_max_m + _DBH_MARGIN_M)
     # 3. Stems and DBH at 1.3 m.
-    stems = fit_stems(dbh_slice, ground, cfg.stems, sl, origin_m=origin, gap_s=cfg.observations.gap_s)
+    surface = stem_surface_mask(dbh_slice.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
+    stems = fit_stems(dbh_slice, ground, cfg.stems, sl, origin_m=origin, gap_s=cfg.observations.gap_s,
+                      surface_mask=surface)
     # 4. One observation per pass over each stem, in the correction slice.
     observations, n_corr = None, 0
     if observe:
@@ -187,7 +191,7 @@ def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Conf
                                           slice_middle_m=(sl.correction_min_m + sl.correction_max_m) / 2)
     logger.info("front-end: %d points, %d stems, %s observations", total, len(stems),
                 "no" if observations is None else len(observations))
-    return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice)
+    return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice, surface)
 
 
 def _read_ahead(items: Iterable[T]) -> Iterator[T]:

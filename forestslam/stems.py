@@ -611,7 +611,8 @@ class StemFits:
 
 
 def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None = None,
-              slices: SliceConfig | None = None, origin_m=None, gap_s: float = 1.0) -> StemFits:
+              slices: SliceConfig | None = None, origin_m=None, gap_s: float = 1.0,
+              surface_mask: NDArray[np.bool_] | None = None) -> StemFits:
     """Stems and their DBH from the points of the breast-height slice.
 
     Parameters
@@ -623,6 +624,9 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
     slices : slice heights; defaults when None.
     origin_m : (3,) local origin of the points in world metres, stored in the result.
     gap_s : pauses in gps_time longer than this separate passes (for the ``PASSES_DISAGREE`` flag).
+    surface_mask : (n,) the slice's stem-surface points (:func:`stem_surface_mask`) when already known,
+        e.g. from the same slice before a trajectory correction moved it: normals are local to a pass,
+        and a pass moves rigidly.
 
     Returns
     -------
@@ -636,7 +640,10 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
     if len(dbh_slice) < cfg.min_points:
         return StemFits.empty(origin)
     # 1. Stem surface only, 2. clusters in x, y.
-    surface = stem_surface_mask(dbh_slice.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
+    surface = (stem_surface_mask(dbh_slice.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
+               if surface_mask is None else np.asarray(surface_mask, dtype=bool))
+    if len(surface) != len(dbh_slice):
+        raise ValueError(f"surface_mask has {len(surface)} entries for a slice of {len(dbh_slice)} points")
     pts = dbh_slice.subset(surface)
     # Every slice point, filtered or not, counts when looking inside a circle: shrubs and foliage
     # put returns inside the circles drawn through their edges, opaque stems do not.
