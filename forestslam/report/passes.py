@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..observations import split_by_time_gaps
-from ..pose import Trajectory, reproject_points
+from ..pose import CorrectionField, Trajectory
 from ..stems import StemFits, fit_circle_geometric
 
 F64 = NDArray[np.float64]
@@ -169,10 +169,8 @@ def report_data(slice_xyz_m: F64, slice_gps_time_s: F64, input_trajectory: Traje
     if len(xyz) == 0 or len(stems_after) == 0:
         return empty
     # The slice after the correction, as the corrected cloud has it (points outside the span stay).
-    t0, t1 = input_trajectory.span_s
-    inside = (times >= t0) & (times <= t1)
-    after = xyz.copy()
-    after[inside] = reproject_points(xyz[inside], times[inside], input_trajectory, corrected_trajectory)
+    t0 = input_trajectory.span_s[0]
+    after = CorrectionField.between(input_trajectory, corrected_trajectory).apply(xyz, times)
     tree = cKDTree(after[:, :2])
     rows = []
     for s in range(len(stems_after)):
