@@ -252,8 +252,13 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     """Associate, optimise, re-associate with tighter gates, as many rounds as ``association.gates_m``."""
     att = attach_observations(obs, trajectory)
     a_cfg = cfg.association
+    # The drift is smooth over seconds: every round is solved first on the trajectory thinned to
+    # graph.coarse_rate_hz (a twentieth of the cost) and its correction carried to every sample; the
+    # last round then solves every sample from there, in a step or two instead of four or more.
+    rate = cfg.graph.coarse_rate_hz
+    thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
+    att_thin = attach_observations(obs, thin_chain) if thin_chain is not None else None
     current = trajectory
-    poses = None
     rounds: list[RoundReport] = []
     result: GraphResult | None = None
     landmark = np.full(len(obs), -1, np.int64)
@@ -261,19 +266,13 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     for r, (gate, kernel) in enumerate(zip(a_cfg.gates_m, a_cfg.kernels_m)):
         # The first round pulls passes together through circle centres; later ones fit circles.
         coarse = r == 0
-        # The coarse round finds the drift, smooth over seconds: a thinned chain holds it at a twentieth
-        # of the cost, and every round after it works on every sample again.
-        rate = cfg.graph.coarse_rate_hz
-        thin = coarse and 0 < rate < trajectory.rate_hz
-        chain = trajectory.thinned(rate) if thin else trajectory
-        a = attach_observations(obs, chain) if thin else att
-        centres = _world_centres(a, chain if thin else current)
+        centres = _world_centres(att, current)
         xy = centres[:, :2]
         if r == 0:
             # Undo most of the drift first, so the loose first gate finds the right trees in dense stands.
-            xy = xy + consensus_shifts(xy, a.radius_m, 0.5 * (a.t_start_s + a.t_end_s),
-                                       _sigma_xy(chain, cfg.graph.default_sigma_xy_m)[a.node], a_cfg)
-        assoc = associate(xy, a.radius_m, a.t_start_s, a.t_end_s, gate, a_cfg)
+            xy = xy + consensus_shifts(xy, att.radius_m, 0.5 * (att.t_start_s + att.t_end_s),
+                                       _sigma_xy(trajectory, cfg.graph.default_sigma_xy_m)[att.node], a_cfg)
+        assoc = associate(xy, att.radius_m, att.t_start_s, att.t_end_s, gate, a_cfg)
         if assoc.n_landmarks == 0:
             if r == 0:
                 raise NothingToCorrectError(
@@ -283,13 +282,22 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
             logger.warning("round %d: no associations within %.2f m; keeping the previous round", r + 1, gate)
             break
         landmark = assoc.landmark
-        constraints = _constraints(a, landmark, centres)
-        result, poses = optimize(chain, constraints, cfg.graph, initial_poses=None if thin else poses,
+        warm: dict | None = None
+        if thin_chain is not None:
+            thin_now = current.thinned(rate)  # the same samples as thin_chain
+            result, _ = optimize(thin_chain, _constraints(att_thin, landmark, _world_centres(att_thin, thin_now)),
+                                 cfg.graph, initial_poses=None if r == 0 else gtsam_poses(thin_now),
                                  kernel_m=kernel, coarse=coarse)
-        current = result.trajectory
-        if thin:
-            current = CorrectionField.between(chain, current).apply_to_trajectory(trajectory)
-            poses = gtsam_poses(current)
+            current = CorrectionField.between(thin_chain, result.trajectory).apply_to_trajectory(trajectory)
+            warm = result.stats
+        if thin_chain is None or (r == n_rounds - 1 and not coarse):
+            result, _ = optimize(trajectory, _constraints(att, landmark, _world_centres(att, current)), cfg.graph,
+                                 initial_poses=None if r == 0 else gtsam_poses(current), kernel_m=kernel,
+                                 coarse=coarse)
+            current = result.trajectory
+            if warm is not None:
+                result = dataclasses.replace(result, stats={**result.stats, "thinned_start": {
+                    k: warm[k] for k in ("poses", "relinearisations", "build_s", "solve_s")}})
         rounds.append(RoundReport(gate, kernel, coarse, assoc.counts(), result.stats))
         logger.info("round %d: gate %.2f m, %s, error %.4g -> %.4g", r + 1, gate, assoc.counts(),
                     result.stats["initial_error"], result.stats["final_error"])

@@ -568,18 +568,20 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
             params_lm.setOrdering(ordering)
 
         def solve(graph=graph, values=values):
-            start_error = graph.error(values)
+            # The optimizers know the error before and after: no extra pass over ~10^5 factors for it.
             if cfg.solver == "gauss_newton":
                 opt = gtsam.GaussNewtonOptimizer(graph, values, params_gn)
+                start_error = opt.error()
                 out = opt.optimize()
-                if graph.error(out) <= start_error:
-                    return out, opt.iterations()
+                if opt.error() <= start_error:
+                    return out, opt.iterations(), opt.error()
             opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params_lm)
-            return opt.optimize(), opt.iterations()
+            out = opt.optimize()
+            return out, opt.iterations(), opt.error()
 
-        values, iterations = _run_with_big_stack(solve)
+        values, iterations, final_error = _run_with_big_stack(solve)
         inner += int(iterations)
-        final_error = float(graph.error(values))
+        final_error = float(final_error)
         if not np.isfinite(final_error):
             raise OptimizationError(f"the optimization diverged (error {final_error}); "
                                     "check the trajectory's 1-sigma columns and the [graph] section")
