@@ -166,7 +166,7 @@ class GraphConfig:
     max_points_per_observation: int = param(30, "points", "an observation weighs at most this many independent points", 1, 100000)
     observation_kernel_m: float = param(0.05, "m", "Cauchy kernel over a whole observation: RMS residual beyond which it loses weight (last round)", 0.001, 10.0)
     centre_sigma_m: float = param(0.03, "m", "1-sigma of an observation's own circle centre (coarse round)", 0.001, 10.0)
-    coarse_rate_hz: float = param(10.0, "Hz", "the coarse first round solves the trajectory thinned to this rate (its correction, smooth over seconds, is then carried to every sample); 0: every sample", 0.0, 10000.0)
+    coarse_rate_hz: float = param(10.0, "Hz", "every round is solved first on the trajectory thinned to this rate (its correction, smooth over seconds, carried to every sample), the last one then on every sample; 0: every sample throughout", 0.0, 10000.0)
     radius_prior_sigma_m: float = param(0.03, "m", "prior 1-sigma of a stem's radius about its observations' circle fits", 0.001, 10.0)
     lean_prior_sigma: float = param(0.05, "m/m", "prior 1-sigma of stem lean (tan of the angle)", 0.001, 10.0)
     max_iterations: int = param(8, "1", "relinearisations of the stem terms per round, each a Levenberg-Marquardt solve", 1, 1000)

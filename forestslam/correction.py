@@ -254,7 +254,7 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     a_cfg = cfg.association
     # The drift is smooth over seconds: every round is solved first on the trajectory thinned to
     # graph.coarse_rate_hz (a twentieth of the cost) and its correction carried to every sample; the
-    # last round then solves every sample from there, in a step or two instead of four or more.
+    # last round then solves every sample from there (measured: 3 full-rate steps instead of 2 + 4).
     rate = cfg.graph.coarse_rate_hz
     thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
     att_thin = attach_observations(obs, thin_chain) if thin_chain is not None else None
