@@ -156,3 +156,17 @@ def test_a_full_disk_is_found_before_the_long_stages(corrected, tmp_path, monkey
     with pytest.raises(OutputError, match="MB free, but the outputs need about"):
         correct(root / "survey.laz", root / "trajectory.csv", out)
     assert not started and list(out.iterdir()) == []
+
+
+def test_the_thinned_rounds_find_the_same_correction_as_every_sample(corrected):
+    """graph.coarse_rate_hz solves the rounds on a 10 Hz chain first: the final trajectory must be the one
+    a solve on every 200 Hz sample throughout finds."""
+    from forestslam.config import Config, GraphConfig
+
+    _, result, root, _ = corrected
+    every = Config(graph=GraphConfig(coarse_rate_hz=0.0))
+    full = correct(root / "survey.laz", root / "trajectory.csv", None, every)
+    assert result.report()["rounds"][0]["graph"]["poses"] < len(result.corrected_trajectory) / 10
+    assert full.report()["rounds"][0]["graph"]["poses"] == len(full.corrected_trajectory)
+    d = np.linalg.norm(full.corrected_trajectory.xyz_m - result.corrected_trajectory.xyz_m, axis=1)
+    assert d.max() < 1e-4  # measured: 9 µm
