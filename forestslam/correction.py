@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -355,22 +356,79 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     be = run_backend(obs, trajectory, cfg, progress)
     timings["backend"] = time.perf_counter() - t1
     corrected = be.trajectory
-    # 6. Stems in the corrected cloud: the DBH slice moved with the correction, fitted again.
-    t2 = time.perf_counter()
-    stems = _stems_after(fe, trajectory, corrected, cfg)
-    timings["stems_corrected"] = time.perf_counter() - t2
-    result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, input_checks=checked.to_dict())
+    checks = checked.to_dict()
     if out_dir is None:
+        # 6. Stems in the corrected cloud: the DBH slice moved with the correction, fitted again.
+        stems, timings["stems_corrected"] = _timed(_stems_after, fe, trajectory, corrected, cfg)
         timings["total"] = time.perf_counter() - t0
-        return result
-    # 7. Outputs: the cloud streamed through p' = T'(t)·T(t)⁻¹·p, then the tables and the report.
-    from .outputs import write_correction_outputs
+        return CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, input_checks=checks)
+    # 6-7. The cloud streamed through p' = T'(t)·T(t)⁻¹·p while the stems are refitted beside it, then
+    #      the tables and the report.
+    from .outputs import write_corrected_cloud, write_correction_outputs
 
     t3 = time.perf_counter()
-    result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir), progress)
+    with _beside(_stems_after, fe, trajectory, corrected, cfg) as refit:
+        reprojection = write_corrected_cloud(survey_path, Path(out_dir), trajectory, corrected, cfg.io.chunk_points,
+                                             progress, fe.points)
+        stems, timings["stems_corrected"] = refit()
+    result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, reprojection=reprojection,
+                              input_checks=checks)
+    result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir))
     timings["write"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
     return result
+
+
+def _timed(fn: Callable, *args):
+    """(fn(*args), seconds it took)."""
+    start = time.perf_counter()
+    value = fn(*args)
+    return value, time.perf_counter() - start
+
+
+@contextmanager
+def _beside(fn: Callable, *args):
+    """Run ``fn(*args)`` in a forked process while the caller goes on; yields a call that waits for it and
+    returns (value, seconds). lazrs holds the GIL while it (de)compresses, so a thread could not run beside
+    a LAZ rewrite (30 M points: refit + rewrite 19.9 s in turn, 17.1 s side by side). Where fork is not
+    available, or this process may not have children (a Dask worker is a daemon), the call simply runs
+    ``fn`` then. The process is killed if the caller fails first."""
+    import multiprocessing as mp
+
+    if "fork" not in mp.get_all_start_methods() or mp.current_process().daemon:
+        yield lambda: _timed(fn, *args)
+        return
+    ctx = mp.get_context("fork")
+    receive, send = ctx.Pipe(duplex=False)
+
+    def child() -> None:
+        logging.disable(logging.CRITICAL)  # a handler's lock may have been held by another thread at fork
+        try:
+            send.send(("ok", _timed(fn, *args)))
+        except BaseException as exc:  # noqa: BLE001 - handed to the parent as it is
+            send.send(("error", exc))
+
+    process = ctx.Process(target=child, daemon=True)
+    process.start()
+    send.close()
+
+    def wait():
+        try:
+            kind, payload = receive.recv()
+        except EOFError:
+            raise RuntimeError(f"the stem refit process ended without a result (exit code {process.exitcode})") from None
+        process.join()
+        if kind == "error":
+            raise payload
+        return payload
+
+    try:
+        yield wait
+    finally:
+        receive.close()
+        if process.is_alive():
+            process.kill()
+            process.join()
 
 
 def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config) -> StemFits:

@@ -32,11 +32,23 @@ def _inputs_record(survey_path: Path, trajectory_path: Path) -> dict:
             "survey_extent_m": {"min": info.mins, "max": info.maxs}, "epsg": epsg_from_wkt(info.crs_wkt)}
 
 
-def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path,
-                             progress: Callable[[str, float, float], None] | None = None):
-    """Write every output of :func:`forestslam.correction.correct`; the report goes last.
+def write_corrected_cloud(survey_path: str | Path, out_dir: Path, source: Trajectory, target: Trajectory,
+                          chunk_points: int, progress: Callable[[str, float, float], None] | None = None,
+                          total_points: int = 0) -> dict:
+    """``corrected.laz``: the survey streamed through p' = T'(t)·T(t)⁻¹·p; returns the reprojection record."""
+    def on_chunk(done: int) -> None:
+        if progress is not None:
+            progress("reproject", done, total_points)
 
-    Besides the cloud, trajectory, stems and config: ``stems_input.csv`` (the stems of the uncorrected
+    return reproject_cloud(survey_path, out_dir / "corrected.laz", source, target, chunk_points=chunk_points,
+                           progress=on_chunk)
+
+
+def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path):
+    """Every output of :func:`forestslam.correction.correct` but the cloud (:func:`write_corrected_cloud`,
+    recorded in ``result.reprojection``); the report goes last.
+
+    Besides the trajectory, stems and config: ``stems_input.csv`` (the stems of the uncorrected
     cloud) and ``report_data.npz`` (double stems' slice points before and after, a few hundred kB), so
     ``forestslam report`` can measure the run against a reference from this folder and the inputs alone.
     """
@@ -45,15 +57,6 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
 
     inputs = (Path(survey_path), Path(trajectory_path))
     paths = {name: out_dir / name for name in OUTPUT_FILES}
-    total = result.frontend.points
-
-    def on_chunk(done: int) -> None:
-        if progress is not None:
-            progress("reproject", done, total)
-
-    reprojection = reproject_cloud(survey_path, paths["corrected.laz"], result.input_trajectory,
-                                   result.corrected_trajectory, chunk_points=result.config.io.chunk_points,
-                                   progress=on_chunk)
     # The corrected trajectory keeps the input's timestamps (undo the configured time offset).
     c = result.corrected_trajectory
     offset = result.config.io.time_offset_s
@@ -70,7 +73,6 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
                        gap_s=result.config.observations.gap_s)
     write_report_data(paths["report_data.npz"], data, protect=inputs)
     write_text(paths["config.toml"], config_to_toml(result.config), protect=inputs)
-    result = dataclasses.replace(result, reprojection=reprojection,
-                                 outputs={k: str(v) for k, v in paths.items()})
+    result = dataclasses.replace(result, outputs={k: str(v) for k, v in paths.items()})
     write_json(paths["report.json"], {**result.report(), "inputs": _inputs_record(*inputs)})
     return result

@@ -170,3 +170,33 @@ def test_the_thinned_rounds_find_the_same_correction_as_every_sample(corrected):
     assert full.report()["rounds"][0]["graph"]["poses"] == len(full.corrected_trajectory)
     d = np.linalg.norm(full.corrected_trajectory.xyz_m - result.corrected_trajectory.xyz_m, axis=1)
     assert d.max() < 1e-4  # measured: 9 µm
+
+
+def _fails(message):
+    raise ValueError(message)
+
+
+def test_work_beside_the_cloud_rewrite_returns_its_value_or_its_error():
+    import os
+
+    from forestslam.correction import _beside
+
+    with _beside(os.getpid) as wait:
+        pid, seconds = wait()
+    assert pid != os.getpid() and seconds >= 0          # it ran in another process
+    with pytest.raises(ValueError, match="bad slice"):
+        with _beside(_fails, "bad slice") as wait:
+            wait()
+
+
+def test_work_beside_is_stopped_when_the_caller_fails_first():
+    import time
+
+    from forestslam.correction import _beside
+
+    with pytest.raises(KeyboardInterrupt):
+        with _beside(time.sleep, 30) as wait:
+            raise KeyboardInterrupt
+    # Nothing of it is left running (the context kills and reaps it).
+    import multiprocessing as mp
+    assert not [p for p in mp.active_children() if p.is_alive()]
