@@ -203,7 +203,7 @@ def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64
     if free:
         lines.append(f"{len(free)} stretch(es) of 10 s or more without such stems, e.g. {free[0][0]}-{free[0][1]} s")
     if source.sigma_xyz_m is not None:
-        sig = np.maximum(np.hypot(*source.sigma_xyz_m[:, :2].T) / np.sqrt(2), 1e-3)
+        sig = np.maximum(_sigma_xy(source, 0.0), 1e-3)
         ratio = dh / sig
         beyond = _stretches(ratio > 3.0, source.time_s, 0.5)
         out.update(correction_over_sigma={"p95": round(float(np.percentile(ratio, 95)), 2),

@@ -197,9 +197,9 @@ def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Conf
 def _read_ahead(items: Iterable[T]) -> Iterator[T]:
     """The items of ``items``, each next one produced in a thread while the caller works on this one.
 
-    LAZ decompression releases the GIL, so reading the next chunk overlaps the DTM and slice work on
-    the current one; at most two chunks are in memory. Errors of the reader surface where the item
-    would have been.
+    lazrs holds the GIL while it decompresses (measured), so what overlaps the next chunk's read is the
+    GIL-free part of the work on this one (the numba kernels of the DTM and the slices); at most two
+    chunks are in memory. Errors of the reader surface where the item would have been.
     """
     from concurrent.futures import ThreadPoolExecutor
 
