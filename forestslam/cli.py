@@ -1,12 +1,15 @@
 """Command line: translate arguments, call the API, print a summary. Errors are caught once, here.
 
 Exit codes: 0 success, 1 internal error (a bug: run with --verbose and report it), 2 bad input,
-configuration or output location, 3 nothing to correct, 4 some surveys of a batch failed, 130 interrupted.
+configuration or output location, 3 nothing to correct, 4 some surveys of a batch failed, 130 interrupted
+(Ctrl-C), 143 terminated (SIGTERM, e.g. a job scheduler's time limit). An interrupted or terminated run
+removes its partial files.
 """
 
 from __future__ import annotations
 
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Optional
@@ -26,7 +29,7 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-_state = {"verbose": False}
+_state = {"verbose": False, "terminated": False}
 
 
 @app.callback()
@@ -379,12 +382,40 @@ def batch(
                                f"their messages are in the table above and in {out / 'batch_summary.csv'}")
 
 
+_INTERRUPTED = "no output was finished; partial files were removed"
+
+
+def _raise_on_sigterm(signum, frame) -> None:
+    _state["terminated"] = True
+    raise KeyboardInterrupt  # unwinds like Ctrl-C: every partial file is removed on the way out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, map errors to exit codes and one-line messages."""
+    # A scheduler's time limit or `kill` sends SIGTERM, whose default ends the process at once and
+    # leaves hidden .partial files behind.
+    _state["terminated"] = False
+    previous = signal.signal(signal.SIGTERM, _raise_on_sigterm)
+    try:
+        try:
+            code = _run(argv)
+        except KeyboardInterrupt:  # arrived while an error was being reported
+            code = 130
+        if code == 130:
+            if _state["terminated"]:
+                typer.echo(f"terminated: {_INTERRUPTED}", err=True)
+                return 143
+            typer.echo(f"interrupted: {_INTERRUPTED}", err=True)
+        return code
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(argv: list[str] | None) -> int:
+    """The app, its errors mapped to exit codes and one-line messages; 130 for an interrupt."""
     try:
         code = app(args=argv, standalone_mode=False)
-        if code == 130:  # typer turns KeyboardInterrupt into Exit(130) and, non-standalone, returns it
-            typer.echo("interrupted: no output was finished; partial files were removed", err=True)
+        # typer turns KeyboardInterrupt into Exit(130) and, non-standalone, returns it
         return code if isinstance(code, int) else 0
     except ForestSlamError as exc:
         if _state["verbose"]:
@@ -392,7 +423,6 @@ def main(argv: list[str] | None = None) -> int:
         typer.echo(f"error: {exc}", err=True)
         return exc.exit_code
     except KeyboardInterrupt:
-        typer.echo("interrupted: no output was finished; partial files were removed", err=True)
         return 130
     except (typer.Exit, SystemExit) as exc:  # --help and the like
         code = getattr(exc, "exit_code", getattr(exc, "code", 0))
@@ -400,7 +430,6 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into a message
         # Usage errors of click (or the click that typer vendors): they know how to show themselves.
         if type(exc).__name__ == "Abort":
-            typer.echo("interrupted: no output was finished; partial files were removed", err=True)
             return 130
         if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
             exc.show()

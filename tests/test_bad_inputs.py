@@ -19,6 +19,7 @@ import io
 import json
 import os
 import shutil
+import signal
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -585,6 +586,32 @@ def test_correct_interrupted_mid_write_exits_130_and_leaves_no_file(surveys, tmp
     assert "interrupted" in err and "Traceback" not in err
     assert not out.exists()  # neither corrected.laz nor its temporary file: the folder the run made is gone
     assert (sha(surveys.laz), sha(surveys.csv)) == before
+
+
+def test_correct_terminated_mid_write_exits_143_and_leaves_no_file(surveys, tmp_path, monkeypatch, capsys):
+    """SIGTERM (a scheduler's time limit, `kill`) unwinds like Ctrl-C instead of leaving .partial files."""
+    calls = []
+    original = las._write_record
+
+    def terminate_after_first_chunk(writer, points, path):
+        calls.append(path.name)
+        if len(calls) == 2:  # the first chunk of corrected.laz is written, the second never
+            os.kill(os.getpid(), signal.SIGTERM)
+        original(writer, points, path)
+
+    monkeypatch.setattr(las, "_write_record", terminate_after_first_chunk)
+    before_handler = signal.getsignal(signal.SIGTERM)
+    before = sha(surveys.laz), sha(surveys.csv)
+    out = tmp_path / "out"
+    code, err = run_cli(["correct", str(surveys.laz), "--trajectory", str(surveys.csv), "--out", str(out),
+                         "--config", str(surveys.fast_config)], capsys)
+    assert code == 143, err
+    assert calls == ["corrected.laz", "corrected.laz"]
+    assert err.strip().splitlines()[-1] == "terminated: no output was finished; partial files were removed"
+    assert "Traceback" not in err
+    assert not out.exists()
+    assert (sha(surveys.laz), sha(surveys.csv)) == before
+    assert signal.getsignal(signal.SIGTERM) == before_handler  # the CLI leaves the process as it found it
 
 
 def test_correct_on_a_full_disk_exits_2_and_leaves_no_file(surveys, tmp_path, monkeypatch, capsys):
