@@ -24,7 +24,10 @@ Steps, each printed as it ends (all files under --out, default bench/out/scale):
    short-scene accuracy to compare with ("same": RMSE after <= max(1.25 x short, short + 1 cm)); the
    "rigid-aligned" RMSE is the corrected trajectory's after the best 2D rotation + translation onto the
    truth, i.e. its internal error without a common shift or turn of the whole stand (which stems, seen
-   only relative to each other, cannot observe).
+   only relative to each other, cannot observe). The same errors are also given by the time from the
+   nearest open-sky fix (reported 1-sigma <= 5 cm): GNSS there is the survey's only absolute
+   reference, so a long survey whose lanes stay under canopy for minutes is compared with the short
+   one at the same distance from it.
 
 Targets. 10-minute case: >= 20 M points, >= 120 000 poses, end-to-end <= 4 x floor, peak RSS <= 3 GB.
 sparse_pine's own scanner (50 profiles/s x 0.5 deg) should give about 12 M points in 600 s (not run;
@@ -338,6 +341,22 @@ def rigid_aligned_rmse_m(xy_m, truth_xy_m) -> float:
     return float(np.sqrt(np.mean(np.sum((a @ rot - b) ** 2, axis=1))))
 
 
+OPEN_SKY_SIGMA_M = 0.05  # a reported horizontal 1-sigma this small: the GNSS has open sky
+FROM_OPEN_SKY_BANDS_S = (0, 20, 40, 60, 90, 120, 240, math.inf)
+
+
+def seconds_from_open_sky(nav) -> np.ndarray:
+    """(n,) time from each pose to the nearest pose whose reported horizontal 1-sigma is open-sky; inf if none."""
+    if nav.sigma_xyz_m is None:
+        return np.full(len(nav), np.inf)
+    t = nav.time_s
+    t_open = t[np.hypot(*nav.sigma_xyz_m[:, :2].T) / np.sqrt(2) <= OPEN_SKY_SIGMA_M]
+    if len(t_open) == 0:
+        return np.full(len(t), np.inf)
+    k = np.searchsorted(t_open, t)
+    return np.minimum(np.abs(t - t_open[np.clip(k - 1, 0, len(t_open) - 1)]), np.abs(t_open[np.clip(k, 0, len(t_open) - 1)] - t))
+
+
 def accuracy(survey_dir: Path, corrected_dir: Path) -> dict:
     """Trajectory RMSE inside the plot and stem error, before and after, against the simulator's truth."""
     from forestslam.io.stems_table import read_reference_stems
@@ -356,6 +375,14 @@ def accuracy(survey_dir: Path, corrected_dir: Path) -> dict:
         raise SystemExit(f"{corrected_dir}/trajectory_corrected.csv has other times than the input trajectory")
     err = {k: np.hypot(*(t.xyz_m - truth_xyz)[inside, :2].T) for k, t in (("before", nav), ("after", cor))}
     rmse = {k: float(np.sqrt(np.mean(e ** 2))) for k, e in err.items()}
+    from_sky = seconds_from_open_sky(nav)[inside]
+    bands = []
+    for lo, hi in zip(FROM_OPEN_SKY_BANDS_S[:-1], FROM_OPEN_SKY_BANDS_S[1:]):
+        m = (from_sky >= lo) & (from_sky < hi)
+        if m.any():
+            bands.append({"from_s": lo, "to_s": hi, "poses": int(m.sum()),
+                          "rmse_before_m": float(np.sqrt(np.mean(err["before"][m] ** 2))),
+                          "rmse_after_m": float(np.sqrt(np.mean(err["after"][m] ** 2)))})
     ref = read_reference_stems(survey_dir / "reference_stems.csv", origin_m=origin)
     stems = {}
     for k, name in (("before", "stems_input.csv"), ("after", "stems.csv")):
@@ -367,7 +394,7 @@ def accuracy(survey_dir: Path, corrected_dir: Path) -> dict:
             "traj_rigid_after_m": rigid_aligned_rmse_m(cor.xyz_m[inside, :2], truth_xyz[inside, :2]),
             "reduction_pct": 100 * (1 - rmse["after"] / rmse["before"]),
             "stem_err_before_m": stems["before"][0], "stem_err_after_m": stems["after"][0],
-            "matched_after": f"{stems['after'][1]}/{stems['after'][2]}"}
+            "matched_after": f"{stems['after'][1]}/{stems['after'][2]}", "by_time_from_open_sky": bands}
 
 
 # --- one survey: simulate (or reuse), floor, correct, check ---------------------------------------
@@ -515,6 +542,8 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
     print_table(("survey", "traj RMSE before m", "after m", "after p95 m", "after max m",
                  "after, rigid-aligned m", "reduction %", "stem err before m", "after m",
                  "matched (DBH>=10cm)"), a_rows)
+    print_from_open_sky(acc, baseline["accuracy"] if baseline else None,
+                        f"short survey ({baseline['spec']['duration_s']:.0f} s)" if baseline else "")
 
     checks: list[tuple[str, bool | str | None, str]] = []
     if targets.min_points is not None:
@@ -543,6 +572,30 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
                        f"{sim_peak / GB:.2f} GB" + ("" if sim_peak <= 8 * GB else " > 8 GB: simulate_survey "
                                                     "holds the whole cloud and its copies in memory")))
     return checks
+
+
+def print_from_open_sky(acc: dict, short: dict | None, short_name: str) -> None:
+    """Trajectory RMSE inside the plot by time from the nearest open-sky fix, this survey beside the short one."""
+    def key(b):
+        return (b["from_s"], b["to_s"])
+    mine = {key(b): b for b in acc.get("by_time_from_open_sky", [])}
+    other = {key(b): b for b in (short or {}).get("by_time_from_open_sky", [])}
+    if not mine:
+        return
+    rows = []
+    for k in sorted(set(mine) | set(other)):
+        label = f"{k[0]:.0f}-{k[1]:.0f} s" if math.isfinite(k[1]) else f">= {k[0]:.0f} s"
+        row = [label]
+        for d in (mine, other) if short else (mine,):
+            b = d.get(k)
+            row += [f"{b['poses']:,}", f"{b['rmse_before_m']:.3f}", f"{b['rmse_after_m']:.3f}"] if b else ["-", "-", "-"]
+        rows.append(tuple(row))
+    head = ["from open sky", "poses", "RMSE before m", "after m"]
+    if short:
+        head += [f"{short_name}: poses", "before m", "after m"]
+    print("\naccuracy by time from the nearest open-sky fix (reported 1-sigma <= "
+          f"{100 * OPEN_SKY_SIGMA_M:.0f} cm), inside the plot")
+    print_table(tuple(head), rows)
 
 
 def print_checks(checks) -> None:
