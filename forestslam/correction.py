@@ -367,13 +367,13 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     from .outputs import write_corrected_cloud, write_correction_outputs
 
     t3 = time.perf_counter()
-    with _beside(_stems_after, fe, trajectory, corrected, cfg) as refit:
+    with _beside(_refit_and_measure, fe, trajectory, corrected, cfg) as refit:
         reprojection = write_corrected_cloud(survey_path, Path(out_dir), trajectory, corrected, cfg.io.chunk_points,
                                              progress, fe.points)
-        stems, timings["stems_corrected"] = refit()
+        (stems, double_stems), timings["stems_corrected"] = refit()
     result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, reprojection=reprojection,
                               input_checks=checks)
-    result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir))
+    result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir), double_stems)
     timings["write"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
     return result
@@ -433,12 +433,35 @@ def _beside(fn: Callable, *args):
 
 def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config) -> StemFits:
     """Refit the stems on the DBH slice reprojected with the corrected trajectory."""
+    return _refit(fe, _moved_dbh_slice(fe, CorrectionField.between(source, target)), cfg)
+
+
+def _refit_and_measure(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config):
+    """The refitted stems and the double stems measured on them (report data), from one moved slice."""
+    from .report.passes import report_data
+
+    moved = _moved_dbh_slice(fe, CorrectionField.between(source, target))
+    stems = _refit(fe, moved, cfg)
+    before, after, times = ((fe.dbh_slice.xyz_m, moved.xyz_m, moved.gps_time_s) if moved is not None
+                            else (np.empty((0, 3)), np.empty((0, 3)), np.empty(0)))
+    return stems, report_data(before, after, times, source.span_s[0], stems, fe.stems, gap_s=cfg.observations.gap_s)
+
+
+def _moved_dbh_slice(fe: FrontEnd, field: CorrectionField):
+    """The front-end's DBH slice as the corrected cloud has it (points outside the span stay), or None
+    when there is no slice with times."""
     from .ground import SlicePoints
-    from .stems import fit_stems
 
     sl = fe.dbh_slice
     if sl is None or len(sl) == 0 or sl.gps_time_s is None:
+        return None
+    xyz = field.apply(sl.xyz_m, sl.gps_time_s)
+    return SlicePoints(xyz, sl.gps_time_s, fe.ground.height_above_ground(xyz), sl.index)
+
+
+def _refit(fe: FrontEnd, moved, cfg: Config) -> StemFits:
+    from .stems import fit_stems
+
+    if moved is None:
         return fe.stems
-    xyz = CorrectionField.between(source, target).apply(sl.xyz_m, sl.gps_time_s)  # outside the span: unchanged
-    moved = SlicePoints(xyz, sl.gps_time_s, fe.ground.height_above_ground(xyz), sl.index)
     return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=fe.dbh_surface_mask)

@@ -6,8 +6,6 @@ import dataclasses
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from .config import config_to_toml
 from .io.atomic import write_text
 from .io.jsonio import write_json
@@ -15,6 +13,7 @@ from .io.stems_table import write_stem_table
 from .io.trajectory import write_trajectory
 from .pose import Trajectory
 from .reproject import reproject_cloud
+
 
 OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "stems.csv", "stems_input.csv", "report_data.npz",
                 "report.json", "config.toml")
@@ -44,16 +43,17 @@ def write_corrected_cloud(survey_path: str | Path, out_dir: Path, source: Trajec
                            progress=on_chunk)
 
 
-def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path):
+def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path,
+                             double_stems):
     """Every output of :func:`forestslam.correction.correct` but the cloud (:func:`write_corrected_cloud`,
-    recorded in ``result.reprojection``); the report goes last.
+    recorded in ``result.reprojection``); the report goes last. ``double_stems`` is the
+    :class:`~forestslam.report.passes.ReportData` measured on the refitted stems.
 
     Besides the trajectory, stems and config: ``stems_input.csv`` (the stems of the uncorrected
     cloud) and ``report_data.npz`` (double stems' slice points before and after, a few hundred kB), so
     ``forestslam report`` can measure the run against a reference from this folder and the inputs alone.
     """
     from .report.folder import write_report_data
-    from .report.passes import report_data
 
     inputs = (Path(survey_path), Path(trajectory_path))
     paths = {name: out_dir / name for name in OUTPUT_FILES}
@@ -66,12 +66,7 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     fe = result.frontend
     write_stem_table(paths["stems_input.csv"], fe.stems.columns(), origin_m=fe.stems.origin_m, protect=inputs)
     # Double stems before and after: the slice points are gone once this run ends, so keep a few.
-    sl = fe.dbh_slice
-    has_times = sl is not None and sl.gps_time_s is not None
-    data = report_data(sl.xyz_m if has_times else np.empty((0, 3)), sl.gps_time_s if has_times else np.empty(0),
-                       result.input_trajectory, result.corrected_trajectory, result.stems, fe.stems,
-                       gap_s=result.config.observations.gap_s)
-    write_report_data(paths["report_data.npz"], data, protect=inputs)
+    write_report_data(paths["report_data.npz"], double_stems, protect=inputs)
     write_text(paths["config.toml"], config_to_toml(result.config), protect=inputs)
     result = dataclasses.replace(result, outputs={k: str(v) for k, v in paths.items()})
     write_json(paths["report.json"], {**result.report(), "inputs": _inputs_record(*inputs)})

@@ -17,7 +17,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..observations import split_by_time_gaps
-from ..pose import CorrectionField, Trajectory
 from ..stems import StemFits, fit_circle_geometric
 
 F64 = NDArray[np.float64]
@@ -145,16 +144,18 @@ def _stem_passes(after_xy: F64, times: F64, centre: F64, radius: float, near: I6
     return [on[run] for run in split_by_time_gaps(times[on], gap_s) if len(run) >= MIN_PASS_POINTS]
 
 
-def report_data(slice_xyz_m: F64, slice_gps_time_s: F64, input_trajectory: Trajectory,
-                corrected_trajectory: Trajectory, stems_after: StemFits, stems_before: StemFits, *,
+def report_data(slice_xyz_m: F64, slice_after_xyz_m: F64, slice_gps_time_s: F64, time_origin_s: float,
+                stems_after: StemFits, stems_before: StemFits, *,
                 gap_s: float = 1.0, n_examples: int = 2) -> ReportData:
     """Pass-to-pass offsets of every stem seen on 2+ passes, and a few example stems with their points.
 
     Parameters
     ----------
     slice_xyz_m : (n, 3) DBH-slice points of the uncorrected cloud, local metres.
-    slice_gps_time_s : (n,) their times, in the trajectories' time base.
-    input_trajectory, corrected_trajectory : before and after (same samples and origin).
+    slice_after_xyz_m : (n, 3) the same points as the corrected cloud has them (the correction field
+        applied: the slice the corrected stems were fitted on).
+    slice_gps_time_s : (n,) their times.
+    time_origin_s : time of the survey's start; the example passes' times are given from it.
     stems_after : stems of the corrected cloud (the circles the passes are measured on).
     stems_before : stems of the uncorrected cloud (drawn as the "before" circles).
     gap_s : a pause longer than this splits a stem's points into passes.
@@ -168,9 +169,8 @@ def report_data(slice_xyz_m: F64, slice_gps_time_s: F64, input_trajectory: Traje
     times = np.asarray(slice_gps_time_s, dtype=np.float64)
     if len(xyz) == 0 or len(stems_after) == 0:
         return empty
-    # The slice after the correction, as the corrected cloud has it (points outside the span stay).
-    t0 = input_trajectory.span_s[0]
-    after = CorrectionField.between(input_trajectory, corrected_trajectory).apply(xyz, times)
+    after = np.asarray(slice_after_xyz_m, dtype=np.float64)
+    t0 = float(time_origin_s)
     tree = cKDTree(after[:, :2])
     rows = []
     for s in range(len(stems_after)):
