@@ -36,6 +36,7 @@ Progress = Callable[[str, float, float], None]
 
 CONSTRAINED_WINDOW_S = 5.0  # a pose within this of an associated observation counts as constrained
 OPEN_SKY_SIGMA_M = 0.05  # reported horizontal 1-sigma of a GNSS fix good enough to hold the stand in place
+FAR_FROM_OPEN_SKY_M = 30.0  # beyond this a stand's far end hangs on its heading: 0.1° there is > 5 cm
 
 
 @dataclass(frozen=True)
@@ -214,18 +215,22 @@ def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64
                          f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there")
         else:
             lines.append(f"the correction stays within 3x the trajectory's reported 1-sigma (p95 {np.percentile(ratio, 95):.1f}x)")
-        absolute = _absolute_reference(source.time_s, sig, used_times_s)
+        absolute = _absolute_reference(source.time_s, target.xyz_m[:, :2], sig, used_times_s)
         out["absolute_reference"] = absolute
         lines.append(absolute["summary"])
+        if "orientation" in absolute:
+            lines.append(absolute["orientation"])
     out["summary"] = lines
     return out
 
 
-def _absolute_reference(time_s: F64, sigma_h_m: F64, used_times_s: F64) -> dict:
+def _absolute_reference(time_s: F64, xy_m: F64, sigma_h_m: F64, used_times_s: F64) -> dict:
     """Where the stand's absolute position comes from. Stems tie the passes to each other, not to the
     map: the block they form sits where the GNSS puts it, held mostly by the open-sky stretches on
     either side. Measured on the simulator (bench_correct), the corrected stand's common offset is about
-    the open-sky GNSS's own error, so that is the honest expectation to state."""
+    the open-sky GNSS's own error, so that is the honest expectation to state. Its orientation is held
+    the same way: where all open sky lies at one end, the far end's position rests on the heading (a
+    dense scene measured with open sky at the west end only: the block turned 0.15°, 20 cm 80 m away)."""
     open_sky = sigma_h_m <= OPEN_SKY_SIGMA_M
     dt = np.diff(time_s, append=time_s[-1])
     t0, t1 = (float(used_times_s.min()), float(used_times_s.max())) if len(used_times_s) else (np.inf, -np.inf)
@@ -240,6 +245,17 @@ def _absolute_reference(time_s: F64, sigma_h_m: F64, used_times_s: F64) -> dict:
         out["summary"] = (f"absolute position: held by {before:.0f} s of open-sky GNSS before the stems and {after:.0f} s "
                           f"after (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm, median {100 * best:.1f} cm); "
                           "stems fix the passes to each other, so the stand's absolute error is about that GNSS's")
+        if stand.any():
+            from scipy.spatial import cKDTree
+
+            reach = float(cKDTree(xy_m[open_sky]).query(xy_m[stand])[0].max())
+            per_tenth_deg = reach * np.radians(0.1)
+            out.update(stand_reach_from_open_sky_m=round(reach, 1),
+                       far_end_move_per_0_1_deg_heading_m=round(per_tenth_deg, 3))
+            if reach > FAR_FROM_OPEN_SKY_M:
+                out["orientation"] = (f"orientation: the stand reaches {reach:.0f} m from the nearest open-sky fix, "
+                                      f"where its position rests on the heading (0.1 deg = {100 * per_tenth_deg:.0f} cm "
+                                      "there): leave the stand into the open on its far side to hold both ends")
     else:
         out["summary"] = (f"absolute position: no open-sky GNSS (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm) "
                           f"before or after the stems: the stand rests on GNSS under canopy (median 1-sigma "

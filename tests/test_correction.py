@@ -138,6 +138,25 @@ def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
     assert a["open_sky_after_s"] == pytest.approx(10.0, abs=0.01)
     assert a["median_sigma_among_stems_m"] == pytest.approx(0.3)
     assert "held by 20 s of open-sky GNSS before the stems and 10 s after" in a["summary"]
+    # Open sky at both ends of a 100 m line: no stand pose is more than ~35 m from it (stand 30-80 m).
+    assert a["stand_reach_from_open_sky_m"] == pytest.approx(35.0, abs=0.1)
+    assert a["far_end_move_per_0_1_deg_heading_m"] == pytest.approx(35.0 * np.radians(0.1), abs=1e-3)
+    assert "orientation" in a  # 35 m > 30 m: the far end is worth a word
+
+
+def test_verdict_warns_when_open_sky_holds_only_one_end_of_the_stand():
+    from forestslam.correction import correction_verdict
+    from forestslam.pose import Trajectory
+
+    t = np.arange(0, 100, 0.005)
+    xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
+    s = np.where(t < 20, 0.02, 0.3)                    # open road 0-20 s only, then 80 m into the canopy
+    source = Trajectory.from_rpy(t, xyz, np.zeros((len(t), 3)), sigma_xyz_m=np.column_stack([s, s, s]),
+                                 sigma_rpy_deg=np.full((len(t), 3), 0.1))
+    a = correction_verdict(source, source, np.arange(30, 100, 2.0))["absolute_reference"]
+    assert a["stand_reach_from_open_sky_m"] == pytest.approx(78.0, abs=0.1)   # last stem pose 98 m, open to 20 m
+    assert "reaches 78 m from the nearest open-sky fix" in a["orientation"]
+    assert "0.1 deg = 14 cm there" in a["orientation"]
 
 
 def test_a_full_disk_is_found_before_the_long_stages(corrected, tmp_path, monkeypatch):
