@@ -6,8 +6,10 @@
 """
 
 from .output import SURVEY_FILES, save_survey
+from .real import RESIMULATED_FILES, ResimulatedSurvey, ResimulationParams, resimulate, save_resimulated
 from .scene import Scene, load_scene, scene_names
 from .survey import SimulatedSurvey, scene_for_duration, simulate_survey, stem_passes, true_terrain
 
-__all__ = ["Scene", "SimulatedSurvey", "SURVEY_FILES", "load_scene", "save_survey", "scene_for_duration",
-           "scene_names", "simulate_survey", "stem_passes", "true_terrain"]
+__all__ = ["RESIMULATED_FILES", "ResimulatedSurvey", "ResimulationParams", "Scene", "SimulatedSurvey", "SURVEY_FILES",
+           "load_scene", "resimulate", "save_resimulated", "save_survey", "scene_for_duration", "scene_names",
+           "simulate_survey", "stem_passes", "true_terrain"]

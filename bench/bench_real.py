@@ -1,0 +1,129 @@
+"""Correction benchmark on real forest geometry, re-simulated (run on demand, not a test).
+
+  .venv/bin/python bench/bench_real.py [--clouds treeiso_lpine1,spanner_ftvalley_sparse,treels_pine_plot]
+                                       [--seeds 1,2] [--config F] [--data /work/shared/data/real]
+
+Each real cloud (no trajectory, no times) is taken as the true world and surveyed again
+(:func:`forestslam.simulate.real.resimulate`: lanes along x, a 2-D profiler with occlusion, a GNSS-IMU
+error growing under the canopy, 20 s of open road at both ends); the files are saved to a temporary
+folder and `forestslam.correct` runs on them. One row per cloud and seed:
+
+- points, duration_s: of the re-simulated survey;
+- ref_stems: reference stems with DBH >= 10 cm, i.e. those forestslam's front-end finds in the TRUE kept
+  points (the clouds ship no tree list; see `reference_stems`);
+- stem_err_before_m / after_m: mean horizontal distance of the stems detected in the erroneous cloud
+  (before) and after the correction, each matched one-to-one to the reference within 0.5 m
+  (scipy's linear_sum_assignment, as bench_correct.py); matched_before / matched_after: how many;
+- stem_err_rel_after_m: the same after removing the mean offset of the matched stems (how sharp the
+  corrected stand is, whatever its absolute position);
+- traj_rmse_before_m / after_m: horizontal trajectory RMSE over the samples where the platform is on a
+  lane within the cloud's x extent (stems in view); reduction_pct = 1 - after / before;
+- stand_offset_after_m: the norm of the mean corrected trajectory error there (the common offset stems
+  cannot see, held only by the open-road GNSS);
+- max_step_m: the correction's largest change between consecutive 200 Hz samples;
+- landmarks, constrained: stems tied across passes in the last round, and the constrained fraction;
+- resim_s, correct_s: wall time of the re-simulation and of `correct` (writing included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
+
+from forestslam.config import load_config
+from forestslam.correction import correct
+from forestslam.io.las import read_points
+from forestslam.simulate.real import ResimulationParams, resimulate, save_resimulated
+
+CLOUDS = {
+    "treeiso_lpine1": "treeiso_lpine1/LPine1_demo.laz",
+    "spanner_ftvalley_sparse": "spanner_ftvalley/MLSSparseCloud_xyzOnly.laz",
+    "spanner_ftvalley_clip": "spanner_ftvalley/MLS_Clip.laz",
+    "treels_pine_plot": "treels_pine_plot/pine_plot.laz",
+}
+
+
+def match(det_xy, ref_xy, gate=0.5):
+    if len(det_xy) == 0 or len(ref_xy) == 0:
+        return np.empty(0, int), np.empty(0, int)
+    d = cdist(det_xy, ref_xy)
+    r, c = linear_sum_assignment(np.where(d < gate, d, 1e6))
+    ok = d[r, c] < gate
+    return r[ok], c[ok]
+
+
+def stem_error(stems_xy, ref_xy, ref_dbh, relative=False):
+    """Mean stem-position error, matched, eligible; ``relative``: after removing the mean offset."""
+    big = ref_dbh >= 0.10
+    r, c = match(stems_xy, ref_xy[big])
+    d = stems_xy[r] - ref_xy[big][c]
+    if relative and len(d):
+        d = d - d.mean(axis=0)
+    err = np.hypot(*d.T)
+    return float(err.mean()) if len(err) else float("nan"), len(r), int(big.sum())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--clouds", default="treeiso_lpine1,spanner_ftvalley_sparse,treels_pine_plot",
+                    help=f"comma-separated, of {', '.join(CLOUDS)}")
+    ap.add_argument("--seeds", default="1,2", help="comma-separated re-simulation seeds, one row per cloud and seed")
+    ap.add_argument("--config", default=None, help="correction config TOML (default: the built-in defaults)")
+    ap.add_argument("--data", default="/work/shared/data/real", help="folder of the real clouds")
+    args = ap.parse_args()
+    cfg = load_config(args.config)
+    params = ResimulationParams()
+    rows = []
+    for name in args.clouds.split(","):
+        xyz = read_points(Path(args.data) / CLOUDS[name], gps_time=False).xyz_m
+        for seed in (int(k) for k in args.seeds.split(",")):
+            t0 = time.perf_counter()
+            survey = resimulate(xyz, seed, params)
+            t_sim = time.perf_counter() - t0
+            with tempfile.TemporaryDirectory() as tmp:
+                tmp = Path(tmp)
+                save_resimulated(tmp, survey)
+                (tmp / "out").mkdir()
+                t1 = time.perf_counter()
+                res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg)
+                t_corr = time.perf_counter() - t1
+            # The results live around the LAS default origin; the survey around its own.
+            shift = res.frontend.origin_m - survey.origin_m
+            ref_xy = np.column_stack([survey.reference["x"], survey.reference["y"]]) - shift[:2]
+            ref_dbh = survey.reference["dbh"]
+            before = stem_error(res.frontend.stems.xy_m, ref_xy, ref_dbh)
+            after = stem_error(res.stems.xy_m, ref_xy, ref_dbh)
+            over = survey.over_cloud()
+            truth_local = survey.truth.xyz_m - shift
+            e_in = (res.input_trajectory.xyz_m - truth_local)[over, :2]
+            e_out = (res.corrected_trajectory.xyz_m - truth_local)[over, :2]
+            rmse_in = float(np.sqrt(np.mean(np.sum(e_in ** 2, axis=1))))
+            rmse_out = float(np.sqrt(np.mean(np.sum(e_out ** 2, axis=1))))
+            step = float(np.max(np.linalg.norm(np.diff(res.corrected_trajectory.xyz_m - res.input_trajectory.xyz_m,
+                                                       axis=0), axis=1)))
+            rep = res.report()
+            rows.append(dict(cloud=name, seed=seed, points=survey.summary["points"],
+                             duration_s=survey.summary["duration_s"], ref_stems=before[2],
+                             stem_err_before_m=before[0], stem_err_after_m=after[0],
+                             matched_before=before[1], matched_after=after[1],
+                             stem_err_rel_after_m=stem_error(res.stems.xy_m, ref_xy, ref_dbh, relative=True)[0],
+                             traj_rmse_before_m=rmse_in, traj_rmse_after_m=rmse_out,
+                             reduction_pct=100 * (1 - rmse_out / rmse_in),
+                             stand_offset_after_m=float(np.hypot(*e_out.mean(axis=0))),
+                             max_step_m=step, landmarks=rep["rounds"][-1]["association"]["landmarks"],
+                             constrained=rep["constrained_fraction"], resim_s=t_sim, correct_s=t_corr))
+            r = rows[-1]
+            if len(rows) == 1:
+                print(" | ".join(r), flush=True)
+            print(" | ".join(f"{v:.4f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
+                             for v in r.values()), flush=True)
+
+
+if __name__ == "__main__":
+    main()
