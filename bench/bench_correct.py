@@ -2,6 +2,7 @@
 
   .venv/bin/python bench/bench_correct.py [--scenes sparse_pine,sloped_mixed,dense_spruce] [--seeds 1,2]
                                           [--duration 180] [--config F] [--open-sigma-xy 0.005]
+                                          [--control 4 [--control-noise 0.01]]
 
 Per scene it simulates a survey, runs `correct` on its files, and prints, before and after:
 - mean absolute stem-position error at 1.3 m (detected stems matched one-to-one to reference, 0.5 m gate);
@@ -13,6 +14,11 @@ Per scene it simulates a survey, runs `correct` on its files, and prints, before
   1-sigma <= 5 cm: the only absolute information the survey holds), the corrected stand's common
   offset (mean error inside the plot) and the stem error once the mean stem offset is removed;
 - the largest step of the correction between consecutive 200 Hz samples; constrained fraction; timings.
+
+With ``--control N``, N reference stems of DBH >= 15 cm spread over the plot (farthest-point order from
+its south-west corner) are given to `correct` as control stems, their positions disturbed by
+``--control-noise`` (1-sigma per axis, as a total station or open-sky GNSS survey would be); every stem
+error is then measured on the other reference stems only, and ``control_tied`` says how many were tied.
 """
 
 from __future__ import annotations
@@ -54,6 +60,26 @@ def stem_error(stems_xy, ref_xy, ref_dbh, relative=False):
     return float(err.mean()) if len(err) else float("nan"), len(r), int(big.sum())
 
 
+def pick_control(xy: np.ndarray, dbh: np.ndarray, n: int) -> np.ndarray:
+    """Rows of n reference stems (DBH >= 15 cm) spread over the plot: farthest-point order from the
+    stem nearest the plot's south-west corner, as a surveyor would spread control trees."""
+    big = np.flatnonzero(dbh >= 0.15)
+    chosen = [int(big[np.argmin(np.hypot(*(xy[big] - xy[big].min(axis=0)).T))])]
+    while len(chosen) < min(n, len(big)):
+        chosen.append(int(big[np.argmax(cdist(xy[big], xy[chosen]).min(axis=1))]))
+    return np.array(chosen, int)
+
+
+def write_control(path: Path, ids, world_xy: np.ndarray, dbh: np.ndarray, noise_m: float, seed: int) -> Path:
+    """A control table (world metres) of the given stems, positions disturbed by noise_m per axis."""
+    xy = world_xy + np.random.default_rng(10_000 + seed).normal(0, noise_m, world_xy.shape)
+    with open(path, "w") as f:
+        f.write("id,x,y,dbh\n")
+        for i, (x, y), d in zip(ids, xy, dbh):
+            f.write(f"{i},{x:.3f},{y:.3f},{d:.4f}\n")
+    return path
+
+
 def radial_rms(stand, tree_of, points, own_shift=False, reach_m=0.15):
     """RMS distance of stem points from their tree's true surface; ``own_shift``: after moving each
     tree's points by the horizontal shift (within ``reach_m``) that fits them best: a coarse-to-fine
@@ -83,6 +109,10 @@ def main() -> None:
     ap.add_argument("--open-sigma-xy", type=float, default=None, metavar="M",
                     help="replace the scenes' open-road GNSS 1-sigma (m): the survey's only absolute reference; "
                          "with the same seed every other error is the same, so this isolates its share")
+    ap.add_argument("--control", type=int, default=0, metavar="N",
+                    help="give N surveyed reference stems to correct as control stems (errors measured on the others)")
+    ap.add_argument("--control-noise", type=float, default=0.01, metavar="M",
+                    help="1-sigma per axis of the control stems' surveyed positions (m)")
     args = ap.parse_args()
     cfg = load_config(args.config)
     rows = []
@@ -97,13 +127,19 @@ def main() -> None:
             tmp = Path(tmp)
             save_survey(tmp, survey)
             (tmp / "out").mkdir()
+            ref = survey.reference
+            ref_world = np.column_stack([ref["x"], ref["y"]]) + survey.origin_m[:2]
+            control = pick_control(ref_world, ref["dbh"], args.control) if args.control else np.empty(0, int)
+            control_path = write_control(tmp / "control.csv", ref["id"][control], ref_world[control],
+                                         ref["dbh"][control], args.control_noise, seed) if args.control else None
             t1 = time.perf_counter()
-            res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg)
+            res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg, control_path=control_path)
             t_corr = time.perf_counter() - t1
         # Both results live around the LAS default origin; the survey around its plot corner.
         shift = res.frontend.origin_m - survey.origin_m
-        ref_xy = np.column_stack([survey.reference["x"], survey.reference["y"]]) - shift[:2]
-        ref_dbh = survey.reference["dbh"]
+        others = np.setdiff1d(np.arange(len(survey.reference["x"])), control)
+        ref_xy = np.column_stack([survey.reference["x"], survey.reference["y"]])[others] - shift[:2]
+        ref_dbh = survey.reference["dbh"][others]
         before = stem_error(res.frontend.stems.xy_m, ref_xy, ref_dbh)
         after = stem_error(res.stems.xy_m, ref_xy, ref_dbh)
         # Trajectory error where the platform is inside the plot (stems in view).
@@ -146,6 +182,7 @@ def main() -> None:
                          radial_rms_own_true_m=own_true, radial_rms_own_after_m=own_cor,
                          max_step_m=step, constrained=rep["constrained_fraction"],
                          landmarks=rep["rounds"][-1]["association"]["landmarks"],
+                         control_tied=(rep["control"] or {}).get("tied", 0),
                          sim_s=t_sim, correct_s=t_corr))
         r = rows[-1]
         if len(rows) == 1:

@@ -207,7 +207,8 @@ def child_correct(spec: dict, result_path: Path) -> None:
             last[0] = stage
 
     with RssSampler() as sampler:
-        res = correct(spec["survey"], spec["trajectory"], spec["out_dir"], cfg, progress=progress)
+        res = correct(spec["survey"], spec["trajectory"], spec["out_dir"], cfg, progress=progress,
+                      control_path=spec.get("control"))
     rep = res.report()
     tm = rep["timings_s"]
     # timings_s: validate, frontend and total run from the start; backend, stems_corrected, write are durations.
@@ -427,13 +428,18 @@ def prepare_survey(spec: dict, survey_dir: Path, reuse: bool) -> dict:
     return sim
 
 
+def _control_suffix(args) -> str:
+    """Runs with control stems keep their own outputs beside the plain run's (same survey)."""
+    return f"_control{args.control}" if getattr(args, "control", 0) else ""
+
+
 def run_case(args, spec: dict, out: Path, *, floor: bool) -> dict:
     """Survey, floor, correction, read-back and accuracy of one survey under ``out``."""
     from forestslam import load_config
     from forestslam.io.las import read_las_info
     from forestslam.io.trajectory import read_trajectory
 
-    survey_dir, corrected_dir = out / "survey", out / "corrected"
+    survey_dir, corrected_dir = out / "survey", out / ("corrected" + _control_suffix(args))
     sim = prepare_survey(spec, survey_dir, args.reuse)
     survey, trajectory = survey_dir / "survey.laz", survey_dir / "trajectory.csv"
     n_points = read_las_info(survey).point_count
@@ -451,8 +457,18 @@ def run_case(args, spec: dict, out: Path, *, floor: bool) -> dict:
     if corrected_dir.exists():
         shutil.rmtree(corrected_dir)
     corrected_dir.mkdir(parents=True)
+    control = None
+    if args.control:
+        from bench_correct import pick_control, write_control
+        from forestslam.io.stems_table import read_reference_stems
+
+        ref = read_reference_stems(survey_dir / "reference_stems.csv", origin_m=np.zeros(3))
+        rows = pick_control(ref.xy_m, ref.dbh_m, args.control)
+        control = write_control(out / f"control{args.control}.csv", ref.id[rows], ref.xy_m[rows], ref.dbh_m[rows],
+                                args.control_noise, spec["seed"])
+        print(f"  control: {len(rows)} reference stems as control stems ({control}; they count in the stem error too)")
     cor = run_child("correct", {"survey": str(survey), "trajectory": str(trajectory), "out_dir": str(corrected_dir),
-                                "config": args.config}, out / "logs")
+                                "config": args.config, "control": str(control) if control else None}, out / "logs")
     print(f"  correct: {cor['wall_s']:.0f} s wall, peak RSS {cor['peak_rss_bytes'] / GB:.2f} GB", flush=True)
     back = check_read_back(survey, corrected_dir / "corrected.laz", chunk_points) if floor else None
     acc = accuracy(survey_dir, corrected_dir)
@@ -624,6 +640,11 @@ def main() -> None:
     ap.add_argument("--config", default=None, help="forestslam config TOML (default: the defaults)")
     ap.add_argument("--print-only", action="store_true",
                     help="print the tables of the run saved in OUT again (accuracy recomputed), run nothing")
+    ap.add_argument("--control", type=int, default=0, metavar="N",
+                    help="give N reference stems spread over the plot to correct as control stems (outputs in "
+                         "OUT/corrected_controlN, numbers in OUT/bench_scale_controlN.json)")
+    ap.add_argument("--control-noise", type=float, default=0.01, metavar="M",
+                    help="1-sigma per axis of the control stems' surveyed positions (m)")
     ap.add_argument("--child", nargs=3, metavar=("STAGE", "SPEC", "RESULT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -640,7 +661,7 @@ def main() -> None:
     out = args.out or Path("bench/out/scale_hour" if args.hour else "bench/out/scale")
     targets = TARGETS_HOUR if args.hour else TARGETS_10MIN
     if args.print_only:
-        print_saved(out, args.hour)
+        print_saved(out, args.hour, _control_suffix(args))
         return
     out.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()
@@ -657,9 +678,10 @@ def main() -> None:
     load1 = os.getloadavg()
     print(f"\nbench wall {time.perf_counter() - t_all:.0f} s; load average now {load1[0]:.2f} / {load1[1]:.2f} / "
           f"{load1[2]:.2f}: timings are contended when the load exceeds what this bench uses")
-    (out / "bench_scale.json").write_text(json.dumps({"hour": args.hour, "case": case, "baseline": baseline,
-                                                       "load_average": [load0, load1]}, indent=1, default=str))
-    print(f"all numbers: {out / 'bench_scale.json'}")
+    saved = out / f"bench_scale{_control_suffix(args)}.json"
+    saved.write_text(json.dumps({"hour": args.hour, "case": case, "baseline": baseline,
+                                 "load_average": [load0, load1]}, indent=1, default=str))
+    print(f"all numbers: {saved}")
 
 
 def print_results(case: dict, baseline: dict | None, targets: Targets) -> None:
@@ -679,17 +701,18 @@ def print_results(case: dict, baseline: dict | None, targets: Targets) -> None:
     print_checks(checks)
 
 
-def print_saved(out: Path, hour: bool) -> None:
-    """Print the tables of the run saved in OUT/bench_scale.json again, accuracy recomputed from its files."""
-    path = out / "bench_scale.json"
+def print_saved(out: Path, hour: bool, suffix: str = "") -> None:
+    """Print the tables of the run saved in OUT/bench_scale.json again, accuracy recomputed from its files
+    (``suffix``: the run with control stems, OUT/bench_scale_controlN.json)."""
+    path = out / f"bench_scale{suffix}.json"
     if not path.exists():
         raise SystemExit(f"{path} does not exist: run the benchmark into {out} first")
     saved = json.loads(path.read_text())
     case, baseline = saved["case"], saved.get("baseline")
-    case["accuracy"] = accuracy(out / "survey", out / "corrected")
+    case["accuracy"] = accuracy(out / "survey", out / f"corrected{suffix}")
     if baseline:
         base_dir = out / f"baseline_{baseline['spec']['duration_s']:.0f}s"
-        baseline["accuracy"] = accuracy(base_dir / "survey", base_dir / "corrected")
+        baseline["accuracy"] = accuracy(base_dir / "survey", base_dir / f"corrected{suffix}")
     hour = saved.get("hour", hour)
     load = saved.get("load_average")
     print(f"bench_scale (saved run in {out}): {'hour' if hour else '10-minute'} case, "

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .config import AssociationConfig
+from .config import AssociationConfig, ControlConfig
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -254,6 +254,81 @@ def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: 
     A[len(rows) + np.arange(n_seg), np.arange(n_seg)] = 1.0 / np.maximum(sig_seg, 0.01)
     x = np.linalg.lstsq(A, y, rcond=None)[0]
     return x[seg]
+
+
+# --- control stems: surveyed stem positions tied to the corrected stand --------------------------------
+NO_STEM, AMBIGUOUS_STEM, OTHER_SIZE, NO_CONSENSUS = -1, -2, -4, -5
+CONTROL_STATUS = {NO_STEM: "no stem", AMBIGUOUS_STEM: "ambiguous", OTHER_SIZE: "other size",
+                  NO_CONSENSUS: "no consensus"}
+
+
+@dataclass(frozen=True)
+class ControlMatch:
+    """stem : (c,) the stem each control stem is tied to, or why none: -1 no stem within
+    ``control.match_m`` once the common offset is removed, -2 two or more there (or one stem claimed by
+    two control stems), -4 only stems of another size there, -5 the control stems agree on no common
+    offset. offset_m : (2,) control minus stems, the corrected stand's absolute offset as the control
+    sees it (NaN without consensus); support : control stems that agreed on it."""
+
+    stem: I64
+    offset_m: F64
+    support: int
+
+    @property
+    def n_tied(self) -> int:
+        return int(np.count_nonzero(self.stem >= 0))
+
+    def counts(self) -> dict[str, int]:
+        out = {"tied": self.n_tied}
+        out.update({name: int(np.count_nonzero(self.stem == code)) for code, name in CONTROL_STATUS.items()})
+        return out
+
+
+def match_control_stems(control_xy_m: F64, control_dbh_m: F64, stem_xy_m: F64, stem_dbh_m: F64,
+                        cfg: ControlConfig) -> ControlMatch:
+    """Tie surveyed stems to the stems of the corrected cloud, one to one, or leave them out.
+
+    The corrected stand is one sharp block with a common offset of centimetres to decimetres, so the
+    offsets between control stems and nearby stems of similar DBH pile up at that offset (one vote per
+    control stem) while pairings with neighbours scatter; ``control.min_support`` votes make it. With
+    the offset removed, a control stem is tied only where exactly one stem lies within
+    ``control.match_m``: in a dense stand a guess would pull the block onto the wrong tree.
+    """
+    c = len(control_xy_m)
+    stem = np.full(c, NO_STEM, np.int64)
+    if c == 0 or len(stem_xy_m) == 0:
+        return ControlMatch(stem, np.full(2, np.nan), 0)
+    tol = np.maximum(cfg.dbh_tolerance_m, 0.2 * control_dbh_m)
+    near = cKDTree(stem_xy_m).query_ball_point(control_xy_m, cfg.search_m)
+    ctrl = np.array([i for i, ks in enumerate(near) for _ in ks], np.int64)
+    cand = np.array([k for ks in near for k in ks], np.int64)
+    if len(ctrl):
+        same_size = np.abs(stem_dbh_m[cand] - control_dbh_m[ctrl]) <= tol[ctrl]
+        ctrl, cand = ctrl[same_size], cand[same_size]
+    if len(ctrl) == 0:
+        near_any = np.array([len(ks) > 0 for ks in near])
+        stem[near_any] = OTHER_SIZE
+        return ControlMatch(stem, np.full(2, np.nan), 0)
+    delta = control_xy_m[ctrl] - stem_xy_m[cand]
+    close = np.hypot(delta[:, None, 0] - delta[None, :, 0], delta[:, None, 1] - delta[None, :, 1]) <= cfg.match_m
+    votes = np.array([len(np.unique(ctrl[row])) for row in close])
+    need = min(cfg.min_support, len(np.unique(ctrl)))
+    best = int(np.argmax(votes))
+    if votes[best] < need:
+        return ControlMatch(np.full(c, NO_CONSENSUS, np.int64), np.full(2, np.nan), int(votes[best]))
+    # The offset: per agreeing control stem its pairing nearest the pile's centre, then their median.
+    agree = np.flatnonzero(close[best])
+    own = [agree[ctrl[agree] == i][np.argmin(np.hypot(*(delta[agree[ctrl[agree] == i]] - delta[best]).T))]
+           for i in np.unique(ctrl[agree])]
+    offset = np.median(delta[own], axis=0)
+    # Ties: exactly one stem of the right size within match_m of where the offset puts each control stem.
+    for i, ks in enumerate(cKDTree(stem_xy_m).query_ball_point(control_xy_m - offset, cfg.match_m)):
+        ks = np.asarray(ks, np.int64)
+        fits = ks[np.abs(stem_dbh_m[ks] - control_dbh_m[i]) <= tol[i]] if len(ks) else ks
+        stem[i] = fits[0] if len(fits) == 1 else AMBIGUOUS_STEM if len(fits) > 1 else OTHER_SIZE if len(ks) else NO_STEM
+    stems_tied, claims = np.unique(stem[stem >= 0], return_counts=True)
+    stem[np.isin(stem, stems_tied[claims > 1])] = AMBIGUOUS_STEM
+    return ControlMatch(stem, offset, int(len(own)))
 
 
 def _relabel(label: I64) -> I64:

@@ -6,9 +6,10 @@ worker → one small :class:`BatchRow` back per job → :class:`BatchSummary`, w
 
 A manifest is either
 
-* a CSV file with the header ``name,survey,trajectory[,config][,reference]`` (paths relative to the
-  manifest's folder or absolute; ``config`` a TOML that replaces the batch config for that survey;
-  ``reference`` a reference stem table, carried along for evaluation), or
+* a CSV file with the header ``name,survey,trajectory[,config][,reference][,control]`` (paths relative
+  to the manifest's folder or absolute; ``config`` a TOML that replaces the batch config for that survey;
+  ``reference`` a reference stem table, carried along for evaluation; ``control`` the survey's control
+  stems, see ``correct --control``), or
 * a folder whose subfolders each hold one survey (see :func:`read_manifest` for the rule).
 
 >>> jobs = read_manifest("campaign/manifest.csv")                                 # doctest: +SKIP
@@ -45,7 +46,7 @@ STATUS_NOTHING = "nothing-to-correct"
 EXIT_SOME_FAILED = 4
 
 SUMMARY_FILES = ("batch_summary.csv", "batch_summary.json")
-MANIFEST_COLUMNS = ("name", "survey", "trajectory", "config", "reference")
+MANIFEST_COLUMNS = ("name", "survey", "trajectory", "config", "reference", "control")
 REQUIRED_COLUMNS = ("name", "survey", "trajectory")
 SURVEY_SUFFIXES = (".las", ".laz")
 TRAJECTORY_SUFFIXES = (".csv", ".txt")
@@ -53,6 +54,7 @@ TRAJECTORY_SUFFIXES = (".csv", ".txt")
 TRAJECTORY_NAMES = ("trajectory.csv", "trajectory.txt")
 REFERENCE_NAME = "reference_stems.csv"
 CONFIG_NAME = "config.toml"
+CONTROL_NAME = "control_stems.csv"
 # A name becomes an output folder: letters, digits, '.', '_' and '-', starting with a letter or digit.
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 _MESSAGE_CHARS = 400  # one-line error messages in the summary are cut here
@@ -67,6 +69,7 @@ class BatchJob:
     trajectory: Path
     config_path: Path | None = None
     reference: Path | None = None
+    control: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -150,15 +153,16 @@ def _cell(value: float | int | None, decimals: int = 0) -> str:
 def read_manifest(path: str | Path) -> tuple[BatchJob, ...]:
     """Read and check a campaign manifest: a CSV file or a folder of survey folders.
 
-    CSV: header ``name,survey,trajectory`` plus optional ``config`` and ``reference`` columns (any
+    CSV: header ``name,survey,trajectory`` plus optional ``config``, ``reference`` and ``control`` columns (any
     order; blank lines and lines starting with ``#`` are skipped); relative paths are relative to the
     manifest's folder.
 
     Folder: every subfolder (sorted; hidden ones and earlier batch outputs skipped) is one job named after
     it. It must hold exactly one ``*.las``/``*.laz`` survey. The trajectory is ``trajectory.csv`` or
     ``trajectory.txt`` when exactly one of them is there, else the only other ``*.csv``/``*.txt`` file
-    that is not ``reference_stems.csv``; anything else is an error listing the candidates.
-    ``reference_stems.csv`` and ``config.toml``, when there, become the job's reference and config.
+    that is not ``reference_stems.csv`` or ``control_stems.csv``; anything else is an error listing the
+    candidates. ``reference_stems.csv``, ``control_stems.csv`` and ``config.toml``, when there, become the
+    job's reference, control stems and config.
 
     Every file must exist and every name must be unique (ignoring case) and a safe folder name
     (letters, digits, ``.``, ``_``, ``-``). All problems are reported at once, each naming its row.
@@ -200,7 +204,7 @@ def _read_manifest_csv(path: Path) -> tuple[list[BatchJob], list[str]]:
     if unknown or missing or len(set(header)) != len(header):
         raise InputFormatError(
             f"{path.name} line {header_line}: header {','.join(header)} is not "
-            f"name,survey,trajectory[,config][,reference]"
+            f"name,survey,trajectory[,config][,reference][,control]"
             + (f" (unknown: {', '.join(unknown)})" if unknown else "")
             + (f" (missing: {', '.join(missing)})" if missing else ""))
     if len(records) == 1:
@@ -218,7 +222,8 @@ def _read_manifest_csv(path: Path) -> tuple[list[BatchJob], list[str]]:
                                    f"{', '.join(REQUIRED_COLUMNS)}")
         rel = {key: (base / Path(cell[key]).expanduser()).resolve() if cell.get(key) else None
                for key in MANIFEST_COLUMNS[1:]}
-        jobs.append(BatchJob(cell["name"], rel["survey"], rel["trajectory"], rel["config"], rel["reference"]))
+        jobs.append(BatchJob(cell["name"], rel["survey"], rel["trajectory"], rel["config"], rel["reference"],
+                             rel["control"]))
         where.append(label)
     return jobs, where
 
@@ -240,7 +245,8 @@ def _read_manifest_folder(path: Path) -> tuple[list[BatchJob], list[str]]:
                             "needs exactly one (or list the surveys in a CSV manifest)")
             continue
         named = [p for p in files if p.name.lower() in TRAJECTORY_NAMES]
-        others = [p for p in files if p.suffix.lower() in TRAJECTORY_SUFFIXES and p.name.lower() != REFERENCE_NAME]
+        others = [p for p in files if p.suffix.lower() in TRAJECTORY_SUFFIXES
+                  and p.name.lower() not in (REFERENCE_NAME, CONTROL_NAME)]
         candidates = named if named else others
         if len(candidates) != 1:
             found = ", ".join(p.name for p in candidates) if candidates else "none"
@@ -249,9 +255,10 @@ def _read_manifest_folder(path: Path) -> tuple[list[BatchJob], list[str]]:
             continue
         config = folder / CONFIG_NAME
         reference = next((p for p in files if p.name.lower() == REFERENCE_NAME), None)
+        control = next((p for p in files if p.name.lower() == CONTROL_NAME), None)
         jobs.append(BatchJob(folder.name, surveys[0].resolve(), candidates[0].resolve(),
                              config.resolve() if config.is_file() else None,
-                             reference.resolve() if reference else None))
+                             reference.resolve() if reference else None, control.resolve() if control else None))
         where.append(label)
     if problems:
         raise InputFormatError(f"manifest folder {path} has {len(problems)} problem(s):\n  " + "\n  ".join(problems))
@@ -277,7 +284,7 @@ def _check_jobs(jobs: Iterable[BatchJob], where: list[str] | None = None) -> lis
                             "differ (ignoring case)")
         seen.setdefault(key, w)
         for label, p in (("survey", job.survey), ("trajectory", job.trajectory), ("config", job.config_path),
-                         ("reference", job.reference)):
+                         ("reference", job.reference), ("control", job.control)):
             if p is not None and not Path(p).is_file():
                 problems.append(f"{w}: {label} {p} not found")
         if Path(job.survey).suffix.lower() not in SURVEY_SUFFIXES:
@@ -400,7 +407,7 @@ def run_job(job: BatchJob, out_dir: str, config: Config, overwrite: bool = False
         if overwrite:
             for name in OUTPUT_FILES:
                 (sub / name).unlink(missing_ok=True)
-        result = correct(job.survey, job.trajectory, sub, config)
+        result = correct(job.survey, job.trajectory, sub, config, control_path=job.control)
         rep = result.report()
         assoc = rep["rounds"][-1]["association"] if rep["rounds"] else {}
         h = rep["correction"]["horizontal_m"]

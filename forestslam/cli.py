@@ -231,6 +231,9 @@ def correct(
                                              "section of report.json."),
     truth_trajectory: Optional[Path] = typer.Option(None, "--truth-trajectory", help="True trajectory (same format "
                                                     "and time base as --trajectory) to measure trajectory errors."),
+    control: Optional[Path] = typer.Option(None, "--control", help="Control stems surveyed independently (CSV "
+                                           "id,x,y,dbh[,z][,sigma_xy], world metres at 1.3 m, the cloud's CRS): "
+                                           "tied to the corrected stems, they hold the stand's absolute position."),
 ):
     """Correct the trajectory with the stems as landmarks and reproject the cloud.
 
@@ -240,15 +243,19 @@ def correct(
     OUT/report.json (what was done: observations, associations, rounds, errors, timings) and
     OUT/config.toml. With --reference or --truth-trajectory also the accuracy report (see
     `forestslam report`). The reference and the truth are checked before the correction starts.
+    With --control, stems whose positions were surveyed (total station, open-sky GNSS) are tied to
+    the corrected stand where each matches one stem; a few spread over the stand remove the offset
+    that stems alone cannot see (report.json: `control`). Keep them out of --reference.
 
     Example: forestslam correct survey.laz --trajectory trajectory.csv --out corrected/ --reference reference_stems.csv
+    Example: forestslam correct survey.laz -t trajectory.csv -o corrected/ --control control_stems.csv
     """
     from .config import load_config
     from .correction import correct as run_correction
 
     cfg = load_config(config)
     created = not out.exists()
-    prepare_output_dir(out, overwrite, inputs=(survey, trajectory))
+    prepare_output_dir(out, overwrite, inputs=tuple(p for p in (survey, trajectory, control) if p is not None))
     progress = StagedProgress({"ground": "ground (pass 1/3)", "slices": "slices (pass 2/3)",
                                "optimize": "pose graph (rounds)", "reproject": "reproject (pass 3/3)"})
     try:
@@ -256,7 +263,7 @@ def correct(
             from .report import check_report_inputs
 
             check_report_inputs(survey, reference=reference, truth_trajectory=truth_trajectory)
-        result = run_correction(survey, trajectory, out, cfg, progress=progress)
+        result = run_correction(survey, trajectory, out, cfg, progress=progress, control_path=control)
     except BaseException:
         # A run that fails leaves no trace: the folder it created goes too, if nothing is in it.
         if created and out.is_dir() and not any(out.iterdir()):
@@ -275,6 +282,8 @@ def correct(
                f"{100 * rep['constrained_fraction']:.0f} % of the survey constrained by stems")
     for line in rep.get("verdict", {}).get("summary", [])[1:]:
         typer.echo(f"  {line}")
+    if rep.get("control"):
+        typer.echo(f"  {rep['control']['summary']}")
     typer.echo(f"  horizontal correction: mean {c['mean']:.3f} m, max {c['max']:.3f} m; "
                f"{rep['stems_detected']} stems in the corrected cloud")
     typer.echo(f"  done in {rep['timings_s']['total']:.1f} s -> {out}")
@@ -337,7 +346,7 @@ def report(
 
 @app.command()
 def batch(
-    manifest: Path = typer.Argument(..., help="CSV manifest (header name,survey,trajectory[,config][,reference]; "
+    manifest: Path = typer.Argument(..., help="CSV manifest (header name,survey,trajectory[,config][,reference][,control]; "
                                               "paths relative to it) or a folder of survey folders."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder: one subfolder per survey, plus "
                                                       "batch_summary.csv and batch_summary.json."),

@@ -177,6 +177,16 @@ class GraphConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    sigma_m: float = param(0.02, "m", "1-sigma of a control stem's surveyed position at 1.3 m, where its row gives no sigma_xy", 0.001, 1.0)
+    search_m: float = param(1.0, "m", "control stems are looked for this far from the corrected stems, before their common offset is known", 0.05, 20.0)
+    match_m: float = param(0.15, "m", "once that offset is removed, a control stem is tied to the one stem this close (none or two: left out)", 0.01, 5.0)
+    dbh_tolerance_m: float = param(0.05, "m", "a control stem and its stem may differ this much in DBH (or 20 %, whichever is larger)", 0.0, 2.0)
+    min_support: int = param(2, "stems", "fewest control stems agreeing on the common offset (fewer given: all of them)", 1, 1000)
+    huber_k: float = param(2.0, "sigma", "Huber threshold of a control tie: a wrong survey value bends the block less", 0.1, 100.0)
+
+
+@dataclass(frozen=True)
 class Config:
     io: IOConfig = field(default_factory=IOConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
@@ -185,6 +195,7 @@ class Config:
     association: AssociationConfig = field(default_factory=AssociationConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     observations: ObservationConfig = field(default_factory=ObservationConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
 
 
 def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:

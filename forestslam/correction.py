@@ -12,19 +12,23 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
-from .association import associate, consensus_shifts
+from .association import CONTROL_STATUS, UNMATCHED as UNMATCHED_OBSERVATION, associate, consensus_shifts, match_control_stems
 from .config import Config, config_to_dict
 from .errors import NothingToCorrectError
 from .frontend import FrontEnd
-from .graph import GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
+from .graph import ControlPriors, GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
 from .observations import Observations
 from .pose import CorrectionField, Trajectory, inverse_transform_points
 from .stems import StemFits
+
+if TYPE_CHECKING:
+    from .io.stems_table import StemTable
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +41,8 @@ Progress = Callable[[str, float, float], None]
 CONSTRAINED_WINDOW_S = 5.0  # a pose within this of an associated observation counts as constrained
 OPEN_SKY_SIGMA_M = 0.05  # reported horizontal 1-sigma of a GNSS fix good enough to hold the stand in place
 FAR_FROM_OPEN_SKY_M = 30.0  # beyond this a stand's far end hangs on its heading: 0.1° there is > 5 cm
+CONTROL_MARGIN_M = 5.0  # a control stem farther outside the cloud's extent is a wrong coordinate
+CONTROL_LEFT_OUT = (*CONTROL_STATUS.values(), "no landmark")  # why a control stem was not tied
 
 
 @dataclass(frozen=True)
@@ -59,6 +65,7 @@ class BackEnd:
     rounds: tuple[RoundReport, ...]
     constrained_fraction: float
     verdict: dict = field(default_factory=dict)
+    control: dict = field(default_factory=dict)  # the control stems' ties (empty without control)
 
 
 @dataclass(frozen=True)
@@ -75,6 +82,7 @@ class CorrectionResult:
     outputs: dict = field(default_factory=dict)
     reprojection: dict = field(default_factory=dict)
     input_checks: dict = field(default_factory=dict)
+    control: dict = field(default_factory=dict)  # ties and residuals at the control stems (empty without)
 
     def report(self) -> dict:
         be, fe = self.backend, self.frontend
@@ -92,6 +100,7 @@ class CorrectionResult:
             "motion_model": dataclasses.asdict(be.motion),
             "constrained_fraction": round(be.constrained_fraction, 4),
             "verdict": be.verdict,
+            "control": self.control or None,
             "correction": {
                 "horizontal_m": {"mean": float(dh.mean()), "p95": float(np.percentile(dh, 95)), "max": float(dh.max())},
                 "vertical_m": {"mean": float(np.abs(delta[:, 2]).mean()), "max": float(np.abs(delta[:, 2]).max())},
@@ -151,7 +160,8 @@ def _world_centres(att: _Attached, trajectory: Trajectory) -> F64:
     return trajectory.rotations[att.node].apply(att.centre_body_m) + trajectory.xyz_m[att.node]
 
 
-def _constraints(att: _Attached, landmark: I64, centres_world: F64) -> StemConstraints:
+def _constraints(att: _Attached, landmark: I64, centres_world: F64,
+                 control: ControlPriors | None = None) -> StemConstraints:
     use = np.flatnonzero(landmark >= 0)
     lm = landmark[use]
     k = int(lm.max()) + 1 if len(lm) else 0
@@ -165,7 +175,7 @@ def _constraints(att: _Attached, landmark: I64, centres_world: F64) -> StemConst
     rows = [np.arange(att.offsets[o], att.offsets[o + 1]) for o in use]
     pts = att.points_body_m[np.concatenate(rows)] if rows else np.empty((0, 3))
     offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
-    return StemConstraints(att.node[use], lm, offsets, pts, init, z_ref, att.centre_body_m[use])
+    return StemConstraints(att.node[use], lm, offsets, pts, init, z_ref, att.centre_body_m[use], control)
 
 
 def _constrained_mask(trajectory: Trajectory, times_s: F64) -> NDArray[np.bool_]:
@@ -264,9 +274,19 @@ def _absolute_reference(time_s: F64, xy_m: F64, sigma_h_m: F64, used_times_s: F6
     return out
 
 
+#: tie(current trajectory, landmarks, observations attached, landmark of each observation) ->
+#: absolute ties (or None), what was done (JSON-ready), the landmark of each observation (a control
+#: stem seen on one pass only becomes a landmark of its own)
+ControlTie = Callable[["Trajectory", F64, "_Attached", I64], "tuple[ControlPriors | None, dict, I64]"]
+
+
 def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
-                progress: Progress | None = None) -> BackEnd:
-    """Associate, optimise, re-associate with tighter gates, as many rounds as ``association.gates_m``."""
+                progress: Progress | None = None, tie: ControlTie | None = None) -> BackEnd:
+    """Associate, optimise, re-associate with tighter gates, as many rounds as ``association.gates_m``.
+
+    ``tie`` (control stems, :func:`control_tie`) is asked after the last round which landmarks to tie
+    to surveyed positions; if any, the last round is solved once more with those ties.
+    """
     att = attach_observations(obs, trajectory)
     a_cfg = cfg.association
     # The drift is smooth over seconds: every round is solved first on the trajectory thinned to
@@ -275,6 +295,29 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     rate = cfg.graph.coarse_rate_hz
     thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
     att_thin = attach_observations(obs, thin_chain) if thin_chain is not None else None
+
+    def solve(current: Trajectory, landmark: I64, kernel: float, coarse: bool, warm: bool, full_rate: bool,
+              control: ControlPriors | None = None) -> tuple[GraphResult, Trajectory]:
+        """One round's solve: on the thinned chain (if any), then on every sample when ``full_rate``."""
+        thinned_stats = None
+        result = None
+        if thin_chain is not None:
+            thin_now = current.thinned(rate)  # the same samples as thin_chain
+            result, _ = optimize(thin_chain, _constraints(att_thin, landmark, _world_centres(att_thin, thin_now), control),
+                                 cfg.graph, initial_poses=gtsam_poses(thin_now) if warm else None,
+                                 kernel_m=kernel, coarse=coarse)
+            current = CorrectionField.between(thin_chain, result.trajectory).apply_to_trajectory(trajectory)
+            thinned_stats = result.stats
+        if thin_chain is None or full_rate:
+            result, _ = optimize(trajectory, _constraints(att, landmark, _world_centres(att, current), control),
+                                 cfg.graph, initial_poses=gtsam_poses(current) if warm else None, kernel_m=kernel,
+                                 coarse=coarse)
+            current = result.trajectory
+            if thinned_stats is not None:
+                result = dataclasses.replace(result, stats={**result.stats, "thinned_start": {
+                    k: thinned_stats[k] for k in ("poses", "relinearisations", "build_s", "solve_s")}})
+        return result, current
+
     current = trajectory
     rounds: list[RoundReport] = []
     result: GraphResult | None = None
@@ -299,36 +342,122 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
             logger.warning("round %d: no associations within %.2f m; keeping the previous round", r + 1, gate)
             break
         landmark = assoc.landmark
-        warm: dict | None = None
-        if thin_chain is not None:
-            thin_now = current.thinned(rate)  # the same samples as thin_chain
-            result, _ = optimize(thin_chain, _constraints(att_thin, landmark, _world_centres(att_thin, thin_now)),
-                                 cfg.graph, initial_poses=None if r == 0 else gtsam_poses(thin_now),
-                                 kernel_m=kernel, coarse=coarse)
-            current = CorrectionField.between(thin_chain, result.trajectory).apply_to_trajectory(trajectory)
-            warm = result.stats
-        if thin_chain is None or (r == n_rounds - 1 and not coarse):
-            result, _ = optimize(trajectory, _constraints(att, landmark, _world_centres(att, current)), cfg.graph,
-                                 initial_poses=None if r == 0 else gtsam_poses(current), kernel_m=kernel,
-                                 coarse=coarse)
-            current = result.trajectory
-            if warm is not None:
-                result = dataclasses.replace(result, stats={**result.stats, "thinned_start": {
-                    k: warm[k] for k in ("poses", "relinearisations", "build_s", "solve_s")}})
+        result, current = solve(current, landmark, kernel, coarse, warm=r > 0,
+                                full_rate=r == n_rounds - 1 and not coarse)
         rounds.append(RoundReport(gate, kernel, coarse, assoc.counts(), result.stats))
         logger.info("round %d: gate %.2f m, %s, error %.4g -> %.4g", r + 1, gate, assoc.counts(),
                     result.stats["initial_error"], result.stats["final_error"])
         if progress is not None:
             progress("optimize", r + 1, n_rounds)
     assert result is not None
+    control: dict = {}
+    if tie is not None:
+        # The stand is one sharp block now; surveyed stems can say where it belongs.
+        priors, control, landmark_tied = tie(current, result.landmarks, att, landmark)
+        if priors is not None:
+            landmark = landmark_tied
+            last = rounds[-1]
+            result, current = solve(current, landmark, last.kernel_m, False, warm=True, full_rate=True, control=priors)
+            control["landmark_residual_after_m"] = np.round(priors.residuals_m(result.landmarks), 4).tolist()
+            rounds.append(RoundReport(last.gate_m, last.kernel_m, False, last.association, result.stats))
+            logger.info("control round: %d ties, error %.4g -> %.4g", len(priors.landmark),
+                        result.stats["initial_error"], result.stats["final_error"])
     used_t = obs.t_mid_s[landmark >= 0]
     verdict = correction_verdict(trajectory, current, used_t)
     return BackEnd(current, result.landmarks, landmark, result.motion, tuple(rounds),
-                   verdict["constrained_fraction"], verdict)
+                   verdict["constrained_fraction"], verdict, control)
+
+
+def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", cfg: Config) -> ControlTie:
+    """The ``tie`` of :func:`run_backend` for surveyed control stems (``control`` around ``fe.origin_m``).
+
+    The stems are refitted at 1.3 m in the cloud as the current correction moves it, matched to the
+    control stems (:func:`forestslam.association.match_control_stems`), and each matched tree's landmark
+    (its circle 3-3.5 m up) is tied to the surveyed position carried up the tree's own lean: the
+    landmark's centre minus the refitted 1.3 m centre, both in the corrected cloud, where the block's
+    offset cancels.
+    """
+    from .io.stems_table import stem_sigmas
+
+    sigma = stem_sigmas(control, "control stems", cfg.control.sigma_m)
+
+    def tie(current: Trajectory, landmarks: F64, att: _Attached, landmark: I64
+            ) -> tuple[ControlPriors | None, dict, I64]:
+        stems = _stems_after(fe, trajectory, current, cfg)
+        match = match_control_stems(control.xy_m, control.dbh_m, stems.xy_m, np.asarray(stems.dbh_m), cfg.control)
+        status = {str(control.id[i]): CONTROL_STATUS[int(c)] for i, c in enumerate(match.stem) if c < 0}
+        report = {"control_stems": len(control), "offset_before_m": None if not np.all(np.isfinite(match.offset_m))
+                  else np.round(match.offset_m, 4).tolist(), "support": match.support}
+        tied = np.flatnonzero(match.stem >= 0)
+        stem_xy = stems.xy_m[match.stem[tied]]
+        # Each tied tree's landmark (its circle 3-3.5 m up): the one nearest its 1.3 m centre within the
+        # last association gate; a tree seen on one pass only has none, and its observation becomes one.
+        gate = cfg.association.gates_m[-1]
+        centres = _world_centres(att, current)[:, :2]
+        landmark = landmark.copy()
+        targets, lm_of, rows = [], [], []
+        lm_tree = cKDTree(landmarks[:, :2]) if len(landmarks) else None
+        for i, xy, dbh in zip(tied, stem_xy, control.dbh_m[tied]):
+            near = lm_tree.query_ball_point(xy, gate) if lm_tree is not None else []
+            if len(near) == 1:
+                j = int(near[0])
+                lean = landmarks[j, :2] - xy
+            elif len(near) == 0:
+                alone = np.flatnonzero((landmark == UNMATCHED_OBSERVATION) & (np.hypot(*(centres - xy).T) <= gate)
+                                       & (np.abs(att.radius_m - dbh / 2) <= np.maximum(
+                                           cfg.association.radius_tolerance_m,
+                                           cfg.association.radius_tolerance_fraction * att.radius_m)))
+                if len(alone) != 1:
+                    status[str(control.id[i])] = "no landmark" if len(alone) == 0 else "ambiguous"
+                    continue
+                j = int(landmark.max()) + 1
+                landmark[alone] = j
+                lean = centres[alone[0]] - xy
+            else:
+                status[str(control.id[i])] = "ambiguous"
+                continue
+            if j in lm_of:  # two control stems on one landmark: neither is trusted
+                status[str(control.id[i])] = status[str(control.id[rows[lm_of.index(j)]])] = "ambiguous"
+                continue
+            status[str(control.id[i])] = "tied"
+            targets.append(control.xy_m[i] + lean)
+            lm_of.append(j)
+            rows.append(i)
+        keep = [k for k, i in enumerate(rows) if status[str(control.id[i])] == "tied"]
+        report.update(tied=len(keep), status=status)
+        report.update({name: sum(1 for v in status.values() if v == name) for name in CONTROL_LEFT_OUT})
+        if not keep:
+            logger.warning("control stems: none tied (%s); the GNSS alone holds the stand", report)
+            return None, report, landmark
+        rows_kept = np.asarray(rows)[keep]
+        priors = ControlPriors(np.asarray(lm_of, np.int64)[keep], np.asarray(targets)[keep], sigma[rows_kept],
+                               cfg.control.huber_k)
+        return priors, report, landmark
+
+    return tie
+
+
+def control_residuals(control: "StemTable", stems: StemFits, match_m: float) -> dict:
+    """Control stem minus the nearest corrected stem at 1.3 m (within ``match_m``): the check a
+    surveyor reads. The tied stems were fitted to these positions, so their residuals are optimistic;
+    stems left out of the ties are an independent check."""
+    if len(control) == 0 or len(stems) == 0:
+        return {"matched": 0}
+    dist, k = cKDTree(stems.xy_m).query(control.xy_m, distance_upper_bound=match_m)
+    ok = np.isfinite(dist)
+    d = control.xy_m[ok] - stems.xy_m[k[ok]]
+    out: dict = {"matched": int(ok.sum())}
+    if ok.any():
+        err = np.hypot(*d.T)
+        out.update(mean_m=round(float(err.mean()), 4), rms_m=round(float(np.sqrt(np.mean(err ** 2))), 4),
+                   max_m=round(float(err.max()), 4), mean_offset_m=np.round(d.mean(axis=0), 4).tolist(),
+                   by_stem={str(i): round(float(e), 4) for i, e in zip(control.id[ok], err)})
+    return out
 
 
 def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str | Path | None = None,
-            config: Config | None = None, progress: Progress | None = None) -> CorrectionResult:
+            config: Config | None = None, progress: Progress | None = None,
+            control_path: str | Path | None = None) -> CorrectionResult:
     """Correct a survey's trajectory with its stems and write the corrected cloud and tables.
 
     Parameters
@@ -339,6 +468,9 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
         ``report.json`` and ``config.toml``; None computes without writing.
     config : configuration; defaults when None.
     progress : optional ``progress(stage, done, total)``.
+    control_path : optional control stems, surveyed independently (CSV ``id,x,y,dbh[,z][,sigma_xy]``,
+        world metres at 1.3 m, same CRS as the cloud): where they can be tied to stems of the corrected
+        cloud one to one, they hold the stand's absolute position instead of the GNSS alone.
     """
     from .frontend import run_frontend
     from .io.timebase import check_time_overlap
@@ -356,6 +488,8 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
 
         needed = int(1.05 * info.path.stat().st_size + 2 * Path(trajectory_path).stat().st_size) + (10 << 20)
         check_output_folder(out_dir, needed_bytes=needed)
+    control = read_control_stems(control_path, trajectory.origin_m, info, cfg.control.sigma_m) \
+        if control_path is not None else None
     timings["validate"] = time.perf_counter() - t0
     # 1-3. Front-end: DTM, slices, stems, one observation per pass over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory,
@@ -369,7 +503,8 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
                        trajectory_name=Path(trajectory_path).name)
     # 4-5. Back-end: associate, optimise, re-associate.
     t1 = time.perf_counter()
-    be = run_backend(obs, trajectory, cfg, progress)
+    be = run_backend(obs, trajectory, cfg, progress,
+                     tie=control_tie(fe, trajectory, control, cfg) if control is not None else None)
     timings["backend"] = time.perf_counter() - t1
     corrected = be.trajectory
     checks = checked.to_dict()
@@ -377,7 +512,8 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
         # 6. Stems in the corrected cloud: the DBH slice moved with the correction, fitted again.
         stems, timings["stems_corrected"] = _timed(_stems_after, fe, trajectory, corrected, cfg)
         timings["total"] = time.perf_counter() - t0
-        return CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, input_checks=checks)
+        return CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, input_checks=checks,
+                                control=_control_report(be, control, control_path, stems, cfg))
     # 6-7. The cloud streamed through p' = T'(t)·T(t)⁻¹·p while the stems are refitted beside it, then
     #      the tables and the report.
     from .outputs import write_corrected_cloud, write_correction_outputs
@@ -388,11 +524,45 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
                                              progress, fe.points)
         (stems, double_stems), timings["stems_corrected"] = refit()
     result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, reprojection=reprojection,
-                              input_checks=checks)
+                              input_checks=checks, control=_control_report(be, control, control_path, stems, cfg))
     result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir), double_stems)
     timings["write"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
     return result
+
+
+def read_control_stems(path: str | Path, origin_m: F64, info, default_sigma_m: float) -> "StemTable":
+    """Read control stems around ``origin_m`` and check them before the long stages: every row (as a
+    reference table, plus a numeric positive ``sigma_xy`` where given) and every stem within
+    CONTROL_MARGIN_M of the cloud's extent (farther is a wrong coordinate or CRS)."""
+    from .io.stems_table import check_stems_in_extent, read_reference_stems, stem_sigmas
+
+    table = read_reference_stems(path, origin_m=origin_m)
+    check_stems_in_extent(table, path, info.mins[:2], info.maxs[:2], margin_m=CONTROL_MARGIN_M,
+                          what=f"the extent of {info.path.name}")
+    stem_sigmas(table, path, default_sigma_m)
+    return table
+
+
+def _control_report(be: BackEnd, control: "StemTable | None", path, stems: StemFits, cfg: Config) -> dict:
+    """The control stems' part of report.json, with a plain-words ``summary`` line."""
+    if control is None:
+        return {}
+    out = {"file": str(path), **be.control,
+           "residual_at_1_3m_after": control_residuals(control, stems, cfg.control.match_m)}
+    n, tied = len(control), out.get("tied", 0)
+    why = ", ".join(f"{k} {out[k]}" for k in CONTROL_LEFT_OUT if out.get(k))
+    if tied:
+        off = out.get("offset_before_m")
+        res = out["residual_at_1_3m_after"]
+        out["summary"] = (f"control stems: {tied} of {n} tied" + (f" ({why} left out)" if why else "")
+                          + (f"; before the tie the stand lay {100 * np.hypot(*off):.1f} cm off them" if off else "")
+                          + (f"; now the corrected stems lie {100 * res['mean_m']:.1f} cm (mean) from them at 1.3 m"
+                             if res.get("matched") else ""))
+    else:
+        out["summary"] = (f"control stems: none of {n} tied ({why or 'no stems'}): the GNSS alone holds the stand; "
+                          "check their coordinates (the cloud's CRS, at 1.3 m) and DBH")
+    return out
 
 
 def _timed(fn: Callable, *args):

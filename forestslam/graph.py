@@ -53,6 +53,7 @@ class StemConstraints:
     landmark_z_ref_m : (k,) height at which (cx, cy) is the centre (lean is per metre from there).
     centre_body_m : (m, 3) each observation's own circle-fit centre (at its points' mean height), in
         the body frame of its node; used by the coarse first round.
+    control : absolute ties of some landmarks to surveyed stems (None: the GNSS alone holds the stand).
     """
 
     node: I64
@@ -62,6 +63,7 @@ class StemConstraints:
     landmark_init: F64
     landmark_z_ref_m: F64
     centre_body_m: F64
+    control: "ControlPriors | None" = None
 
     @property
     def n_observations(self) -> int:
@@ -70,6 +72,43 @@ class StemConstraints:
     @property
     def n_landmarks(self) -> int:
         return int(self.landmark_init.shape[0])
+
+
+@dataclass(frozen=True)
+class ControlPriors:
+    """Absolute ties: landmark ``landmark[i]``'s centre (cx, cy at its reference height) must lie at
+    ``xy_m[i]`` (local metres) with 1-σ ``sigma_m[i]``, Huber-robust at ``huber_k`` σ.
+
+    The target is the surveyed position at 1.3 m carried up the tree's own lean, as the corrected cloud
+    shows it (see ``correction.tie_to_control``): the landmark's lean, fitted on a half-metre slice, is
+    too loose to carry a 1.3 m position two metres up.
+    """
+
+    landmark: I64
+    xy_m: F64
+    sigma_m: F64
+    huber_k: float
+
+    def residuals_m(self, landmarks: F64) -> F64:
+        """(c, 2) landmark centre minus its target."""
+        return landmarks[self.landmark, :2] - self.xy_m
+
+    def factors(self, gtsam, landmarks: F64) -> list:
+        """LinearContainerFactors weighted (Huber) at the current landmarks (k, 5)."""
+        from gtsam.symbol_shorthand import L
+
+        norm = np.hypot(*self.residuals_m(landmarks).T) / self.sigma_m
+        w = _huber_sqrt_weights(norm, self.huber_k)
+        unit = gtsam.noiseModel.Unit.Create(2)
+        select = np.zeros((2, LANDMARK_DIM))
+        select[0, 0] = select[1, 1] = 1.0
+        out = []
+        for j, target, s, wi in zip(self.landmark, self.xy_m, self.sigma_m, w):
+            lin_point = gtsam.Values()
+            lin_point.insert(L(int(j)), np.zeros(LANDMARK_DIM))  # linear in the landmark: exact anywhere
+            out.append(gtsam.LinearContainerFactor(
+                gtsam.JacobianFactor(L(int(j)), (wi / s) * select, (wi / s) * target, unit), lin_point))
+        return out
 
 
 @dataclass(frozen=True)
@@ -558,6 +597,9 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
             prior_factors, jumps = transitions.factors(gtsam, states, cfg.gnss_huber_k)
             for f in prior_factors:
                 graph.add(f)
+        if constraints.control is not None:
+            for f in constraints.control.factors(gtsam, landmarks):
+                graph.add(f)
         if outer == 1:
             initial_error = float(graph.error(values))
 
@@ -607,11 +649,12 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
                                    "p90": float(np.percentile(terms.rms_m, 90)) if len(terms.rms_m) else None},
              "observations_downweighted": int(np.count_nonzero(terms.weight < 0.5)),
              "error_transitions_downweighted": jumps if transitions is not None else None,
+             "control_ties": len(constraints.control.landmark) if constraints.control is not None else 0,
              "build_s": round(t_build, 3), "solve_s": round(t_solve, 3)}
     logger.info("graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
                 n, stats["factors"], initial_error, final_error, outer, inner, t_solve)
     return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats), poses
 
 
-__all__ = ["GraphResult", "MotionModel", "StemConstraints", "StemTerms", "build_graph", "linearize_stem_terms",
+__all__ = ["ControlPriors", "GraphResult", "MotionModel", "StemConstraints", "StemTerms", "build_graph", "linearize_stem_terms",
            "motion_model", "optimize", "smooth_error_transition"]

@@ -162,13 +162,13 @@ def touch(*paths: Path) -> None:
 
 
 def test_csv_manifest_paths_are_relative_to_its_folder(tmp_path, monkeypatch):
-    touch(tmp_path / "c/a/survey.laz", tmp_path / "c/a/traj.csv", tmp_path / "c/ref.csv")
-    (tmp_path / "c/m.csv").write_text("# campaign 2024\nname,trajectory,survey,reference\n\n"
-                                      "plot-a,a/traj.csv,a/survey.laz,ref.csv\n")
+    touch(tmp_path / "c/a/survey.laz", tmp_path / "c/a/traj.csv", tmp_path / "c/ref.csv", tmp_path / "c/a/ctl.csv")
+    (tmp_path / "c/m.csv").write_text("# campaign 2024\nname,trajectory,survey,reference,control\n\n"
+                                      "plot-a,a/traj.csv,a/survey.laz,ref.csv,a/ctl.csv\n")
     monkeypatch.chdir(tmp_path)
     (job,) = read_manifest("c/m.csv")
     assert job == BatchJob("plot-a", (tmp_path / "c/a/survey.laz").resolve(), (tmp_path / "c/a/traj.csv").resolve(),
-                           None, (tmp_path / "c/ref.csv").resolve())
+                           None, (tmp_path / "c/ref.csv").resolve(), (tmp_path / "c/a/ctl.csv").resolve())
 
 
 @pytest.mark.parametrize("rows, message", [
@@ -200,13 +200,15 @@ def test_folder_manifest_rule(tmp_path):
     touch(*(tmp_path / "p1" / n for n in ("survey.laz", "trajectory.csv", "truth_trajectory.csv",
                                            "reference_stems.csv", "scene.json")))
     # Any one other CSV/TXT is the trajectory; a config.toml is the job's config.
-    touch(*(tmp_path / "p2" / n for n in ("cloud.LAS", "sbet.txt", "reference_stems.csv", "config.toml")))
+    touch(*(tmp_path / "p2" / n for n in ("cloud.LAS", "sbet.txt", "reference_stems.csv", "control_stems.csv",
+                                           "config.toml")))
     touch(tmp_path / ".hidden" / "x.laz", tmp_path / "README.md")
     j1, j2 = read_manifest(tmp_path)
     assert (j1.name, j1.trajectory.name, j1.reference.name, j1.config_path) == \
         ("p1", "trajectory.csv", "reference_stems.csv", None)
-    assert (j2.name, j2.survey.name, j2.trajectory.name, j2.config_path.name) == \
-        ("p2", "cloud.LAS", "sbet.txt", "config.toml")
+    assert (j2.name, j2.survey.name, j2.trajectory.name, j2.config_path.name, j2.control.name) == \
+        ("p2", "cloud.LAS", "sbet.txt", "config.toml", "control_stems.csv")
+    assert j1.control is None
 
 
 def test_folder_manifest_ambiguity_is_an_error(tmp_path):

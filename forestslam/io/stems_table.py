@@ -174,6 +174,31 @@ def check_stems_in_extent(table: StemTable, path: str | Path, extent_min_xy_m: A
     )
 
 
+def stem_sigmas(table: StemTable, path: str | Path, default_m: float) -> NDArray[np.float64]:
+    """(n,) horizontal 1-σ of each stem's position: its ``sigma_xy`` column (metres) where the row gives
+    one, else ``default_m``.
+
+    Raises
+    ------
+    InputFormatError
+        A ``sigma_xy`` that is not a positive finite number, naming the line.
+    """
+    out = np.full(len(table), float(default_m))
+    for i, text in enumerate(str(v) for v in table.extra.get("sigma_xy", ())):
+        if not text.strip():
+            continue
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not (np.isfinite(value) and value > 0):
+            line = f"line {int(table.line[i])}" if table.line is not None else f"row {i + 1}"
+            raise InputFormatError(f"{path}, {line}: sigma_xy {text!r} must be a positive number of metres "
+                                   "(the 1-sigma of the stem's surveyed position), or left empty for the default")
+        out[i] = value
+    return out
+
+
 def _read_rows(path: Path) -> tuple[list[list[str]], list[int]]:
     """Fields of every non-blank, non-``#`` line and its 1-based line number."""
     text = read_text(path, what="stem table")
