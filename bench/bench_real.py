@@ -33,9 +33,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
 
+from bench_correct import stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
 from forestslam.config import load_config
 from forestslam.correction import correct
 from forestslam.io.las import read_points
@@ -47,26 +46,6 @@ CLOUDS = {
     "spanner_ftvalley_clip": "spanner_ftvalley/MLS_Clip.laz",
     "treels_pine_plot": "treels_pine_plot/pine_plot.laz",
 }
-
-
-def match(det_xy, ref_xy, gate=0.5):
-    if len(det_xy) == 0 or len(ref_xy) == 0:
-        return np.empty(0, int), np.empty(0, int)
-    d = cdist(det_xy, ref_xy)
-    r, c = linear_sum_assignment(np.where(d < gate, d, 1e6))
-    ok = d[r, c] < gate
-    return r[ok], c[ok]
-
-
-def stem_error(stems_xy, ref_xy, ref_dbh, relative=False):
-    """Mean stem-position error, matched, eligible; ``relative``: after removing the mean offset."""
-    big = ref_dbh >= 0.10
-    r, c = match(stems_xy, ref_xy[big])
-    d = stems_xy[r] - ref_xy[big][c]
-    if relative and len(d):
-        d = d - d.mean(axis=0)
-    err = np.hypot(*d.T)
-    return float(err.mean()) if len(err) else float("nan"), len(r), int(big.sum())
 
 
 def main() -> None:

@@ -18,7 +18,7 @@ from scipy.ndimage import gaussian_filter
 
 from ..pose import Trajectory, rotation_from_rpy_deg
 from .forest import Stand
-from .scene import Scene
+from .scene import GnssSection, Scene
 
 F64 = NDArray[np.float64]
 
@@ -81,11 +81,20 @@ def navigation_solution(scene: Scene, truth: Trajectory, stand: Stand,
 
     Returns the trajectory and the injected errors per sample: ``dxyz_m`` (n, 3) and ``drpy_deg`` (n, 3).
     """
-    g = scene.gnss
-    t = truth.time_s
     cover = canopy_cover(stand, truth.xyz_m[:, :2], bounds_m)
     # A few crowns nearby cost a receiver little; from ~60 % cover on it has lost most fixes.
     degradation = np.clip((cover - 0.15) / 0.45, 0.0, 1.0)
+    nav, injected = navigation_with_degradation(truth, degradation, scene.gnss, rng)
+    return nav, {**injected, "canopy_cover": cover}
+
+
+def navigation_with_degradation(truth: Trajectory, degradation: F64, g: GnssSection, rng: np.random.Generator
+                                ) -> tuple[Trajectory, dict[str, F64]]:
+    """The GNSS-IMU solution given how degraded its reception is per sample (0 open sky … 1 lost).
+
+    Returns the trajectory (with reported 1-σ columns) and ``dxyz_m``, ``drpy_deg``, ``envelope`` per sample.
+    """
+    t = truth.time_s
     # The solution's state evolves at 10 Hz; computing the envelope there is plenty.
     t10 = t[::20]
     env = np.interp(t, t10, _envelope(degradation[::20], t10, g.degrade_s, g.recover_s))
@@ -100,7 +109,7 @@ def navigation_solution(scene: Scene, truth: Trajectory, stand: Stand,
     # Jumps: a wrong fix under canopy shifts the solution within ~0.5 s; it decays as the filter recovers.
     n_jumps = rng.poisson(g.jumps_per_min * duration / 60.0)
     for tj in rng.uniform(t[0], t[-1], n_jumps):
-        j = np.searchsorted(t, tj)
+        j = min(int(np.searchsorted(t, tj)), len(t) - 1)
         if env[j] < 0.5:
             continue
         step = rng.normal(0, g.jump_size_m, 2)
@@ -114,4 +123,4 @@ def navigation_solution(scene: Scene, truth: Trajectory, stand: Stand,
     # Attitude error applied in the world frame (heading error rotates about the vertical).
     rot = rotation_from_rpy_deg(drpy) * truth.rotations
     nav = Trajectory(t, truth.xyz_m + dxyz, rot.as_quat(), truth.origin_m, sigma_xyz, sigma_rpy)
-    return nav, {"dxyz_m": dxyz, "drpy_deg": drpy, "canopy_cover": cover, "envelope": env}
+    return nav, {"dxyz_m": dxyz, "drpy_deg": drpy, "envelope": env}

@@ -46,13 +46,12 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter, minimum_filter
-from scipy.special import expit
 
 from ..config import Config, _check_value, param
 from ..errors import ConfigError
-from ..pose import Trajectory, reproject_points, rotation_from_rpy_deg
+from ..pose import Trajectory, reproject_points
 from .forest import Terrain
-from .gnss import _envelope, _gauss_markov
+from .gnss import navigation_with_degradation
 from .platform import _arc, _curvature, _line
 from .scene import GnssSection
 
@@ -409,37 +408,8 @@ def navigation_over_canopy(truth: Trajectory, canopy: F64, gnss: GnssSection, rn
 
     Returns the trajectory (with reported 1-σ columns) and the injected errors per sample.
     """
-    g = gnss
-    t = truth.time_s
-    # The solution's state evolves at 10 Hz; the envelope computed there is plenty.
-    t10 = t[::20]
-    env = np.interp(t, t10, _envelope(canopy[::20], t10, g.degrade_s, g.recover_s))
-    duration = t[-1] - t[0]
-    unit = _gauss_markov(6, duration, g.correlation_s, t, t[0], rng)
-    sig_xy = g.open_sigma_xy_m + (g.canopy_sigma_xy_m - g.open_sigma_xy_m) * env
-    sig_z = g.open_sigma_z_m + (g.canopy_sigma_z_m - g.open_sigma_z_m) * env
-    sig_yaw = 0.005 + (g.canopy_sigma_yaw_deg - 0.005) * env
-    sig_rp = 0.003 + (g.canopy_sigma_roll_pitch_deg - 0.003) * env
-    dxyz = np.column_stack([sig_xy * unit[:, 0], sig_xy * unit[:, 1], sig_z * unit[:, 2]])
-    drpy = np.column_stack([sig_rp * unit[:, 3], sig_rp * unit[:, 4], sig_yaw * unit[:, 5]])
-    # Jumps: a wrong fix under canopy shifts the solution within ~0.5 s, then decays.
-    n_jumps = rng.poisson(g.jumps_per_min * duration / 60.0)
-    for tj in rng.uniform(t[0], t[-1], n_jumps):
-        jn = min(int(np.searchsorted(t, tj)), len(t) - 1)
-        if env[jn] < 0.5:
-            continue
-        jump = rng.normal(0, g.jump_size_m, 2)
-        rise = expit((t - tj) / 0.1)
-        decay = np.exp(-np.clip(t - tj, 0, None) / (3 * g.correlation_s))
-        dxyz[:, :2] += (rise * decay)[:, None] * jump
-    # The solution's own 1-σ: right in trend, wrong in detail (slowly varying log-normal factor).
-    fudge = np.exp(g.sigma_report_error * _gauss_markov(2, duration, 60.0, t, t[0], rng))
-    sigma_xyz = np.column_stack([sig_xy * fudge[:, 0], sig_xy * fudge[:, 0], sig_z * fudge[:, 0]])
-    sigma_rpy = np.column_stack([sig_rp * fudge[:, 1], sig_rp * fudge[:, 1], sig_yaw * fudge[:, 1]])
-    # Attitude error in the world frame (a heading error rotates about the vertical).
-    rot = rotation_from_rpy_deg(drpy) * truth.rotations
-    nav = Trajectory(t, truth.xyz_m + dxyz, rot.as_quat(), truth.origin_m, sigma_xyz, sigma_rpy)
-    return nav, {"dxyz_m": dxyz, "drpy_deg": drpy, "canopy": canopy, "envelope": env}
+    nav, injected = navigation_with_degradation(truth, canopy, gnss, rng)
+    return nav, {**injected, "canopy": canopy}
 
 
 # --- 5. the whole re-simulation ----------------------------------------------------------------------
