@@ -198,7 +198,7 @@ def _stretches(mask: NDArray[np.bool_], time_s: F64, min_s: float) -> list[list[
     return out
 
 
-def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64) -> dict:
+def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64, control_ties: int = 0) -> dict:
     """What was and was not constrained, and whether the correction stays within what the input's
     own 1-σ allows; plain-words ``summary`` lines for the report and the command line.
 
@@ -226,6 +226,14 @@ def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64
         else:
             lines.append(f"the correction stays within 3x the trajectory's reported 1-sigma (p95 {np.percentile(ratio, 95):.1f}x)")
         absolute = _absolute_reference(source.time_s, target.xyz_m[:, :2], sig, used_times_s)
+        if control_ties:
+            # Surveyed stems hold the block now, not only the GNSS around it.
+            absolute.update(control_stems_tied=control_ties, summary=(
+                f"absolute position: held by {control_ties} control stem(s) tied to the stand, with "
+                f"{absolute['open_sky_before_s']:.0f} s of open-sky GNSS before the stems and "
+                f"{absolute['open_sky_after_s']:.0f} s after"))
+            if control_ties >= 2:  # two tied stems hold the block's heading as well
+                absolute.pop("orientation", None)
         out["absolute_reference"] = absolute
         lines.append(absolute["summary"])
         if "orientation" in absolute:
@@ -363,7 +371,7 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
             logger.info("control round: %d ties, error %.4g -> %.4g", len(priors.landmark),
                         result.stats["initial_error"], result.stats["final_error"])
     used_t = obs.t_mid_s[landmark >= 0]
-    verdict = correction_verdict(trajectory, current, used_t)
+    verdict = correction_verdict(trajectory, current, used_t, control.get("tied", 0))
     return BackEnd(current, result.landmarks, landmark, result.motion, tuple(rounds),
                    verdict["constrained_fraction"], verdict, control)
 

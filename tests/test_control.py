@@ -153,6 +153,8 @@ def test_control_stems_hold_the_sample_stand_where_they_were_surveyed(sample_wit
     assert n_tied >= n_plain - 1
     assert err_tied < 0.8 * err_plain
     assert plain.report()["control"] is None
+    absolute = tied.report()["verdict"]["absolute_reference"]
+    assert absolute["control_stems_tied"] == 4 and "held by 4 control stem(s)" in absolute["summary"]
 
 
 # --- the command line -----------------------------------------------------------------------------------
