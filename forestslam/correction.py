@@ -292,8 +292,8 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
                 progress: Progress | None = None, tie: ControlTie | None = None) -> BackEnd:
     """Associate, optimise, re-associate with tighter gates, as many rounds as ``association.gates_m``.
 
-    ``tie`` (control stems, :func:`control_tie`) is asked after the last round which landmarks to tie
-    to surveyed positions; if any, the last round is solved once more with those ties.
+    ``tie`` (control stems, :func:`control_tie`) is asked in the last round, once the stand is one
+    sharp block, which landmarks to tie to surveyed positions; the round's full-rate solve holds them.
     """
     att = attach_observations(obs, trajectory)
     a_cfg = cfg.association
@@ -304,27 +304,44 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
     att_thin = attach_observations(obs, thin_chain) if thin_chain is not None else None
 
-    def solve(current: Trajectory, landmark: I64, kernel: float, coarse: bool, warm: bool, full_rate: bool,
-              control: ControlPriors | None = None) -> tuple[GraphResult, Trajectory]:
-        """One round's solve: on the thinned chain (if any), then on every sample when ``full_rate``."""
+    control: dict = {}
+
+    def solve(current: Trajectory, landmark: I64, kernel: float, coarse: bool, warm: bool, last: bool
+              ) -> tuple[GraphResult, Trajectory, I64]:
+        """One round's solve: on the thinned chain (if any), then, in the ``last`` round, on every sample.
+        With control stems the last round ties them between the two: the thinned solve has made the
+        stand one sharp block already, and the full-rate solve moves it into place at no extra cost."""
+        nonlocal control
         thinned_stats = None
         result = None
+        priors = None
         if thin_chain is not None:
             thin_now = current.thinned(rate)  # the same samples as thin_chain
-            result, _ = optimize(thin_chain, _constraints(att_thin, landmark, _world_centres(att_thin, thin_now), control),
+            result, _ = optimize(thin_chain, _constraints(att_thin, landmark, _world_centres(att_thin, thin_now)),
                                  cfg.graph, initial_poses=gtsam_poses(thin_now) if warm else None,
                                  kernel_m=kernel, coarse=coarse)
             current = CorrectionField.between(thin_chain, result.trajectory).apply_to_trajectory(trajectory)
             thinned_stats = result.stats
-        if thin_chain is None or full_rate:
-            result, _ = optimize(trajectory, _constraints(att, landmark, _world_centres(att, current), control),
+        if thin_chain is None or last:
+            if last and tie is not None and result is not None:
+                priors, control, landmark = tie(current, result.landmarks, att, landmark)
+            result, _ = optimize(trajectory, _constraints(att, landmark, _world_centres(att, current), priors),
                                  cfg.graph, initial_poses=gtsam_poses(current) if warm else None, kernel_m=kernel,
                                  coarse=coarse)
             current = result.trajectory
+            if last and tie is not None and thin_chain is None:
+                # No thinned chain: tie the solved stand, then solve every sample once more with the ties.
+                priors, control, landmark = tie(current, result.landmarks, att, landmark)
+                if priors is not None:
+                    result, _ = optimize(trajectory, _constraints(att, landmark, _world_centres(att, current), priors),
+                                         cfg.graph, initial_poses=gtsam_poses(current), kernel_m=kernel)
+                    current = result.trajectory
+            if priors is not None:
+                control["landmark_residual_after_m"] = np.round(priors.residuals_m(result.landmarks), 4).tolist()
             if thinned_stats is not None:
                 result = dataclasses.replace(result, stats={**result.stats, "thinned_start": {
                     k: thinned_stats[k] for k in ("poses", "relinearisations", "build_s", "solve_s")}})
-        return result, current
+        return result, current, landmark
 
     current = trajectory
     rounds: list[RoundReport] = []
@@ -349,27 +366,14 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
                     "corrected cloud was written")
             logger.warning("round %d: no associations within %.2f m; keeping the previous round", r + 1, gate)
             break
-        landmark = assoc.landmark
-        result, current = solve(current, landmark, kernel, coarse, warm=r > 0,
-                                full_rate=r == n_rounds - 1 and not coarse)
+        result, current, landmark = solve(current, assoc.landmark, kernel, coarse, warm=r > 0,
+                                          last=r == n_rounds - 1 and not coarse)
         rounds.append(RoundReport(gate, kernel, coarse, assoc.counts(), result.stats))
         logger.info("round %d: gate %.2f m, %s, error %.4g -> %.4g", r + 1, gate, assoc.counts(),
                     result.stats["initial_error"], result.stats["final_error"])
         if progress is not None:
             progress("optimize", r + 1, n_rounds)
     assert result is not None
-    control: dict = {}
-    if tie is not None:
-        # The stand is one sharp block now; surveyed stems can say where it belongs.
-        priors, control, landmark_tied = tie(current, result.landmarks, att, landmark)
-        if priors is not None:
-            landmark = landmark_tied
-            last = rounds[-1]
-            result, current = solve(current, landmark, last.kernel_m, False, warm=True, full_rate=True, control=priors)
-            control["landmark_residual_after_m"] = np.round(priors.residuals_m(result.landmarks), 4).tolist()
-            rounds.append(RoundReport(last.gate_m, last.kernel_m, False, last.association, result.stats))
-            logger.info("control round: %d ties, error %.4g -> %.4g", len(priors.landmark),
-                        result.stats["initial_error"], result.stats["final_error"])
     used_t = obs.t_mid_s[landmark >= 0]
     verdict = correction_verdict(trajectory, current, used_t, control.get("tied", 0))
     return BackEnd(current, result.landmarks, landmark, result.motion, tuple(rounds),
@@ -389,9 +393,12 @@ def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", cfg:
 
     sigma = stem_sigmas(control, "control stems", cfg.control.sigma_m)
 
+    # Stems are refitted only this far around the control stems: whatever a control stem can match.
+    reach = cfg.control.search_m + cfg.stems.max_diameter_m
+
     def tie(current: Trajectory, landmarks: F64, att: _Attached, landmark: I64
             ) -> tuple[ControlPriors | None, dict, I64]:
-        stems = _stems_after(fe, trajectory, current, cfg)
+        stems = _stems_near(fe, CorrectionField.between(trajectory, current), control.xy_m, reach, cfg)
         match = match_control_stems(control.xy_m, control.dbh_m, stems.xy_m, np.asarray(stems.dbh_m), cfg.control)
         status = {str(control.id[i]): CONTROL_STATUS[int(c)] for i, c in enumerate(match.stem) if c < 0}
         report = {"control_stems": len(control), "offset_before_m": None if not np.all(np.isfinite(match.offset_m))
@@ -651,6 +658,20 @@ def _moved_dbh_slice(fe: FrontEnd, field: CorrectionField):
         return None
     xyz = field.apply(sl.xyz_m, sl.gps_time_s)
     return SlicePoints(xyz, sl.gps_time_s, fe.ground.height_above_ground(xyz), sl.index)
+
+
+def _stems_near(fe: FrontEnd, field: CorrectionField, xy_m: F64, reach_m: float, cfg: Config) -> StemFits:
+    """The stems of the DBH slice as ``field`` moves it, refitted only within ``reach_m`` (a square)
+    of the points ``xy_m``: a few control stems need a few hundredths of the slice."""
+    moved = _moved_dbh_slice(fe, field)
+    if moved is None:
+        return fe.stems
+    dist, _ = cKDTree(xy_m).query(moved.xyz_m[:, :2], distance_upper_bound=reach_m, p=np.inf)
+    near = np.isfinite(dist)
+    from .stems import fit_stems
+
+    mask = fe.dbh_surface_mask[near] if fe.dbh_surface_mask is not None else None
+    return fit_stems(moved.subset(near), fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=mask)
 
 
 def _refit(fe: FrontEnd, moved, cfg: Config) -> StemFits:
