@@ -193,3 +193,8 @@ def test_control_stems_on_the_command_line_are_reported(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["control"]["tied"] == 4 and report["control"]["file"] == str(control)
     assert control.read_bytes() == before
+    # A reference that holds the control stems is no independent check of them: the report says so.
+    code = main(["report", str(out), "--reference", str(SAMPLE / "reference_stems.csv")])
+    printed = capsys.readouterr().out
+    assert code == 0
+    assert "4 reference stem(s) (T00008, T00012, T00027, T00045) were control stems" in printed, printed

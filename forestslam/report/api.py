@@ -194,6 +194,19 @@ def _stem_warnings(before: StemSetAccuracy | None, after: StemSetAccuracy, refer
     return out
 
 
+def _control_warnings(control: dict | None, reference: StemTable) -> list[str]:
+    """A reference that holds the run's tied control stems measures them against their own survey."""
+    if not control or not control.get("tied"):
+        return []
+    tied = {k for k, v in (control.get("status") or {}).items() if v == "tied"}
+    shared = sorted(tied & {str(i) for i in reference.id})
+    if not shared:
+        return []
+    return [f"{len(shared)} reference stem(s) ({', '.join(shared[:5])}{', ...' if len(shared) > 5 else ''}) were "
+            "control stems tied in the correction: their errors are not an independent check; keep control "
+            "stems out of the reference"]
+
+
 def _trajectory_warnings(run: RunFolder, traj: TrajectoryAccuracy, truth: Trajectory | None) -> list[str]:
     """What the trajectory numbers lack, and every error the correction made larger in the stand."""
     out = []
@@ -285,6 +298,7 @@ def accuracy_report(out_dir: str | Path, reference: str | Path | None = None,
         if before_tab is not None:
             before = stem_accuracy(before_tab.xy_m, before_tab.dbh_m, ref.xy_m, ref.dbh_m, params)
         warnings += _stem_warnings(before, after, ref, params)
+        warnings += _control_warnings(run.report.get("control"), ref)
     # 4. The trajectory: correction over time; errors against the truth, overall and in the stand.
     stand_xy = ref.xy_m if ref is not None else after_tab.xy_m
     traj = trajectory_accuracy(run.input_trajectory, run.corrected_trajectory, truth, stand_xy)
