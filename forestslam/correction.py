@@ -563,8 +563,15 @@ def _control_report(be: BackEnd, control: "StemTable | None", path, stems: StemF
     """The control stems' part of report.json, with a plain-words ``summary`` line."""
     if control is None:
         return {}
-    out = {"file": str(path), **be.control,
-           "residual_at_1_3m_after": control_residuals(control, stems, cfg.control.match_m)}
+    from .io.stems_table import stem_sigmas
+
+    residual = control_residuals(control, stems, cfg.control.match_m)
+    # A tied stem far off after the fit disagrees with the others: a blunder in its survey or its tree.
+    sigma = dict(zip((str(i) for i in control.id), stem_sigmas(control, path, cfg.control.sigma_m)))
+    suspect = sorted(k for k, e in residual.get("by_stem", {}).items()
+                     if (be.control.get("status") or {}).get(k) == "tied" and e > 3 * sigma[k])
+    residual["beyond_3_sigma"] = suspect
+    out = {"file": str(path), **be.control, "residual_at_1_3m_after": residual}
     n, tied = len(control), out.get("tied", 0)
     why = ", ".join(f"{k} {out[k]}" for k in CONTROL_LEFT_OUT if out.get(k))
     if tied:
@@ -573,7 +580,9 @@ def _control_report(be: BackEnd, control: "StemTable | None", path, stems: StemF
         out["summary"] = (f"control stems: {tied} of {n} tied" + (f" ({why} left out)" if why else "")
                           + (f"; before the tie the stand lay {100 * np.hypot(*off):.1f} cm off them" if off else "")
                           + (f"; now the corrected stems lie {100 * res['mean_m']:.1f} cm (mean) from them at 1.3 m"
-                             if res.get("matched") else ""))
+                             if res.get("matched") else "")
+                          + (f"; {', '.join(suspect)} still more than 3 sigma off: check {'its' if len(suspect) == 1 else 'their'} survey"
+                             if suspect else ""))
     else:
         out["summary"] = (f"control stems: none of {n} tied ({why or 'no stems'}): the GNSS alone holds the stand; "
                           "check their coordinates (the cloud's CRS, at 1.3 m) and DBH")

@@ -110,13 +110,13 @@ def test_ties_to_surveyed_stems_remove_the_offset_the_stems_cannot_see():
 
 
 # --- the whole correction on the sample -----------------------------------------------------------------
-def _write_control(path: Path, ids=CONTROL_IDS, noise_m=0.01, extra_header="", extra=None) -> Path:
+def _write_control(path: Path, ids=CONTROL_IDS, noise_m=0.01, extra_header="", extra=None, blunder=None) -> Path:
     ref = read_reference_stems(SAMPLE / "reference_stems.csv", origin_m=np.zeros(3))
     rng = np.random.default_rng(0)
     lines = ["id,x,y,dbh" + extra_header]
     for k, i in enumerate(ids):
         row = int(np.flatnonzero(ref.id == i)[0])
-        x, y = ref.xy_m[row] + rng.normal(0, noise_m, 2)
+        x, y = ref.xy_m[row] + rng.normal(0, noise_m, 2) + (blunder if k == 0 and blunder is not None else 0.0)
         lines.append(f"{i},{x:.3f},{y:.3f},{ref.dbh_m[row]:.4f}" + (extra[k] if extra else ""))
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -155,6 +155,22 @@ def test_control_stems_hold_the_sample_stand_where_they_were_surveyed(sample_wit
     assert plain.report()["control"] is None
     absolute = tied.report()["verdict"]["absolute_reference"]
     assert absolute["control_stems_tied"] == 4 and "held by 4 control stem(s)" in absolute["summary"]
+    assert rep["residual_at_1_3m_after"]["beyond_3_sigma"] == []
+
+
+def test_a_blunder_in_one_control_stem_is_named_and_bends_the_stand_little(tmp_path, sample_with_and_without_control):
+    plain, _ = sample_with_and_without_control
+    # T00008 surveyed 9 cm off (a wrong prism offset): within the match gate, so it is tied; Huber
+    # keeps its pull small, and the report names it.
+    control = _write_control(tmp_path / "control.csv", blunder=np.array([0.09, 0.0]))
+    result = correct(SAMPLE / "survey.laz", SAMPLE / "trajectory.csv", control_path=control)
+    rep = result.report()["control"]
+    assert rep["tied"] == 4
+    assert rep["residual_at_1_3m_after"]["beyond_3_sigma"] == ["T00008"]
+    assert "T00008 still more than 3 sigma off" in rep["summary"]
+    err_plain, _ = _error_on_other_stems(plain)
+    err, _ = _error_on_other_stems(result)
+    assert err < err_plain + 0.005
 
 
 # --- the command line -----------------------------------------------------------------------------------
