@@ -1,7 +1,8 @@
 """The correction, end to end: read as the method.
 
 ground → slices → stems and observations (front-end) → associate → optimise → re-associate with
-tighter gates → reproject the cloud → stems in the corrected cloud → report.
+tighter gates (and, given control stems, tie them in the last round) → reproject the cloud → stems in
+the corrected cloud → report.
 """
 
 from __future__ import annotations

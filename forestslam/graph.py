@@ -12,7 +12,9 @@ Built as numbered steps, as the GTSAM examples do:
 5. circularity terms: every point of an observation, held in the body frame of its pose, must lie on
    the landmark's circle seen from above; per-point Huber weights, a Cauchy kernel per observation so
    one wrong association cannot bend the trajectory. They are linearised in numpy at the current
-   estimate and re-solved until nothing moves (:func:`optimize`): no Python runs inside GTSAM.
+   estimate and re-solved until nothing moves (:func:`optimize`): no Python runs inside GTSAM;
+6. where stems were surveyed (control stems), their landmarks held at the surveyed positions
+   (:class:`ControlPriors`, Huber-robust, reweighted in the same loop).
 
 GTSAM's CamelCase stays in this module.
 """
@@ -80,7 +82,7 @@ class ControlPriors:
     ``xy_m[i]`` (local metres) with 1-σ ``sigma_m[i]``, Huber-robust at ``huber_k`` σ.
 
     The target is the surveyed position at 1.3 m carried up the tree's own lean, as the corrected cloud
-    shows it (see ``correction.tie_to_control``): the landmark's lean, fitted on a half-metre slice, is
+    shows it (see :func:`forestslam.correction.control_tie`): the landmark's lean, fitted on a half-metre slice, is
     too loose to carry a 1.3 m position two metres up.
     """
 
@@ -656,5 +658,5 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
     return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats), poses
 
 
-__all__ = ["ControlPriors", "GraphResult", "MotionModel", "StemConstraints", "StemTerms", "build_graph", "linearize_stem_terms",
-           "motion_model", "optimize", "smooth_error_transition"]
+__all__ = ["ControlPriors", "GraphResult", "MotionModel", "StemConstraints", "StemTerms", "build_graph",
+           "linearize_stem_terms", "motion_model", "optimize", "smooth_error_transition"]
