@@ -60,6 +60,15 @@ def stem_error(stems_xy, ref_xy, ref_dbh, relative=False):
     return float(err.mean()) if len(err) else float("nan"), len(r), int(big.sum())
 
 
+def print_row(rows: list[dict]) -> None:
+    """The newest row of a benchmark table, after the header when it is the first."""
+    r = rows[-1]
+    if len(rows) == 1:
+        print(" | ".join(r), flush=True)
+    print(" | ".join(f"{v:.4f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
+                     for v in r.values()), flush=True)
+
+
 def pick_control(xy: np.ndarray, dbh: np.ndarray, n: int) -> np.ndarray:
     """Rows of n reference stems (DBH >= 15 cm) spread over the plot: farthest-point order from the
     stem nearest the plot's south-west corner, as a surveyor would spread control trees."""
@@ -184,11 +193,7 @@ def main() -> None:
                          landmarks=rep["rounds"][-1]["association"]["landmarks"],
                          control_tied=(rep["control"] or {}).get("tied", 0),
                          sim_s=t_sim, correct_s=t_corr))
-        r = rows[-1]
-        if len(rows) == 1:
-            print(" | ".join(r), flush=True)
-        print(" | ".join(f"{v:.4f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
-                         for v in r.values()), flush=True)
+        print_row(rows)
 
 
 if __name__ == "__main__":

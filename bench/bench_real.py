@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_correct import stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
+from bench_correct import print_row, stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
 from forestslam.config import load_config
 from forestslam.correction import correct
 from forestslam.io.las import read_points
@@ -97,11 +97,7 @@ def main() -> None:
                              stand_offset_after_m=float(np.hypot(*e_out.mean(axis=0))),
                              max_step_m=step, landmarks=rep["rounds"][-1]["association"]["landmarks"],
                              constrained=rep["constrained_fraction"], resim_s=t_sim, correct_s=t_corr))
-            r = rows[-1]
-            if len(rows) == 1:
-                print(" | ".join(r), flush=True)
-            print(" | ".join(f"{v:.4f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
-                             for v in r.values()), flush=True)
+            print_row(rows)
 
 
 if __name__ == "__main__":
