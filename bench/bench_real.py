@@ -22,6 +22,8 @@ folder and `forestslam.correct` runs on them. One row per cloud and seed:
   cannot see, held only by the open-road GNSS);
 - max_step_m: the correction's largest change between consecutive 200 Hz samples;
 - landmarks, constrained: stems tied across passes in the last round, and the constrained fraction;
+- control_tied: with ``--control N``, how many of the N control stems were tied (errors are then
+  measured on the other reference stems);
 - resim_s, correct_s: wall time of the re-simulation and of `correct` (writing included).
 """
 
@@ -34,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_correct import print_row, stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
+from bench_correct import pick_control, print_row, stem_error, write_control  # the short-scene matching (bench/ is on sys.path when this runs)
 from forestslam.config import load_config
 from forestslam.correction import correct
 from forestslam.io.las import read_points
@@ -55,6 +57,9 @@ def main() -> None:
     ap.add_argument("--seeds", default="1,2", help="comma-separated re-simulation seeds, one row per cloud and seed")
     ap.add_argument("--config", default=None, help="correction config TOML (default: the built-in defaults)")
     ap.add_argument("--data", default="/work/shared/data/real", help="folder of the real clouds")
+    ap.add_argument("--control", type=int, default=0, metavar="N",
+                    help="give N reference stems (DBH >= 15 cm, spread) to correct as control stems; errors on the others")
+    ap.add_argument("--control-noise", type=float, default=0.01, metavar="M", help="their survey noise, m per axis")
     args = ap.parse_args()
     cfg = load_config(args.config)
     params = ResimulationParams()
@@ -68,14 +73,20 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as tmp:
                 tmp = Path(tmp)
                 save_resimulated(tmp, survey)
+                ref = survey.reference
+                ref_world = np.column_stack([ref["x"], ref["y"]]) + survey.origin_m[:2]
+                control = pick_control(ref_world, ref["dbh"], args.control) if args.control else np.empty(0, int)
+                control_path = write_control(tmp / "control.csv", ref["id"][control], ref_world[control],
+                                             ref["dbh"][control], args.control_noise, seed) if args.control else None
                 (tmp / "out").mkdir()
                 t1 = time.perf_counter()
-                res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg)
+                res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg, control_path=control_path)
                 t_corr = time.perf_counter() - t1
             # The results live around the LAS default origin; the survey around its own.
             shift = res.frontend.origin_m - survey.origin_m
-            ref_xy = np.column_stack([survey.reference["x"], survey.reference["y"]]) - shift[:2]
-            ref_dbh = survey.reference["dbh"]
+            others = np.setdiff1d(np.arange(len(survey.reference["x"])), control)
+            ref_xy = np.column_stack([survey.reference["x"], survey.reference["y"]])[others] - shift[:2]
+            ref_dbh = survey.reference["dbh"][others]
             before = stem_error(res.frontend.stems.xy_m, ref_xy, ref_dbh)
             after = stem_error(res.stems.xy_m, ref_xy, ref_dbh)
             over = survey.over_cloud()
@@ -96,6 +107,7 @@ def main() -> None:
                              reduction_pct=100 * (1 - rmse_out / rmse_in),
                              stand_offset_after_m=float(np.hypot(*e_out.mean(axis=0))),
                              max_step_m=step, landmarks=rep["rounds"][-1]["association"]["landmarks"],
+                             control_tied=(rep["control"] or {}).get("tied", 0),
                              constrained=rep["constrained_fraction"], resim_s=t_sim, correct_s=t_corr))
             print_row(rows)
 

@@ -43,7 +43,7 @@ CONSTRAINED_WINDOW_S = 5.0  # a pose within this of an associated observation co
 OPEN_SKY_SIGMA_M = 0.05  # reported horizontal 1-sigma of a GNSS fix good enough to hold the stand in place
 FAR_FROM_OPEN_SKY_M = 30.0  # beyond this a stand's far end hangs on its heading: 0.1° there is > 5 cm
 CONTROL_MARGIN_M = 5.0  # a control stem farther outside the cloud's extent is a wrong coordinate
-CONTROL_LEFT_OUT = (*CONTROL_STATUS.values(), "no landmark")  # why a control stem was not tied
+CONTROL_LEFT_OUT = (*CONTROL_STATUS.values(), "no landmark", "ambiguous landmark")  # why a control stem was not tied
 
 
 @dataclass(frozen=True)
@@ -406,34 +406,36 @@ def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", cfg:
                   else np.round(match.offset_m, 4).tolist(), "support": match.support}
         tied = np.flatnonzero(match.stem >= 0)
         stem_xy = stems.xy_m[match.stem[tied]]
-        # Each tied tree's landmark (its circle 3-3.5 m up): the one nearest its 1.3 m centre within the
-        # last association gate; a tree seen on one pass only has none, and its observation becomes one.
-        gate = cfg.association.gates_m[-1]
+        # Each tied tree's landmark (its circle 3-3.5 m up): the nearest to its 1.3 m centre within the
+        # last association gate, clearly nearer than any other; a tree seen on one pass only has none,
+        # and its one unassociated observation there becomes one.
+        gate, ratio = cfg.association.gates_m[-1], cfg.association.ambiguity_ratio
         centres = _world_centres(att, current)[:, :2]
         landmark = landmark.copy()
         targets, lm_of, rows = [], [], []
-        lm_tree = cKDTree(landmarks[:, :2]) if len(landmarks) else None
         for i, xy, dbh in zip(tied, stem_xy, control.dbh_m[tied]):
-            near = lm_tree.query_ball_point(xy, gate) if lm_tree is not None else []
-            if len(near) == 1:
+            d = np.hypot(*(landmarks[:, :2] - xy).T) if len(landmarks) else np.empty(0)
+            near = np.argsort(d)[:2]
+            near = near[d[near] <= gate]
+            if len(near) == 2 and d[near[1]] < ratio * max(d[near[0]], cfg.association.min_separation_m):
+                status[str(control.id[i])] = "ambiguous landmark"
+                continue
+            if len(near):
                 j = int(near[0])
                 lean = landmarks[j, :2] - xy
-            elif len(near) == 0:
+            else:
                 alone = np.flatnonzero((landmark == UNMATCHED_OBSERVATION) & (np.hypot(*(centres - xy).T) <= gate)
                                        & (np.abs(att.radius_m - dbh / 2) <= np.maximum(
                                            cfg.association.radius_tolerance_m,
                                            cfg.association.radius_tolerance_fraction * att.radius_m)))
                 if len(alone) != 1:
-                    status[str(control.id[i])] = "no landmark" if len(alone) == 0 else "ambiguous"
+                    status[str(control.id[i])] = "no landmark" if len(alone) == 0 else "ambiguous landmark"
                     continue
                 j = int(landmark.max()) + 1
                 landmark[alone] = j
                 lean = centres[alone[0]] - xy
-            else:
-                status[str(control.id[i])] = "ambiguous"
-                continue
             if j in lm_of:  # two control stems on one landmark: neither is trusted
-                status[str(control.id[i])] = status[str(control.id[rows[lm_of.index(j)]])] = "ambiguous"
+                status[str(control.id[i])] = status[str(control.id[rows[lm_of.index(j)]])] = "ambiguous landmark"
                 continue
             status[str(control.id[i])] = "tied"
             targets.append(control.xy_m[i] + lean)
