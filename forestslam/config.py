@@ -183,6 +183,7 @@ class ControlConfig:
     match_m: float = param(0.15, "m", "once that offset is removed, a control stem is tied to the one stem this close (none or two: left out)", 0.01, 5.0)
     dbh_tolerance_m: float = param(0.05, "m", "a control stem and its stem may differ this much in DBH (or 20 %, whichever is larger)", 0.0, 2.0)
     min_support: int = param(2, "stems", "fewest control stems agreeing on the common offset (fewer given: all of them)", 1, 1000)
+    min_ties: int = param(1, "stems", "fewest ties applied (fewer given: all of them); 2 refuses a lone tie, which nothing checks", 1, 1000)
     huber_k: float = param(2.0, "sigma", "Huber threshold of a control tie: a wrong survey value bends the block less", 0.1, 100.0)
 
 

@@ -444,8 +444,13 @@ def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", cfg:
         keep = [k for k, i in enumerate(rows) if status[str(control.id[i])] == "tied"]
         report.update(tied=len(keep), status=status)
         report.update({name: sum(1 for v in status.values() if v == name) for name in CONTROL_LEFT_OUT})
-        if not keep:
-            logger.warning("control stems: none tied (%s); the GNSS alone holds the stand", report)
+        if len(keep) < min(cfg.control.min_ties, len(control)):
+            # One tie cannot be checked against another: a blunder in it would move the whole stand.
+            for k in keep:
+                status[str(control.id[rows[k]])] = "too few ties"
+            report.update(tied=0, ties_found=len(keep))
+            logger.warning("control stems: %d tie(s) found, fewer than control.min_ties = %d; the GNSS alone "
+                           "holds the stand", len(keep), cfg.control.min_ties)
             return None, report, landmark
         rows_kept = np.asarray(rows)[keep]
         priors = ControlPriors(np.asarray(lm_of, np.int64)[keep], np.asarray(targets)[keep], sigma[rows_kept],
@@ -586,6 +591,9 @@ def _control_report(be: BackEnd, control: "StemTable | None", path, stems: StemF
                              if res.get("matched") else "")
                           + (f"; {', '.join(suspect)} still more than 3 sigma off: check {'its' if len(suspect) == 1 else 'their'} survey"
                              if suspect else ""))
+    elif out.get("ties_found"):
+        out["summary"] = (f"control stems: only {out['ties_found']} of {n} could be tied ({why}), fewer than "
+                          f"control.min_ties = {cfg.control.min_ties}: none applied, the GNSS alone holds the stand")
     else:
         out["summary"] = (f"control stems: none of {n} tied ({why or 'no stems'}): the GNSS alone holds the stand; "
                           "check their coordinates (the cloud's CRS, at 1.3 m) and DBH")

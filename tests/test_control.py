@@ -14,7 +14,7 @@ from scipy.spatial.distance import cdist
 
 from forestslam.association import AMBIGUOUS_STEM, NO_CONSENSUS, NO_STEM, OTHER_SIZE, match_control_stems
 from forestslam.cli import main
-from forestslam.config import ControlConfig, GraphConfig
+from forestslam.config import Config, ControlConfig, GraphConfig
 from forestslam.correction import correct
 from forestslam.graph import ControlPriors, optimize
 from forestslam.io.stems_table import read_reference_stems
@@ -171,6 +171,22 @@ def test_a_blunder_in_one_control_stem_is_named_and_bends_the_stand_little(tmp_p
     err_plain, _ = _error_on_other_stems(plain)
     err, _ = _error_on_other_stems(result)
     assert err < err_plain + 0.005
+
+
+def test_with_min_ties_2_a_single_tie_is_not_applied(tmp_path):
+    # T00008 as surveyed, and a second stem 3 m from any tree: one tie found, none applied.
+    control = _write_control(tmp_path / "control.csv", ids=("T00008", "T00012"), blunder=np.array([0.0, 0.0]))
+    text = control.read_text().splitlines()
+    x, y = (float(v) for v in text[2].split(",")[1:3])
+    text[2] = f"T00012,{x + 3.0:.3f},{y:.3f},{text[2].split(',')[3]}"
+    control.write_text("\n".join(text) + "\n")
+    cfg = dataclasses.replace(Config(), control=dataclasses.replace(ControlConfig(), min_ties=2))
+    result = correct(SAMPLE / "survey.laz", SAMPLE / "trajectory.csv", config=cfg, control_path=control)
+    rep = result.report()["control"]
+    assert rep["tied"] == 0 and rep["ties_found"] == 1
+    assert rep["status"]["T00008"] == "too few ties"
+    assert "fewer than control.min_ties = 2: none applied" in rep["summary"]
+    assert result.backend.rounds[-1].graph["control_ties"] == 0
 
 
 # --- the command line -----------------------------------------------------------------------------------
