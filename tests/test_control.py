@@ -230,3 +230,5 @@ def test_control_stems_on_the_command_line_are_reported(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert code == 0
     assert "4 reference stem(s) (T00008, T00012, T00027, T00045) were control stems" in printed, printed
+    html = (out / "report.html").read_text()
+    assert "<h2>Control stems</h2>" in html and "<td class='l'>T00045</td><td class='l'>tied</td>" in html

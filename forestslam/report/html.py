@@ -121,6 +121,18 @@ def _trajectory_table(title: str, b: Mapping, a: Mapping) -> str:
             f"<th>after</th></tr>{''.join(rows)}</table>")
 
 
+def _control_section(control: Mapping) -> str:
+    """Control stems: what became of each, and how far the corrected stems lie from them at 1.3 m."""
+    residual = control.get("residual_at_1_3m_after", {}).get("by_stem", {})
+    rows = "".join(f"<tr><td class='l'>{_e(i)}</td><td class='l'>{_e(status)}</td>"
+                   f"<td>{_num(residual.get(i), 100, '.1f', ' cm')}</td></tr>"
+                   for i, status in (control.get("status") or {}).items())
+    return (f"<h2>Control stems</h2><p>{_e(control.get('summary', ''))}. Control stems tied in the correction "
+            f"were fitted to; the others are an independent check (file <code>{_e(control.get('file', ''))}"
+            f"</code>).</p><table><tr><th class='l'>control stem</th><th class='l'>in the correction</th>"
+            f"<th>distance to the corrected stem at 1.3 m</th></tr>{rows}</table>")
+
+
 def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
     """The report page from report.json (with its ``accuracy`` section) and the figures' PNG bytes."""
     acc = report["accuracy"]
@@ -155,6 +167,9 @@ def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
                      f"{_num(ds['after']['median'], 100, '.1f', ' cm')} after the correction "
                      f"(95th percentile {_num(ds['before']['p95'], 100, '.1f', ' cm')} → "
                      f"{_num(ds['after']['p95'], 100, '.1f', ' cm')}).</p>")
+    control = report.get("control")
+    if control:
+        parts.append(_control_section(control))
     traj = acc["trajectory"]
     parts.append("<h2>Trajectory</h2>")
     c = traj["correction"]
