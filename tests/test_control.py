@@ -189,6 +189,15 @@ def test_with_min_ties_2_a_single_tie_is_not_applied(tmp_path):
     assert result.backend.rounds[-1].graph["control_ties"] == 0
 
 
+def test_the_shipped_control_example_holds_four_reference_stems_within_a_few_centimetres():
+    example = read_reference_stems(SAMPLE.parent / "control_stems_example.csv", origin_m=np.zeros(3))
+    ref = read_reference_stems(SAMPLE / "reference_stems.csv", origin_m=np.zeros(3))
+    rows = [int(np.flatnonzero(ref.id == i)[0]) for i in example.id]
+    assert tuple(example.id) == CONTROL_IDS
+    assert np.hypot(*(example.xy_m - ref.xy_m[rows]).T).max() < 0.04
+    np.testing.assert_allclose(example.dbh_m, ref.dbh_m[rows], atol=1e-4)
+
+
 # --- the command line -----------------------------------------------------------------------------------
 def _run(tmp_path, control: Path, capsys) -> tuple[int, str, str, Path]:
     out = tmp_path / "out"
