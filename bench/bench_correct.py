@@ -79,6 +79,23 @@ def pick_control(xy: np.ndarray, dbh: np.ndarray, n: int) -> np.ndarray:
     return np.array(chosen, int)
 
 
+def control_stems(reference: dict, origin_m: np.ndarray, n: int, noise_m: float, seed: int,
+                  folder: Path) -> tuple[np.ndarray, Path | None]:
+    """Rows of the reference used as control stems and their table in ``folder`` (none when n is 0)."""
+    if not n:
+        return np.empty(0, int), None
+    world = np.column_stack([reference["x"], reference["y"]]) + origin_m[:2]
+    rows = pick_control(world, reference["dbh"], n)
+    return rows, write_control(folder / "control.csv", reference["id"][rows], world[rows], reference["dbh"][rows],
+                               noise_m, seed)
+
+
+def reference_without(reference: dict, rows: np.ndarray, shift_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reference xy (in the results' frame: minus ``shift_m``) and DBH of every stem but ``rows``."""
+    others = np.setdiff1d(np.arange(len(reference["x"])), rows)
+    return np.column_stack([reference["x"], reference["y"]])[others] - shift_m[:2], reference["dbh"][others]
+
+
 def write_control(path: Path, ids, world_xy: np.ndarray, dbh: np.ndarray, noise_m: float, seed: int) -> Path:
     """A control table (world metres) of the given stems, positions disturbed by noise_m per axis."""
     xy = world_xy + np.random.default_rng(10_000 + seed).normal(0, noise_m, world_xy.shape)
@@ -136,19 +153,14 @@ def main() -> None:
             tmp = Path(tmp)
             save_survey(tmp, survey)
             (tmp / "out").mkdir()
-            ref = survey.reference
-            ref_world = np.column_stack([ref["x"], ref["y"]]) + survey.origin_m[:2]
-            control = pick_control(ref_world, ref["dbh"], args.control) if args.control else np.empty(0, int)
-            control_path = write_control(tmp / "control.csv", ref["id"][control], ref_world[control],
-                                         ref["dbh"][control], args.control_noise, seed) if args.control else None
+            control, control_path = control_stems(survey.reference, survey.origin_m, args.control,
+                                                  args.control_noise, seed, tmp)
             t1 = time.perf_counter()
             res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg, control_path=control_path)
             t_corr = time.perf_counter() - t1
         # Both results live around the LAS default origin; the survey around its plot corner.
         shift = res.frontend.origin_m - survey.origin_m
-        others = np.setdiff1d(np.arange(len(survey.reference["x"])), control)
-        ref_xy = np.column_stack([survey.reference["x"], survey.reference["y"]])[others] - shift[:2]
-        ref_dbh = survey.reference["dbh"][others]
+        ref_xy, ref_dbh = reference_without(survey.reference, control, shift)
         before = stem_error(res.frontend.stems.xy_m, ref_xy, ref_dbh)
         after = stem_error(res.stems.xy_m, ref_xy, ref_dbh)
         # Trajectory error where the platform is inside the plot (stems in view).

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_correct import pick_control, print_row, stem_error, write_control  # the short-scene matching (bench/ is on sys.path when this runs)
+from bench_correct import control_stems, print_row, reference_without, stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
 from forestslam.config import load_config
 from forestslam.correction import correct
 from forestslam.io.las import read_points
@@ -73,20 +73,15 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as tmp:
                 tmp = Path(tmp)
                 save_resimulated(tmp, survey)
-                ref = survey.reference
-                ref_world = np.column_stack([ref["x"], ref["y"]]) + survey.origin_m[:2]
-                control = pick_control(ref_world, ref["dbh"], args.control) if args.control else np.empty(0, int)
-                control_path = write_control(tmp / "control.csv", ref["id"][control], ref_world[control],
-                                             ref["dbh"][control], args.control_noise, seed) if args.control else None
+                control, control_path = control_stems(survey.reference, survey.origin_m, args.control,
+                                                      args.control_noise, seed, tmp)
                 (tmp / "out").mkdir()
                 t1 = time.perf_counter()
                 res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg, control_path=control_path)
                 t_corr = time.perf_counter() - t1
             # The results live around the LAS default origin; the survey around its own.
             shift = res.frontend.origin_m - survey.origin_m
-            others = np.setdiff1d(np.arange(len(survey.reference["x"])), control)
-            ref_xy = np.column_stack([survey.reference["x"], survey.reference["y"]])[others] - shift[:2]
-            ref_dbh = survey.reference["dbh"][others]
+            ref_xy, ref_dbh = reference_without(survey.reference, control, shift)
             before = stem_error(res.frontend.stems.xy_m, ref_xy, ref_dbh)
             after = stem_error(res.stems.xy_m, ref_xy, ref_dbh)
             over = survey.over_cloud()
