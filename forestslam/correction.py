@@ -381,8 +381,9 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
                    verdict["constrained_fraction"], verdict, control)
 
 
-def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", cfg: Config) -> ControlTie:
-    """The ``tie`` of :func:`run_backend` for surveyed control stems (``control`` around ``fe.origin_m``).
+def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", sigma: F64, cfg: Config) -> ControlTie:
+    """The ``tie`` of :func:`run_backend` for surveyed control stems (``control`` around ``fe.origin_m``,
+    ``sigma`` their horizontal 1-σ, from :func:`read_control_stems`).
 
     The stems are refitted at 1.3 m in the cloud as the current correction moves it, matched to the
     control stems (:func:`forestslam.association.match_control_stems`), and each matched tree's landmark
@@ -390,10 +391,6 @@ def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", cfg:
     landmark's centre minus the refitted 1.3 m centre, both in the corrected cloud, where the block's
     offset cancels.
     """
-    from .io.stems_table import stem_sigmas
-
-    sigma = stem_sigmas(control, "control stems", cfg.control.sigma_m)
-
     # Stems are refitted only this far around the control stems: whatever a control stem can match.
     reach = cfg.control.search_m + cfg.stems.max_diameter_m
 
@@ -511,8 +508,8 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
 
         needed = int(1.05 * info.path.stat().st_size + 2 * Path(trajectory_path).stat().st_size) + (10 << 20)
         check_output_folder(out_dir, needed_bytes=needed)
-    control = read_control_stems(control_path, trajectory.origin_m, info, cfg.control.sigma_m) \
-        if control_path is not None else None
+    control, control_sigma = (read_control_stems(control_path, trajectory.origin_m, info, cfg.control.sigma_m)
+                              if control_path is not None else (None, None))
     timings["validate"] = time.perf_counter() - t0
     # 1-3. Front-end: DTM, slices, stems, one observation per pass over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory,
@@ -527,7 +524,7 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     # 4-5. Back-end: associate, optimise, re-associate.
     t1 = time.perf_counter()
     be = run_backend(obs, trajectory, cfg, progress,
-                     tie=control_tie(fe, trajectory, control, cfg) if control is not None else None)
+                     tie=control_tie(fe, trajectory, control, control_sigma, cfg) if control is not None else None)
     timings["backend"] = time.perf_counter() - t1
     corrected = be.trajectory
     checks = checked.to_dict()
@@ -536,7 +533,7 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
         stems, timings["stems_corrected"] = _timed(_stems_after, fe, trajectory, corrected, cfg)
         timings["total"] = time.perf_counter() - t0
         return CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, input_checks=checks,
-                                control=_control_report(be, control, control_path, stems, cfg))
+                                control=_control_report(be, control, control_sigma, control_path, stems, cfg))
     # 6-7. The cloud streamed through p' = T'(t)·T(t)⁻¹·p while the stems are refitted beside it, then
     #      the tables and the report.
     from .outputs import write_corrected_cloud, write_correction_outputs
@@ -547,37 +544,37 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
                                              progress, fe.points)
         (stems, double_stems), timings["stems_corrected"] = refit()
     result = CorrectionResult(trajectory, corrected, stems, fe, be, cfg, timings, reprojection=reprojection,
-                              input_checks=checks, control=_control_report(be, control, control_path, stems, cfg))
+                              input_checks=checks, control=_control_report(be, control, control_sigma, control_path, stems, cfg))
     result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir), double_stems)
     timings["write"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
     return result
 
 
-def read_control_stems(path: str | Path, origin_m: F64, info, default_sigma_m: float) -> "StemTable":
+def read_control_stems(path: str | Path, origin_m: F64, info, default_sigma_m: float) -> "tuple[StemTable, F64]":
     """Read control stems around ``origin_m`` and check them before the long stages: every row (as a
     reference table, plus a numeric positive ``sigma_xy`` where given) and every stem within
-    CONTROL_MARGIN_M of the cloud's extent (farther is a wrong coordinate or CRS)."""
+    CONTROL_MARGIN_M of the cloud's extent (farther is a wrong coordinate or CRS).
+
+    Returns the table and each stem's horizontal 1-σ (its ``sigma_xy``, else ``default_sigma_m``)."""
     from .io.stems_table import check_stems_in_extent, read_reference_stems, stem_sigmas
 
     table = read_reference_stems(path, origin_m=origin_m)
     check_stems_in_extent(table, path, info.mins[:2], info.maxs[:2], margin_m=CONTROL_MARGIN_M,
                           what=f"the extent of {info.path.name}")
-    stem_sigmas(table, path, default_sigma_m)
-    return table
+    return table, stem_sigmas(table, path, default_sigma_m)
 
 
-def _control_report(be: BackEnd, control: "StemTable | None", path, stems: StemFits, cfg: Config) -> dict:
+def _control_report(be: BackEnd, control: "StemTable | None", sigma: F64 | None, path, stems: StemFits,
+                    cfg: Config) -> dict:
     """The control stems' part of report.json, with a plain-words ``summary`` line."""
     if control is None:
         return {}
-    from .io.stems_table import stem_sigmas
-
     residual = control_residuals(control, stems, cfg.control.match_m)
     # A tied stem far off after the fit disagrees with the others: a blunder in its survey or its tree.
-    sigma = dict(zip((str(i) for i in control.id), stem_sigmas(control, path, cfg.control.sigma_m)))
+    sigma_of = dict(zip((str(i) for i in control.id), sigma))
     suspect = sorted(k for k, e in residual.get("by_stem", {}).items()
-                     if (be.control.get("status") or {}).get(k) == "tied" and e > 3 * sigma[k])
+                     if (be.control.get("status") or {}).get(k) == "tied" and e > 3 * sigma_of[k])
     residual["beyond_3_sigma"] = suspect
     out = {"file": str(path), **be.control, "residual_at_1_3m_after": residual}
     n, tied = len(control), out.get("tied", 0)
