@@ -84,6 +84,9 @@ class StagedProgress:
 def simulate(
     outdir: Path = typer.Argument(..., help="Folder to write the survey into."),
     scene: str = typer.Option("sparse_pine", help="Scene name from configs/scenes/ or a scene TOML path."),
+    scanner: Optional[str] = typer.Option(
+        None, help="Scanner preset from configs/scanners/ (profiler, tilted_profiler, backpack_spinning) or a "
+                   "preset TOML path; default: the scene's own scanner. Recorded in scene.json (scanner.preset)."),
     seed: int = typer.Option(1, help="Random seed; the same scene and seed give the same survey."),
     duration: Optional[float] = typer.Option(None, help="Survey length in seconds (the plot grows to fit)."),
     overwrite: bool = typer.Option(False, help="Replace files in a non-empty output folder."),
@@ -93,13 +96,15 @@ def simulate(
     Writes survey.laz (LAS 1.4, EPSG:3067), trajectory.csv (the GNSS-IMU solution, with drift),
     truth_trajectory.csv, reference_stems.csv and scene.json.
 
-    Example: forestslam simulate out/dense --scene dense_spruce --seed 3 --duration 300
+    Example: forestslam simulate out/dense --scene dense_spruce --seed 3 --duration 300 --scanner tilted_profiler
     """
-    from .simulate import load_scene, save_survey, simulate_survey
+    from .simulate import load_scene, save_survey, simulate_survey, with_scanner
 
     from .simulate.survey import scene_for_duration
 
     scene_cfg = load_scene(scene)
+    if scanner is not None:
+        scene_cfg = with_scanner(scene_cfg, scanner)
     if duration is not None:
         scene_for_duration(scene_cfg, duration)  # a duration the scene cannot fit fails before any folder exists
     prepare_output_dir(outdir, overwrite)
@@ -116,8 +121,9 @@ def simulate(
         bar.close()
     save_survey(outdir, survey)
     s = survey.summary
-    typer.echo(f"{scene_cfg.name} (seed {seed}): {s['points']:,} points, {s['duration_s']:.0f} s, "
-               f"{s['poses']:,} poses, {s['stems']} stems ({s['stems_dbh_ge_10cm']} with DBH >= 10 cm)")
+    typer.echo(f"{scene_cfg.name} (seed {seed}, scanner {scene_cfg.scanner.preset or 'of the scene'}): "
+               f"{s['points']:,} points, {s['duration_s']:.0f} s, {s['poses']:,} poses, {s['stems']} stems "
+               f"({s['stems_dbh_ge_10cm']} with DBH >= 10 cm)")
     typer.echo(f"  horizontal GNSS-IMU error: mean {s['horizontal_error_m']['mean']:.3f} m, "
                f"max {s['horizontal_error_m']['max']:.3f} m; median double-stem offset "
                f"{s['median_double_stem_offset_m'] if s['median_double_stem_offset_m'] is not None else 'n/a'} m "

@@ -1,11 +1,13 @@
 """Scene descriptions for the simulator: a plot, its stand, the platform, the scanner and the GNSS-IMU.
 
-Scenes live as TOML in ``configs/scenes/NAME.toml``; every key is declared here with unit, meaning and
-range, and validated like the pipeline config.
+Scenes live as TOML in ``configs/scenes/NAME.toml``, scanner presets (:func:`with_scanner`) in
+``configs/scanners/NAME.toml``; every key is declared here with unit, meaning and range, and validated
+like the pipeline config.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,6 +15,8 @@ from ..config import dataclass_from_dict, param, read_toml
 from ..errors import ConfigError
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "configs" / "scenes"
+SCANNERS_DIR = SCENES_DIR.parent / "scanners"
+SCANNER_KINDS = ("profiler", "spinning")
 
 
 @dataclass(frozen=True)
@@ -62,16 +66,47 @@ class PlatformSection:
 
 @dataclass(frozen=True)
 class ScannerSection:
-    profile_rate_hz: float = param(50.0, "Hz", "2D profiles per second", 1.0, 500.0)
-    angular_step_deg: float = param(0.5, "deg", "angle between beams within a profile", 0.02, 10.0)
-    mount_yaw_deg: float = param(-30.0, "deg", "scan-plane normal rotated from body x about body z", -90.0, 90.0)
-    mount_pitch_deg: float = param(0.0, "deg", "scan-plane normal rotated about body y", -90.0, 90.0)
+    """The scanner: a 2D profiler (one scan plane, turned by the mount angles) or a spinning multi-beam
+    lidar (``beams`` channels at fixed elevations, all fired together every ``azimuth_step_deg`` while
+    the head turns about the scanner's z axis). Presets live in ``configs/scanners/``."""
+
+    kind: str = param("profiler", "-", "profiler (one 2D scan plane) or spinning (multi-beam, turning about "
+                      "scanner z)", choices=SCANNER_KINDS)
+    profile_rate_hz: float = param(50.0, "Hz", "profiler: 2D profiles per second", 1.0, 500.0)
+    angular_step_deg: float = param(0.5, "deg", "profiler: angle between beams within a profile", 0.02, 10.0)
+    beams: int = param(16, "1", "spinning: channels, at elevations evenly from elevation_min_deg to "
+                       "elevation_max_deg", 1, 256)
+    elevation_min_deg: float = param(-15.0, "deg", "spinning: elevation of the lowest channel above the scanner's "
+                                     "x-y plane", -90.0, 90.0)
+    elevation_max_deg: float = param(15.0, "deg", "spinning: elevation of the highest channel", -90.0, 90.0)
+    rotation_rate_hz: float = param(10.0, "Hz", "spinning: turns of the head per second", 1.0, 50.0)
+    azimuth_step_deg: float = param(0.2, "deg", "spinning: azimuth between firings (must divide 360)", 0.01, 10.0)
+    mount_yaw_deg: float = param(-30.0, "deg", "scanner frame turned about body z (negative: to the right); "
+                                 "profiler: scanner x is the scan-plane normal, spinning: azimuth 0", -90.0, 90.0)
+    mount_pitch_deg: float = param(0.0, "deg", "then about the turned y (positive tips scanner x down and z forward: "
+                                   "the spin axis of a spinning scanner)", -90.0, 90.0)
     lever_arm_m: tuple = param((0.3, 0.0, 0.4), "m", "scanner origin in the body frame (x fwd, y left, z up)")
-    blind_sector_deg: float = param(60.0, "deg", "sector around body -x blocked by the platform/operator", 0.0, 180.0)
+    blind_sector_deg: float = param(60.0, "deg", "sector blocked by the platform/operator (profiler: around the "
+                                    "scan plane's nadir; spinning: in azimuth around scanner -x)", 0.0, 180.0)
     min_range_m: float = param(0.6, "m", "closest return", 0.0, 10.0)
     max_range_m: float = param(60.0, "m", "farthest return", 1.0, 1000.0)
     range_noise_m: float = param(0.006, "m", "1-sigma range noise", 0.0, 0.2)
-    second_return_probability: float = param(0.3, "1", "chance a beam continues through foliage to a second return", 0.0, 1.0)
+    second_return_probability: float = param(0.3, "1", "chance a beam continues through foliage to a second return",
+                                             0.0, 1.0)
+    preset: str = param("", "-", "configs/scanners/ preset this section came from (simulate --scanner); empty: "
+                        "the scene's own scanner")
+
+    def __post_init__(self) -> None:
+        if self.kind != "spinning":
+            return
+        if self.elevation_min_deg > self.elevation_max_deg or (
+                self.beams > 1 and self.elevation_min_deg == self.elevation_max_deg):
+            raise ConfigError(f"scanner.elevation_min_deg = {self.elevation_min_deg} deg must be below "
+                              f"scanner.elevation_max_deg = {self.elevation_max_deg} deg for {self.beams} beams")
+        turns = 360.0 / self.azimuth_step_deg
+        if abs(turns - round(turns)) > 1e-6:
+            raise ConfigError(f"scanner.azimuth_step_deg = {self.azimuth_step_deg} deg must divide 360 deg "
+                              f"(360 / step = {turns:.4f}); e.g. {360.0 / round(turns):.6g} deg")
 
 
 @dataclass(frozen=True)
@@ -159,3 +194,43 @@ def load_scene(name_or_path: str | Path) -> Scene:
         if not path.exists():
             raise ConfigError(f"unknown scene {name_or_path!r}; shipped scenes: {', '.join(scene_names())}")
     return dataclass_from_dict(Scene, read_toml(path))
+
+
+def scanner_names() -> list[str]:
+    """Names of the scanner presets shipped in configs/scanners/."""
+    return sorted(p.stem for p in SCANNERS_DIR.glob("*.toml"))
+
+
+def with_scanner(scene: Scene, name_or_path: str | Path) -> Scene:
+    """The scene surveyed with a scanner preset: a shipped name (``scanner_names()``) or a TOML path.
+
+    A preset is a ``[scanner]`` table, which replaces the scene's scanner section whole (keys it leaves
+    out take their defaults, so the scanner is the same whatever the scene had), and optionally a
+    ``[platform]`` table whose keys override the scene's platform one by one (a backpack scanner walks).
+    ``scanner.preset`` records the name (or path) given.
+
+    >>> with_scanner(load_scene("sparse_pine"), "backpack_spinning").scanner.beams
+    16
+    """
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = SCANNERS_DIR / f"{name_or_path}.toml"
+        if not path.exists():
+            raise ConfigError(f"unknown scanner {str(name_or_path)!r}; shipped scanners: {', '.join(scanner_names())}")
+    data = read_toml(path)
+    unknown = sorted(set(data) - {"scanner", "platform"})
+    tables = [k for k in ("scanner", "platform") if not isinstance(data.get(k, {}), dict)]
+    if tables:
+        raise ConfigError(f"scanner preset {path}: [{tables[0]}] must be a table of keys")
+    if unknown:
+        raise ConfigError(f"scanner preset {path}: unknown table [{unknown[0]}]; a preset has [scanner] "
+                          f"and optionally [platform]")
+    try:
+        scanner = dataclass_from_dict(ScannerSection, {**data.get("scanner", {}), "preset": str(name_or_path)},
+                                      "scanner")
+        overrides = data.get("platform", {})
+        checked = dataclass_from_dict(PlatformSection, overrides, "platform")
+        platform = dataclasses.replace(scene.platform, **{k: getattr(checked, k) for k in overrides})
+        return dataclasses.replace(scene, scanner=scanner, platform=platform)
+    except ConfigError as exc:
+        raise ConfigError(f"scanner preset {path}: {exc}") from None

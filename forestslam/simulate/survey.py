@@ -13,14 +13,16 @@ from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from ..errors import ConfigError
-from ..pose import Trajectory, reproject_points, rotation_from_rpy_deg
+from ..pose import (Trajectory, inverse_transform_points, reproject_points, rotation_from_rpy_deg,
+                    transform_points)
 from .forest import Stand, Terrain, make_stand, make_terrain, reference_stems
 from .gnss import navigation_solution
 from .platform import drive, path_duration_s, plan_path, road_x_m
 from .scanner import GROUND, KIND_NAMES, STEM, build_ray_scene, cast_beams
-from .scene import Scene
+from .scene import ScannerSection, Scene
 
 F64 = NDArray[np.float64]
 
@@ -101,6 +103,52 @@ def _beams(scene: Scene, t_from: float, t_to: float, t_first_profile: float):
     return t.ravel(), np.broadcast_to(np.radians(phi_deg[j]), t.shape).ravel(), ids.ravel().astype(np.int64)
 
 
+def _spinning_beams(scene: Scene, t_from: float, t_to: float, t_first_rotation: float):
+    """Firing times, scanner-frame unit directions and global beam ids of rotations starting in [t_from, t_to).
+
+    Rotation k starts at ``t_first_rotation + k / rotation_rate_hz`` with azimuth 0 along scanner x and
+    turns towards scanner y; column a (azimuth a·step) fires all channels c (elevations ascending) at
+    once, at the column's own time. Beam id (k·n_azimuth + a)·beams + c: unique, in time order.
+    """
+    sc = scene.scanner
+    k0 = int(np.ceil((t_from - t_first_rotation) * sc.rotation_rate_hz - 1e-9))
+    k1 = int(np.ceil((t_to - t_first_rotation) * sc.rotation_rate_hz - 1e-9))
+    n_az = int(round(360.0 / sc.azimuth_step_deg))
+    az_deg = np.arange(n_az) * sc.azimuth_step_deg
+    # The operator or platform hides the azimuths [180° - blind/2, 180° + blind/2) around scanner -x.
+    off = az_deg - 180.0 + 1e-9
+    a = np.flatnonzero((off < -sc.blind_sector_deg / 2) | (off >= sc.blind_sector_deg / 2))
+    el = np.radians(np.linspace(sc.elevation_min_deg, sc.elevation_max_deg, sc.beams))
+    az = np.radians(az_deg[a])
+    column_dirs = np.stack([np.cos(el)[None, :] * np.cos(az)[:, None],  # (columns, beams, 3)
+                            np.cos(el)[None, :] * np.sin(az)[:, None],
+                            np.broadcast_to(np.sin(el)[None, :], (len(a), sc.beams))], axis=-1)
+    k = np.arange(k0, k1)
+    t = t_first_rotation + (k[:, None] + az_deg[a][None, :] / 360.0) / sc.rotation_rate_hz
+    ids = ((k[:, None] * n_az + a[None, :])[:, :, None] * sc.beams + np.arange(sc.beams)[None, None, :])
+    t = np.broadcast_to(t[:, :, None], ids.shape).ravel()
+    dirs = np.broadcast_to(column_dirs[None], (len(k), *column_dirs.shape)).reshape(-1, 3)
+    return t, dirs, ids.ravel().astype(np.int64)
+
+
+def scanner_mount_rotation(scanner: ScannerSection) -> Rotation:
+    """R_body_scanner of the scanner section: Rz(mount_yaw_deg) · Ry(mount_pitch_deg).
+
+    For a profiler the scan plane is scanner y-z, its normal scanner x; a spinning head turns about
+    scanner z. E.g. yaw -25°, pitch 10°: the normal points 25° right of forward and 10° down.
+    """
+    return rotation_from_rpy_deg(np.array([0.0, scanner.mount_pitch_deg, scanner.mount_yaw_deg]))
+
+
+def scanner_beams(scene: Scene, t_from: float, t_to: float, t_first: float):
+    """The scene's scanner's beams of profiles/rotations starting in [t_from, t_to): times (n,) s,
+    scanner-frame unit directions (n, 3) and global beam ids (n,), in time order."""
+    if scene.scanner.kind == "spinning":
+        return _spinning_beams(scene, t_from, t_to, t_first)
+    t, phi, ids = _beams(scene, t_from, t_to, t_first)
+    return t, np.column_stack([np.zeros_like(phi), np.cos(phi), np.sin(phi)]), ids
+
+
 def simulate_survey(scene: Scene, seed: int, duration_s: float | None = None,
                     progress: Callable[[float, float], None] | None = None) -> SimulatedSurvey:
     """Simulate a whole survey. ``progress(done_s, total_s)`` is called as scanning advances."""
@@ -121,34 +169,44 @@ def simulate_survey(scene: Scene, seed: int, duration_s: float | None = None,
     truth = Trajectory(truth.time_s, truth.xyz_m, truth.quat_xyzw, origin)
     # 2. What the GNSS-IMU makes of it.
     navigation, injected = navigation_solution(scene, truth, stand, bounds, rng)
-    # 3. Scan, chunk by chunk of time, ray casting in the true world.
+    # 3. Scan, chunk by chunk of time, ray casting in the true world; each chunk's points are
+    #    georeferenced with the erroneous trajectory at once, as the survey's own processing did:
+    #    p_nav = T_nav(t) · T_true(t)⁻¹ · p_true, with both poses taken once per firing time.
     ray_scene = build_ray_scene(stand, terrain, bounds)
     sc = scene.scanner
-    R_body_scanner = rotation_from_rpy_deg(np.array([0.0, sc.mount_pitch_deg, sc.mount_yaw_deg]))
+    R_body_scanner = scanner_mount_rotation(sc)
     lever = np.asarray(sc.lever_arm_m, dtype=np.float64)
     t_end = truth.time_s[-1]
     chunks: list[dict[str, np.ndarray]] = []
     beam_seed = int(rng.integers(0, 2**63 - 1))
     for c0 in np.arange(t0, t_end, SCAN_CHUNK_S):
         c1 = min(c0 + SCAN_CHUNK_S, t_end)
-        t_beam, phi, ids = _beams(scene, c0, c1, t0)
+        t_beam, dir_scanner, ids = scanner_beams(scene, c0, c1, t0)
         keep = t_beam <= t_end
-        t_beam, phi, ids = t_beam[keep], phi[keep], ids[keep]
-        xyz, rot = truth.interpolate(t_beam)
-        dir_scanner = np.column_stack([np.zeros_like(phi), np.cos(phi), np.sin(phi)])
+        t_beam, dir_scanner, ids = t_beam[keep], dir_scanner[keep], ids[keep]
+        # Beams are in time order; a spinning head fires all its channels at one time.
+        first = np.ones(len(t_beam), dtype=bool)
+        first[1:] = t_beam[1:] != t_beam[:-1]
+        firing = np.cumsum(first) - 1
+        xyz_f, rot_f = truth.interpolate(t_beam[first])
+        rot = rot_f[firing]
         dirs = rot.apply(R_body_scanner.apply(dir_scanner))
-        origins = xyz + rot.apply(np.tile(lever, (len(xyz), 1)))
+        origins = (xyz_f + rot_f.apply(np.tile(lever, (len(xyz_f), 1))))[firing]
         rng_m, kind, obj, cos_inc = cast_beams(
             ray_scene, origins, dirs, ids, seed=beam_seed, min_range_m=sc.min_range_m,
             max_range_m=sc.max_range_m, range_noise_m=sc.range_noise_m,
             second_return_probability=sc.second_return_probability)
-        chunks.append(_returns_to_points(origins, dirs, t_beam, ids, beam_seed, rng_m, kind, obj, cos_inc))
+        pts, beam = _returns_to_points(origins, dirs, t_beam, ids, beam_seed, rng_m, kind, obj, cos_inc)
+        nav_xyz_f, nav_rot_f = navigation.interpolate(t_beam[first])
+        f = firing[beam]
+        pts["xyz_nav"] = transform_points(nav_xyz_f[f], nav_rot_f[f],
+                                          inverse_transform_points(xyz_f[f], rot_f[f], pts.pop("xyz_true")))
+        chunks.append(pts)
         if progress:
             progress(c1 - t0, t_end - t0)
     pts = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
-    # 4. Georeference with the erroneous trajectory, as the survey's own processing did.
-    xyz_nav = reproject_points(pts.pop("xyz_true"), pts["gps_time"], truth, navigation)
-    gps_time = pts.pop("gps_time")
+    chunks.clear()
+    xyz_nav, gps_time = pts.pop("xyz_nav"), pts.pop("gps_time")
     reference = reference_stems(stand.trees)
     survey = SimulatedSurvey(scene, seed, origin, xyz_nav, gps_time, pts, truth, navigation, terrain, stand,
                              reference, injected, {})
@@ -157,7 +215,9 @@ def simulate_survey(scene: Scene, seed: int, duration_s: float | None = None,
     return dataclasses.replace(survey, summary=summary)
 
 
-def _returns_to_points(origins, dirs, t_beam, ids, seed, rng_m, kind, obj, cos_inc) -> dict[str, np.ndarray]:
+def _returns_to_points(origins, dirs, t_beam, ids, seed, rng_m, kind, obj,
+                       cos_inc) -> tuple[dict[str, np.ndarray], NDArray[np.int64]]:
+    """The returns as points in time order (true positions, LAS fields, truth labels), and each one's beam."""
     has = ~np.isnan(rng_m)
     n_ret = has.sum(axis=1)
     b, r = np.nonzero(has)
@@ -178,7 +238,7 @@ def _returns_to_points(origins, dirs, t_beam, ids, seed, rng_m, kind, obj, cos_i
         "number_of_returns": n_ret[b].astype(np.uint8),
         "truth_class": k.astype(np.uint8),
         "truth_tree": obj[b, r].astype(np.int32),
-    }
+    }, b
 
 
 def stem_passes(survey: SimulatedSurvey, slice_m: tuple[float, float] = (3.0, 3.5), gap_s: float = 1.0,
