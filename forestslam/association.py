@@ -66,6 +66,91 @@ class _Clusters:
         self.members[a].extend(self.members.pop(b))
 
 
+@dataclass(frozen=True)
+class PassStacks:
+    """The observations of one pass over one stem, band above band: the unit that is associated.
+
+    stack : (m,) stack of every observation.
+    lean_xy : (s, 2) each stack's lean (centre shift per metre of height) from its bands' centres;
+        zero where its bands span less than a metre.
+    ground_m : (s,) ground height under each stack (local metres); its centre is compared at
+        ``ground_m + reference_height_m``, so passes that saw different bands of a leaning stem agree.
+    radius_m, t_start_s, t_end_s : (s,) median radius and time window of its observations.
+    """
+
+    stack: I64
+    lean_xy: F64
+    ground_m: F64
+    reference_height_m: float
+    radius_m: F64
+    t_start_s: F64
+    t_end_s: F64
+
+    def __len__(self) -> int:
+        return int(self.lean_xy.shape[0])
+
+    def centres(self, centre_xy_m: F64, z_m: F64) -> F64:
+        """(s, 2) stack centres at the reference height, from the observations' current centres (m, 2)."""
+        dz = self.ground_m[self.stack] + self.reference_height_m - z_m
+        moved = centre_xy_m + dz[:, None] * self.lean_xy[self.stack]
+        count = np.bincount(self.stack, minlength=len(self))
+        return np.column_stack([np.bincount(self.stack, moved[:, k], len(self)) for k in (0, 1)]) / count[:, None]
+
+
+def stack_passes(centre_xy_m: F64, z_m: F64, band: I64, band_middle_m: F64, radius_m: F64, t_start_s: F64,
+                 t_end_s: F64, cfg: AssociationConfig, same_pass_gap_s: float = 0.0) -> PassStacks:
+    """Stack the observations of one pass over one stem across the bands of the column.
+
+    Two observations of one pass (seen less than ``same_pass_gap_s`` apart: a tilted or multi-beam
+    scanner sees a stem's bands at different moments), one or two bands apart, join when their centres lie
+    within ``stack_gate_m`` plus what the largest lean (``stack_lean_max``) moves over their height
+    difference, and their radii agree. A stem's passes are then compared centre to centre at one height
+    (the column's middle), carried there along each stack's own lean.
+    """
+    m = len(radius_m)
+    z_m, band = np.asarray(z_m, np.float64), np.asarray(band, np.int64)
+    ground = z_m - np.asarray(band_middle_m, np.float64)[band]
+    reference = float(np.mean([band_middle_m[0], band_middle_m[-1]])) if len(band_middle_m) else 0.0
+    if m == 0:
+        e = np.empty(0)
+        return PassStacks(np.empty(0, np.int64), np.empty((0, 2)), e, reference, e, e, e)
+    step = float(np.max(np.diff(band_middle_m))) if len(band_middle_m) > 1 else 0.0
+    reach = cfg.stack_gate_m + cfg.stack_lean_max * 2 * step
+    pairs = cKDTree(centre_xy_m).query_pairs(reach, output_type="ndarray") if step > 0 else np.empty((0, 2), int)
+    clusters = _Clusters(m)
+    if len(pairs):
+        a, b = pairs[:, 0], pairs[:, 1]
+        d = np.hypot(*(centre_xy_m[a] - centre_xy_m[b]).T)
+        dz = np.abs(z_m[a] - z_m[b])
+        tol = np.maximum(cfg.radius_tolerance_m, cfg.radius_tolerance_fraction * 0.5 * (radius_m[a] + radius_m[b]))
+        ok = ((np.abs(band[a] - band[b]) <= 2) & (band[a] != band[b])
+              & (t_start_s[a] <= t_end_s[b] + same_pass_gap_s) & (t_start_s[b] <= t_end_s[a] + same_pass_gap_s)
+              & (d <= cfg.stack_gate_m + cfg.stack_lean_max * dz) & (np.abs(radius_m[a] - radius_m[b]) <= tol))
+        order = np.argsort(d[ok], kind="stable")
+        for i, j in pairs[ok][order]:
+            ri, rj = clusters.find(int(i)), clusters.find(int(j))
+            if ri != rj:
+                clusters.union(ri, rj)
+    roots = np.array([clusters.find(i) for i in range(m)])
+    _, stack = np.unique(roots, return_inverse=True)
+    stack = stack.astype(np.int64)
+    s = int(stack.max()) + 1
+    lean = np.zeros((s, 2))
+    ground_s = np.zeros(s)
+    radius_s, t0, t1 = np.zeros(s), np.zeros(s), np.zeros(s)
+    order = np.argsort(stack, kind="stable")
+    for k, members in enumerate(np.split(order, np.flatnonzero(np.diff(stack[order])) + 1)):
+        z = z_m[members]
+        if z.max() - z.min() >= 1.0:
+            slope = np.polyfit(z - z.mean(), centre_xy_m[members], 1)[0]
+            norm = float(np.hypot(*slope))
+            lean[k] = slope * min(1.0, cfg.stack_lean_max / max(norm, 1e-12))
+        ground_s[k] = np.median(ground[members])
+        radius_s[k] = np.median(radius_m[members])
+        t0[k], t1[k] = t_start_s[members].min(), t_end_s[members].max()
+    return PassStacks(stack, lean, ground_s, reference, radius_s, t0, t1)
+
+
 def _overlap_in_time(t0: F64, t1: F64, a: list[int], b: list[int]) -> bool:
     ta0, ta1 = t0[a][:, None], t1[a][:, None]
     tb0, tb1 = t0[b][None, :], t1[b][None, :]

@@ -58,8 +58,9 @@ class GroundConfig:
 
 @dataclass(frozen=True)
 class SliceConfig:
-    correction_min_m: float = param(3.0, "m", "lower edge of the slice used by the correction (Kukko et al. 2017)", 0.0, 30.0)
-    correction_max_m: float = param(3.5, "m", "upper edge of the slice used by the correction", 0.0, 30.0)
+    correction_min_m: float = param(1.0, "m", "lower edge of the stem column used by the correction (Kukko et al. 2017 used one band, 3.0-3.5 m: configs/kukko2017.toml)", 0.0, 30.0)
+    correction_max_m: float = param(4.0, "m", "upper edge of the stem column used by the correction (below the branchy zone)", 0.0, 30.0)
+    correction_band_m: float = param(3.0, "m", "height of each band of the column: every pass over a stem gives one observation per band, all of one landmark", 0.05, 30.0)
     dbh_min_m: float = param(1.0, "m", "lower edge of the slice for DBH at 1.3 m", 0.0, 30.0)
     dbh_max_m: float = param(1.6, "m", "upper edge of the slice for DBH at 1.3 m", 0.0, 30.0)
 
@@ -69,9 +70,22 @@ class SliceConfig:
                 raise ConfigError(
                     f"slices.{lo} = {getattr(self, lo)} m must be below slices.{hi} = {getattr(self, hi)} m"
                 )
+        if self.correction_band_m > self.correction_max_m - self.correction_min_m + 1e-9:
+            raise ConfigError(f"slices.correction_band_m = {self.correction_band_m} m is taller than the column "
+                              f"slices.correction_min_m = {self.correction_min_m} m to slices.correction_max_m = "
+                              f"{self.correction_max_m} m")
         if not self.dbh_min_m <= 1.3 <= self.dbh_max_m:
             raise ConfigError(f"the DBH slice slices.dbh_min_m = {self.dbh_min_m} m to slices.dbh_max_m = "
                               f"{self.dbh_max_m} m must contain breast height, 1.3 m")
+
+    @property
+    def correction_bands_m(self) -> tuple[tuple[float, float], ...]:
+        """The column's bands, (lower, upper) heights above ground, bottom up; a remainder shorter than
+        half a band joins the top band."""
+        span = self.correction_max_m - self.correction_min_m
+        n = max(1, math.floor(span / self.correction_band_m + 0.5 - 1e-9))
+        edges = [self.correction_min_m + i * self.correction_band_m for i in range(n)] + [self.correction_max_m]
+        return tuple((float(a), float(b)) for a, b in zip(edges[:-1], edges[1:]))
 
 
 @dataclass(frozen=True)
@@ -107,6 +121,7 @@ class ObservationConfig:
     max_rmse_m: float = param(0.02, "m", "largest RMS distance of an observation's inliers from its circle", 0.0005, 0.5)
     max_inside_fraction: float = param(0.25, "1", "most points of the same pass inside the circle, per inlier (rejects foliage; other passes may lie inside)", 0.0, 10.0)
     prior_search_m: float = param(1.0, "m", "a pass too short to fit a radius borrows it from an observation whose circle lies this close", 0.0, 10.0)
+    max_span_s: float = param(1.0, "s", "a pass seen for longer (a spinning multi-beam scanner sees a stem for seconds) is cut into observations this long, each held by the pose at its middle", 0.05, 3600.0)
 
     def __post_init__(self) -> None:
         if self.min_diameter_m >= self.max_diameter_m:
@@ -128,6 +143,8 @@ class AssociationConfig:
     consensus_min_support: int = param(3, "trees", "first round: fewest trees agreeing on a relative drift", 2, 1000)
     consistency_window_s: float = param(5.0, "s", "an associated pair is judged against the pairs seen within this time of both its observations (0: off)", 0.0, 600.0)
     consistency_tolerance_m: float = param(0.15, "m", "a pair whose offset differs more than this from its neighbours' median offset joins the wrong tree", 0.01, 10.0)
+    stack_gate_m: float = param(0.08, "m", "observations of one pass in neighbouring bands are one stem when their centres, carried along the largest lean, lie this close", 0.005, 2.0)
+    stack_lean_max: float = param(0.2, "m/m", "largest stem lean (tan of the angle) allowed between the bands of one stem", 0.0, 2.0)
 
     def __post_init__(self) -> None:
         if len(self.gates_m) == 0 or len(self.gates_m) != len(self.kernels_m):
@@ -149,6 +166,7 @@ class GraphConfig:
     roll_pitch_random_walk_deg_per_sqrt_s: float = param(0.0, "deg/sqrt(s)", "roll/pitch drift density (used when position_random_walk is set)", 0.0, 10.0)
     drift_time_s: float = param(15.0, "s", "correlation time of the GNSS-IMU error (smooth model) and time over which it decorrelates (derived chain densities)", 1.0, 3600.0)
     motion_stiffness: float = param(1.0, "1", "multiplies the derived stiffness of the motion chain (>1 stiffer)", 0.01, 100.0)
+    motion_from_local_sigma: bool = param(False, "-", "derived chain densities follow the reported 1-sigma of every sample (stiff on open sky, loose under canopy; measured worse on the sample: a stiff open-sky end turned the stand 0.05 deg); false: one density from its 90th percentile")
     default_sigma_xy_m: float = param(0.3, "m", "horizontal 1-sigma assumed when the trajectory has no sigma columns", 0.001, 10.0)
     default_sigma_z_m: float = param(0.15, "m", "vertical 1-sigma assumed without sigma columns", 0.001, 10.0)
     default_sigma_yaw_deg: float = param(0.2, "deg", "heading 1-sigma assumed without sigma columns", 0.0001, 10.0)
@@ -168,7 +186,8 @@ class GraphConfig:
     centre_sigma_m: float = param(0.03, "m", "1-sigma of an observation's own circle centre (coarse round)", 0.001, 10.0)
     coarse_rate_hz: float = param(10.0, "Hz", "every round is solved first on the trajectory thinned to this rate (its correction, smooth over seconds, carried to every sample), the last one then on every sample; 0: every sample throughout", 0.0, 10000.0)
     radius_prior_sigma_m: float = param(0.03, "m", "prior 1-sigma of a stem's radius about its observations' circle fits", 0.001, 10.0)
-    lean_prior_sigma: float = param(0.05, "m/m", "prior 1-sigma of stem lean (tan of the angle)", 0.001, 10.0)
+    lean_prior_sigma: float = param(0.05, "m/m", "prior 1-sigma of stem lean (tan of the angle) about the lean its passes show", 0.001, 10.0)
+    taper_prior_sigma: float = param(0.02, "m/m", "prior 1-sigma of a stem's taper (radius change per metre of height) about zero", 0.0001, 10.0)
     max_iterations: int = param(8, "1", "relinearisations of the stem terms per round, each a Levenberg-Marquardt solve", 1, 1000)
     solver: str = param("gauss_newton", "-", "solver of each relinearised graph: gauss_newton (one elimination per step; Levenberg-Marquardt takes over if a step raises the error) or levenberg_marquardt", choices=("gauss_newton", "levenberg_marquardt"))
     lm_iterations: int = param(1, "1", "solver iterations per relinearisation (the stems are relinearised anyway; one step is enough)", 1, 1000)

@@ -19,11 +19,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .association import CONTROL_STATUS, UNMATCHED as UNMATCHED_OBSERVATION, associate, consensus_shifts, match_control_stems
+from .association import (CONTROL_STATUS, UNMATCHED as UNMATCHED_OBSERVATION, Association, associate, consensus_shifts,
+                          match_control_stems, stack_passes)
 from .config import Config, config_to_dict
 from .errors import NothingToCorrectError
 from .frontend import FrontEnd
-from .graph import ControlPriors, GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
+from .graph import LANDMARK_DIM, ControlPriors, GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
 from .observations import Observations
 from .pose import CorrectionField, Trajectory, inverse_transform_points
 from .stems import StemFits
@@ -96,7 +97,8 @@ class CorrectionResult:
             "survey": {"points": fe.points, "dbh_slice_points": fe.dbh_slice_points,
                        "correction_slice_points": fe.correction_slice_points, "origin_m": fe.origin_m},
             "stems_detected": len(self.stems),
-            "observations": {"total": 0 if obs is None else len(obs), **(be.rounds[-1].association if be.rounds else {})},
+            "observations": {"total": 0 if obs is None else len(obs), **(be.rounds[-1].association if be.rounds else {}),
+                             "per_band": [] if obs is None else obs.per_band(be.landmark_of_observation >= 0)},
             "rounds": [dataclasses.asdict(r) for r in be.rounds],
             "motion_model": dataclasses.asdict(be.motion),
             "constrained_fraction": round(be.constrained_fraction, 4),
@@ -131,6 +133,8 @@ class _Attached:
     radius_m: F64
     t_start_s: F64
     t_end_s: F64
+    stack: I64 | None = None     # (m,) pass stack of every observation (association.stack_passes)
+    lean_xy: F64 | None = None   # (m, 2) its stack's lean
 
 
 def attach_observations(obs: Observations, trajectory: Trajectory) -> _Attached:
@@ -166,13 +170,16 @@ def _constraints(att: _Attached, landmark: I64, centres_world: F64,
     use = np.flatnonzero(landmark >= 0)
     lm = landmark[use]
     k = int(lm.max()) + 1 if len(lm) else 0
-    init = np.zeros((k, 5))
+    init = np.zeros((k, LANDMARK_DIM))
     z_ref = np.zeros(k)
     for j in range(k):
         members = use[lm == j]
-        init[j, :2] = centres_world[members, :2].mean(axis=0)
-        init[j, 2] = np.median(att.radius_m[members])
         z_ref[j] = centres_world[members, 2].mean()
+        # The lean its passes show (the bands of each pass): every band carried to the reference height.
+        lean = np.median(att.lean_xy[members], axis=0) if att.lean_xy is not None else np.zeros(2)
+        init[j, :2] = (centres_world[members, :2] - np.outer(centres_world[members, 2] - z_ref[j], lean)).mean(axis=0)
+        init[j, 2] = np.median(att.radius_m[members])
+        init[j, 3:5] = lean
     rows = [np.arange(att.offsets[o], att.offsets[o + 1]) for o in use]
     pts = att.points_body_m[np.concatenate(rows)] if rows else np.empty((0, 3))
     offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
@@ -197,6 +204,20 @@ def _stretches(mask: NDArray[np.bool_], time_s: F64, min_s: float) -> list[list[
         if time_s[b - 1] - time_s[a] >= min_s:
             out.append([round(float(time_s[a] - time_s[0]), 1), round(float(time_s[b - 1] - time_s[0]), 1)])
     return out
+
+
+def _revisited(landmark: I64, att: _Attached, gap_s: float) -> bool:
+    """Whether some landmark holds observations of two passes (seen more than ``gap_s`` apart): pieces of
+    one pass may share a landmark, but only a revisit ties the trajectory to itself."""
+    use = landmark >= 0
+    if not use.any():
+        return False
+    k = int(landmark[use].max()) + 1
+    first_end = np.full(k, np.inf)
+    np.minimum.at(first_end, landmark[use], att.t_end_s[use])
+    last_start = np.full(k, -np.inf)
+    np.maximum.at(last_start, landmark[use], att.t_start_s[use])
+    return bool(np.any(last_start - first_end > gap_s))
 
 
 def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64, control_ties: int = 0) -> dict:
@@ -298,12 +319,20 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     """
     att = attach_observations(obs, trajectory)
     a_cfg = cfg.association
+    # The bands of one pass over one stem are stacked first (as the input places them: within a pass
+    # the drift barely moves); passes are then associated stack to stack, at one height.
+    centres_in = _world_centres(att, trajectory)
+    stacks = stack_passes(centres_in[:, :2], centres_in[:, 2], obs.band, obs.bands_m.mean(axis=1), att.radius_m,
+                          att.t_start_s, att.t_end_s, a_cfg, same_pass_gap_s=cfg.observations.gap_s)
+    att = dataclasses.replace(att, stack=stacks.stack, lean_xy=stacks.lean_xy[stacks.stack])
+    stack_node = _nearest_sample(trajectory, 0.5 * (stacks.t_start_s + stacks.t_end_s))
     # The drift is smooth over seconds: every round is solved first on the trajectory thinned to
     # graph.coarse_rate_hz (a twentieth of the cost) and its correction carried to every sample; the
     # last round then solves every sample from there (measured: 3 full-rate steps instead of 2 + 4).
     rate = cfg.graph.coarse_rate_hz
     thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
-    att_thin = attach_observations(obs, thin_chain) if thin_chain is not None else None
+    att_thin = (dataclasses.replace(attach_observations(obs, thin_chain), stack=att.stack, lean_xy=att.lean_xy)
+                if thin_chain is not None else None)
 
     control: dict = {}
 
@@ -353,13 +382,14 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
         # The first round pulls passes together through circle centres; later ones fit circles.
         coarse = r == 0
         centres = _world_centres(att, current)
-        xy = centres[:, :2]
+        xy = stacks.centres(centres[:, :2], centres[:, 2])
         if r == 0:
             # Undo most of the drift first, so the loose first gate finds the right trees in dense stands.
-            xy = xy + consensus_shifts(xy, att.radius_m, 0.5 * (att.t_start_s + att.t_end_s),
-                                       _sigma_xy(trajectory, cfg.graph.default_sigma_xy_m)[att.node], a_cfg)
-        assoc = associate(xy, att.radius_m, att.t_start_s, att.t_end_s, gate, a_cfg)
-        if assoc.n_landmarks == 0:
+            xy = xy + consensus_shifts(xy, stacks.radius_m, 0.5 * (stacks.t_start_s + stacks.t_end_s),
+                                       _sigma_xy(trajectory, cfg.graph.default_sigma_xy_m)[stack_node], a_cfg)
+        by_stack = associate(xy, stacks.radius_m, stacks.t_start_s, stacks.t_end_s, gate, a_cfg)
+        assoc = Association(by_stack.landmark[stacks.stack], gate)
+        if assoc.n_landmarks == 0 or r == 0 and not _revisited(assoc.landmark, att, cfg.observations.gap_s):
             if r == 0:
                 raise NothingToCorrectError(
                     f"no stem was seen on two passes within the {gate:.2f} m gate ({len(obs)} observations, "
@@ -425,12 +455,15 @@ def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", sigm
                                        & (np.abs(att.radius_m - dbh / 2) <= np.maximum(
                                            cfg.association.radius_tolerance_m,
                                            cfg.association.radius_tolerance_fraction * att.radius_m)))
-                if len(alone) != 1:
+                # One pass's observations: its bands (one stack), not two stems'.
+                lone = len(alone) > 0 and (att.stack is None and len(alone) == 1
+                                           or att.stack is not None and len(np.unique(att.stack[alone])) == 1)
+                if not lone:
                     status[str(control.id[i])] = "no landmark" if len(alone) == 0 else "ambiguous landmark"
                     continue
                 j = int(landmark.max()) + 1
                 landmark[alone] = j
-                lean = centres[alone[0]] - xy
+                lean = centres[alone].mean(axis=0) - xy
             if j in lm_of:  # two control stems on one landmark: neither is trusted
                 status[str(control.id[i])] = status[str(control.id[rows[lm_of.index(j)]])] = "ambiguous landmark"
                 continue

@@ -9,7 +9,7 @@ decompressing only what it uses (x, y, z; then x, y, z and gps_time):
    the refinement still moves the ground by centimetres; cut to the exact bands afterwards);
 
 then stems and DBH from the breast-height slice (:func:`~forestslam.stems.fit_stems`) and one
-observation per pass over each stem from the correction slice
+observation per pass and band over each stem from the stem column (the correction slice)
 (:func:`~forestslam.observations.build_observations`).
 """
 
@@ -188,7 +188,7 @@ def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Conf
         corr = _recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
         n_corr = len(corr)
         observations = build_observations(corr, cfg.observations, cfg.stems, trajectory, origin_m=origin,
-                                          slice_middle_m=(sl.correction_min_m + sl.correction_max_m) / 2)
+                                          bands_m=sl.correction_bands_m)
     logger.info("front-end: %d points, %d stems, %s observations", total, len(stems),
                 "no" if observations is None else len(observations))
     return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice, surface)

@@ -8,7 +8,8 @@ Built as numbered steps, as the GTSAM examples do:
 3. where the trajectory really is: the GNSS-IMU error as a smooth second-order Gauss–Markov process
    scaled by the reported 1-σ (knot states, linear, Huber-robust transitions against jumps), or
    independent absolute anchors at a low rate, weak and robust;
-4. one landmark per associated stem: circle centre, radius and lean (cx, cy, r, lean_x, lean_y);
+4. one landmark per associated stem: circle centre and radius at a reference height, lean and taper
+   (cx, cy, r, lean_x, lean_y, taper), so that every band of the stem column agrees;
 5. circularity terms: every point of an observation, held in the body frame of its pose, must lie on
    the landmark's circle seen from above; per-point Huber weights, a Cauchy kernel per observation so
    one wrong association cannot bend the trajectory. They are linearised in numpy at the current
@@ -37,7 +38,8 @@ logger = logging.getLogger(__name__)
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
-LANDMARK_DIM = 5  # cx, cy, r, lean_x, lean_y
+LANDMARK_DIM = 6  # cx, cy, r, lean_x, lean_y, taper
+BLOCK_DIM = 6 + LANDMARK_DIM  # one observation: its pose tangent and its landmark
 COARSE_CONVERGENCE_FACTOR = 20.0  # coarse round: converged at 20 × graph.convergence_m (1 cm by default)
 SMOOTH_TIE_SIGMA = 1e-3  # how exactly a knot's state u equals its pose's error / σ (u is unit-variance)
 
@@ -50,9 +52,10 @@ class StemConstraints:
     landmark : (m,) landmark index of each observation.
     offsets : (m + 1,) start of each observation's points in ``points_body_m``.
     points_body_m : (N, 3) points in the body frame of the node's *input* pose.
-    landmark_init : (k, 5) cx, cy, r, lean_x, lean_y in the local world frame; r is also the radius
-        prior (the observations' own circle fits agree on it).
-    landmark_z_ref_m : (k,) height at which (cx, cy) is the centre (lean is per metre from there).
+    landmark_init : (k, 6) cx, cy, r, lean_x, lean_y, taper in the local world frame; r and the lean
+        are also the priors' means (the observations' own fits agree on them), taper's is zero.
+    landmark_z_ref_m : (k,) height at which (cx, cy) is the centre and r the radius (lean and taper
+        are per metre from there).
     centre_body_m : (m, 3) each observation's own circle-fit centre (at its points' mean height), in
         the body frame of its node; used by the coarse first round.
     control : absolute ties of some landmarks to surveyed stems (None: the GNSS alone holds the stand).
@@ -129,7 +132,7 @@ class GraphResult:
     """The optimised trajectory and landmarks, with the optimizer's statistics."""
 
     trajectory: Trajectory
-    landmarks: F64              # (k, 5)
+    landmarks: F64              # (k, 6)
     motion: MotionModel
     stats: dict = field(default_factory=dict)
 
@@ -159,6 +162,29 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
                        max(sig_yaw, 0.005) / root_tau, max(sig_rp, 0.001) / root_tau, source)
 
 
+def edge_densities(trajectory: Trajectory, motion: MotionModel, cfg: GraphConfig) -> F64:
+    """(n − 1, 6) random-walk density of every motion edge [rot x, y, z (rad), trans x, y, z (m)] per √s.
+
+    With ``graph.motion_from_local_sigma`` and 1-σ columns, each edge takes the density the error
+    process allows where it is: the larger reported 1-σ of its two samples over √τ (and the same floors
+    as :func:`motion_model`), so open-sky stretches, whose error barely moves, stay as stiff as their
+    GNSS says, and the canopy as loose as it costs. Otherwise every edge takes :func:`motion_model`'s.
+    """
+    n = len(trajectory)
+    global_dens = np.array([np.radians(motion.roll_pitch_deg_per_sqrt_s)] * 2 + [np.radians(motion.heading_deg_per_sqrt_s)]
+                           + [motion.position_m_per_sqrt_s] * 2 + [motion.vertical_m_per_sqrt_s])
+    local = (cfg.motion_from_local_sigma and motion.source != "configured"
+             and trajectory.sigma_xyz_m is not None and trajectory.sigma_rpy_deg is not None)
+    if not local:
+        return np.tile(global_dens, (max(n - 1, 0), 1))
+    sx = np.maximum(np.hypot(*trajectory.sigma_xyz_m[:, :2].T) / np.sqrt(2), 0.01)
+    sz = np.maximum(trajectory.sigma_xyz_m[:, 2], 0.005)
+    syaw = np.radians(np.maximum(trajectory.sigma_rpy_deg[:, 2], 0.005))
+    srp = np.radians(np.maximum(trajectory.sigma_rpy_deg[:, :2].max(axis=1), 0.001))
+    per_sample = np.column_stack([srp, srp, syaw, sx, sx, sz]) * cfg.motion_stiffness ** -1 / np.sqrt(cfg.drift_time_s)
+    return np.maximum(per_sample[:-1], per_sample[1:])
+
+
 def _circle_residuals(pose_R: F64, pose_t: F64, lm: F64, dz_m, p_body: F64, want_jacobians: bool):
     """Per-point distance from the landmark circle, and its Jacobians (pose tangent [ω, v], landmark).
 
@@ -174,7 +200,7 @@ def _circle_residuals(pose_R: F64, pose_t: F64, lm: F64, dz_m, p_body: F64, want
     lean = lm[:, 3:5]
     d = q[:, :2] - lm[:, :2] - dz[:, None] * lean
     dist = np.sqrt(np.einsum("ij,ij->i", d, d))
-    e = dist - lm[:, 2]
+    e = dist - lm[:, 2] - dz * lm[:, 5]
     if not want_jacobians:
         return e, None, None
     u = d / np.maximum(dist, 1e-12)[:, None]
@@ -186,7 +212,8 @@ def _circle_residuals(pose_R: F64, pose_t: F64, lm: F64, dz_m, p_body: F64, want
     J_lm = np.empty((len(e), LANDMARK_DIM))
     J_lm[:, :2] = -u
     J_lm[:, 2] = -1.0
-    J_lm[:, 3:] = -u * dz[:, None]
+    J_lm[:, 3:5] = -u * dz[:, None]
+    J_lm[:, 5] = -dz
     return e, J_pose, J_lm
 
 
@@ -220,7 +247,7 @@ class StemTerms:
 
     Each observation's rows (its points, or its centre in the coarse round) are whitened and weighted
     (per-point Huber, per-observation Cauchy), then folded into normal equations over its pose tangent
-    and landmark: information (m, 11, 11), vector (m, 11), constant (m,). ``rms_m`` is each
+    and landmark: information (m, 12, 12), vector (m, 12), constant (m,). ``rms_m`` is each
     observation's RMS residual and ``weight`` its Cauchy weight (1 = fully trusted).
     """
 
@@ -260,7 +287,7 @@ def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: 
     dz_points, dz_centres = heights
     if coarse:
         e, Jp, Jl = _centre_residuals(pose_R, pose_t, lm, dz_centres, c.centre_body_m)
-        A = np.concatenate([Jp, Jl], axis=2) / cfg.centre_sigma_m           # (m, 2, 11)
+        A = np.concatenate([Jp, Jl], axis=2) / cfg.centre_sigma_m           # (m, 2, 12)
         r = e / cfg.centre_sigma_m
         norm = np.sqrt(np.einsum("mk,mk->m", r, r))
         w = _huber_sqrt_weights(norm, kernel_m / cfg.centre_sigma_m) ** 2  # Huber on the centre
@@ -279,11 +306,11 @@ def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: 
     whitened = np.sqrt(np.bincount(obs_of_point, rw * rw, minlength=m))
     weight = _cauchy_weights(whitened, np.sqrt(n_eff) * kernel_m / cfg.point_sigma_m)
     scale = hub * np.sqrt(weight[obs_of_point])
-    A = np.concatenate([Jp, Jl], axis=1) * scale[:, None]                    # (N, 11)
+    A = np.concatenate([Jp, Jl], axis=1) * scale[:, None]                    # (N, 12)
     b = -e * scale
-    info = np.empty((m, 11, 11))
-    vec = np.empty((m, 11))
-    for o in range(m):                                                       # one 11×11 block each
+    info = np.empty((m, BLOCK_DIM, BLOCK_DIM))
+    vec = np.empty((m, BLOCK_DIM))
+    for o in range(m):                                                       # one 12×12 block each
         sl = slice(c.offsets[o], c.offsets[o + 1])
         info[o] = A[sl].T @ A[sl]
         vec[o] = A[sl].T @ b[sl]
@@ -485,15 +512,16 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
     # 2. Motion factors: relative motion of the input, random-walk noise [rot x, y, z, trans x, y, z].
     motion = motion_model(trajectory, cfg)
     dt = np.diff(trajectory.time_s)
-    rp = np.radians(motion.roll_pitch_deg_per_sqrt_s)
-    yaw = np.radians(motion.heading_deg_per_sqrt_s)
-    dens = np.array([rp, rp, yaw, motion.position_m_per_sqrt_s, motion.position_m_per_sqrt_s,
-                     motion.vertical_m_per_sqrt_s])
     shared_dt = float(np.median(dt))
-    shared = gtsam.noiseModel.Diagonal.Sigmas(dens * np.sqrt(shared_dt))
+    dens = edge_densities(trajectory, motion, cfg)
+    # Densities are grouped in steps of 5 %: a few hundred noise models serve 10^5 edges.
+    level = np.round(np.log(dens) / np.log(1.05)).astype(np.int64)
+    cache: dict = {}
     for i in range(n - 1):
-        noise = shared if abs(dt[i] - shared_dt) < 0.01 * shared_dt else \
-            gtsam.noiseModel.Diagonal.Sigmas(dens * np.sqrt(dt[i]))
+        key = (*level[i], round(float(dt[i]) / shared_dt, 2))
+        noise = cache.get(key)
+        if noise is None:
+            noise = cache[key] = gtsam.noiseModel.Diagonal.Sigmas(1.05 ** level[i].astype(float) * np.sqrt(dt[i]))
         graph.add(gtsam.BetweenFactorPose3(X(i), X(i + 1), input_poses[i].between(input_poses[i + 1]), noise))
     # 3. Where the trajectory really is: the GNSS-IMU error as a smooth process scaled by the reported
     #    1-σ (default), or independent absolute anchors at gnss_rate_hz, weak and robust.
@@ -504,10 +532,12 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
         _add_independent_anchors(gtsam, graph, trajectory, input_poses, shared_dt, cfg)
         transitions = None
     # 4. Landmarks. Priors: the radius near the observations' own arc fits (two opposite arcs offset
-    #    along the line of sight fit a bigger circle just as well), and little lean.
+    #    along the line of sight fit a bigger circle just as well), the lean the passes show, and a
+    #    taper of a few millimetres per metre at most.
     lms = constraints.landmark_init if initial_landmarks is None else initial_landmarks
     lean_prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e3, cfg.radius_prior_sigma_m,
-                                                            cfg.lean_prior_sigma, cfg.lean_prior_sigma]))
+                                                            cfg.lean_prior_sigma, cfg.lean_prior_sigma,
+                                                            cfg.taper_prior_sigma]))
     for j in range(constraints.n_landmarks):
         values.insert(L(j), np.asarray(lms[j], dtype=np.float64))
         graph.add(gtsam.PriorFactorVector(L(j), np.asarray(constraints.landmark_init[j], dtype=np.float64), lean_prior))

@@ -13,6 +13,7 @@ observation (``offsets[k]:offsets[k + 1]`` into the flat point arrays), in local
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 
@@ -57,6 +58,7 @@ class Observations:
     n_points : (n,) points of the observation; n_inliers : (n,) of them within the inlier threshold.
     tilt_xy : (n, 2) centre shift per metre of height (stem lean) fitted with the circle.
     quality : (n,) uint8 bit flags as in :data:`forestslam.stems.QUALITY_FLAGS`.
+    band : (n,) int64 band of the stem column the observation was fitted in (row of ``bands_m``).
 
     Points (N rows, CSR)
     --------------------
@@ -68,6 +70,7 @@ class Observations:
     xyz_body_m : (N, 3) the points in the body frame of the pose at the observation's ``t_mid_s``,
         ``p_body = R_wb(t_mid)ᵀ (p − x_wb(t_mid))``; None without a trajectory.
     origin_m : (3,) local origin of ``xyz_m`` and the centres, world metres.
+    bands_m : (b, 2) the bands' lower and upper heights above ground, metres.
     """
 
     id: NDArray[np.int64]
@@ -84,6 +87,7 @@ class Observations:
     n_inliers: NDArray[np.int64]
     tilt_xy: NDArray[np.float64]
     quality: NDArray[np.uint8]
+    band: NDArray[np.int64]
     offsets: NDArray[np.int64]
     xyz_m: Points3
     gps_time_s: NDArray[np.float64]
@@ -91,13 +95,14 @@ class Observations:
     point_index: NDArray[np.int64]
     xyz_body_m: Points3 | None = None
     origin_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    bands_m: NDArray[np.float64] = field(default_factory=lambda: np.array([[3.0, 3.5]]))
 
     def __post_init__(self) -> None:
         n = len(self.id)
         m = int(np.asarray(self.offsets)[-1]) if len(self.offsets) else 0
         shapes = {"candidate_id": (n,), "t_start_s": (n,), "t_end_s": (n,), "t_mid_s": (n,),
                   "centre_xy_m": (n, 2), "z_m": (n,), "radius_m": (n,), "arc_fraction": (n,), "rmse_m": (n,),
-                  "n_points": (n,), "n_inliers": (n,), "tilt_xy": (n, 2), "quality": (n,), "offsets": (n + 1,),
+                  "n_points": (n,), "n_inliers": (n,), "tilt_xy": (n, 2), "quality": (n,), "band": (n,), "offsets": (n + 1,),
                   "xyz_m": (m, 3), "gps_time_s": (m,), "inlier": (m,), "point_index": (m,),
                   "xyz_body_m": (m, 3), "origin_m": (3,)}
         for name in self.__dataclass_fields__:
@@ -105,6 +110,8 @@ class Observations:
             if value is None:
                 continue
             a = np.array(value)
+            if name == "bands_m":
+                a = a.reshape(-1, 2)
             if name in shapes and a.shape != shapes[name]:
                 raise ValueError(f"Observations.{name} has shape {a.shape}, expected {shapes[name]}")
             a.setflags(write=False)
@@ -123,12 +130,43 @@ class Observations:
         return np.repeat(np.arange(len(self)), np.diff(self.offsets))
 
     @staticmethod
-    def empty(origin_m=None, with_body: bool = False) -> "Observations":
+    def empty(origin_m=None, with_body: bool = False, bands_m=((3.0, 3.5),)) -> "Observations":
         f, i = np.empty(0), np.empty(0, np.int64)
         return Observations(i, i, f, f, f, np.empty((0, 2)), f, f, f, f, i, i, np.empty((0, 2)),
-                            np.empty(0, np.uint8), np.zeros(1, np.int64), np.empty((0, 3)), f,
+                            np.empty(0, np.uint8), i, np.zeros(1, np.int64), np.empty((0, 3)), f,
                             np.empty(0, bool), i, np.empty((0, 3)) if with_body else None,
-                            np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64))
+                            np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64),
+                            np.asarray(bands_m, dtype=np.float64))
+
+    @staticmethod
+    def concatenate(parts: "list[Observations]") -> "Observations":
+        """One table of several (the bands of one column): rows renumbered, candidates kept apart."""
+        first = parts[0]
+        n_before = np.cumsum([0] + [len(p) for p in parts])
+        m_before = np.cumsum([0] + [int(p.offsets[-1]) for p in parts])
+        cand_before = np.cumsum([0] + [int(p.candidate_id.max()) + 1 if len(p) else 0 for p in parts])
+        per_obs = ("t_start_s", "t_end_s", "t_mid_s", "centre_xy_m", "z_m", "radius_m", "arc_fraction", "rmse_m",
+                   "n_points", "n_inliers", "tilt_xy", "quality", "band", "xyz_m", "gps_time_s", "inlier",
+                   "point_index")
+        cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in per_obs}
+        body = (np.concatenate([p.xyz_body_m for p in parts]) if all(p.xyz_body_m is not None for p in parts)
+                else None)
+        offsets = np.concatenate([[0]] + [p.offsets[1:] + m for p, m in zip(parts, m_before)])
+        return Observations(id=np.arange(n_before[-1], dtype=np.int64),
+                            candidate_id=np.concatenate([p.candidate_id + c for p, c in zip(parts, cand_before)]),
+                            offsets=offsets.astype(np.int64), xyz_body_m=body, origin_m=first.origin_m,
+                            bands_m=first.bands_m, **cat)
+
+    def per_band(self, used: NDArray[np.bool_] | None = None) -> list[dict]:
+        """Observations found (and ``used``) in every band: report.json's count per band."""
+        found = np.bincount(self.band, minlength=len(self.bands_m))
+        out = []
+        for b, (lo, hi) in enumerate(self.bands_m):
+            row = {"band_m": [float(lo), float(hi)], "found": int(found[b])}
+            if used is not None:
+                row["used"] = int(np.count_nonzero(used & (self.band == b)))
+            out.append(row)
+        return out
 
 
 def split_by_time_gaps(gps_time_s: NDArray[np.float64], gap_s: float) -> list[NDArray[np.int64]]:
@@ -143,29 +181,30 @@ def split_by_time_gaps(gps_time_s: NDArray[np.float64], gap_s: float) -> list[ND
     return np.split(order, cut)
 
 
-def build_observations(correction_slice: SlicePoints, cfg: ObservationConfig | None = None,
+def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None,
                        stem_cfg: StemConfig | None = None, trajectory: Trajectory | None = None,
-                       origin_m=None, slice_middle_m: float = 3.25) -> Observations:
-    """Observations of stems in the correction slice: candidates → passes → one circle per pass.
+                       origin_m=None, bands_m=((3.0, 3.5),)) -> Observations:
+    """Observations of stems in the column: per band, candidates → passes → one circle per pass.
 
     Parameters
     ----------
-    correction_slice : points of the correction slice (e.g. 3.0–3.5 m above ground) with gps_time.
+    column : points of the stem column (e.g. 1.0–4.0 m above ground) with gps_time.
     cfg : observation parameters; defaults when None.
     stem_cfg : stem parameters (normals, DBSCAN core count, RANSAC, inside test); defaults when None.
     trajectory : when given, each observation's points are also expressed in the body frame of the
         pose at its middle time; its ``origin_m`` may differ from the points' (both are honoured).
-    origin_m : (3,) local origin of the slice points, world metres; default: the trajectory's origin
+    origin_m : (3,) local origin of the column points, world metres; default: the trajectory's origin
         (or zeros without one).
-    slice_middle_m : height above ground where circle centres are reported.
+    bands_m : (lower, upper) heights above ground of the bands (:attr:`SliceConfig.correction_bands_m`);
+        each band is fitted on its own, its centres reported at its middle height.
 
     Returns
     -------
     Observations
-        Observations whose circle passes: diameter in [min, max], arc ≥ ``cfg.min_arc_fraction``,
-        RMSE ≤ ``cfg.max_rmse_m``, ≥ ``cfg.min_points`` inliers, few points of the same pass inside;
-        plus passes too short for a radius, fitted with the radius of the nearest observation
-        within ``cfg.prior_search_m`` (flag ``RADIUS_PRIOR``).
+        Per band, the observations whose circle passes: diameter in [min, max], arc ≥
+        ``cfg.min_arc_fraction``, RMSE ≤ ``cfg.max_rmse_m``, ≥ ``cfg.min_points`` inliers, few points of
+        the same pass inside; plus passes too short for a radius, fitted with the radius of the nearest
+        observation within ``cfg.prior_search_m`` (flag ``RADIUS_PRIOR``).
     """
     cfg = cfg if cfg is not None else ObservationConfig()
     stem_cfg = stem_cfg if stem_cfg is not None else StemConfig()
@@ -173,13 +212,32 @@ def build_observations(correction_slice: SlicePoints, cfg: ObservationConfig | N
         origin = trajectory.origin_m.copy() if trajectory is not None else np.zeros(3)
     else:
         origin = np.asarray(origin_m, dtype=np.float64).reshape(3)
-    if correction_slice.gps_time_s is None:
+    bands = np.asarray(bands_m, dtype=np.float64).reshape(-1, 2)
+    if column.gps_time_s is None:
         raise ValueError("observations need gps_time for every point: the cloud has none")
-    if len(correction_slice) < cfg.min_points:
+    if len(column) < cfg.min_points:
+        return Observations.empty(origin, trajectory is not None, bands)
+    # Normals once over the whole column: a band's edge keeps its neighbours above and below.
+    surface = stem_surface_mask(column.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
+    parts = []
+    for b, (lo, hi) in enumerate(bands):
+        in_band = (column.height_above_ground_m >= lo) & (column.height_above_ground_m < hi)
+        band = column.subset(in_band) if not in_band.all() else column
+        part = _band_observations(band, surface[in_band], cfg, stem_cfg, trajectory, origin, 0.5 * (lo + hi))
+        parts.append(dataclasses.replace(part, band=np.full(len(part), b, np.int64), bands_m=bands))
+    obs = Observations.concatenate(parts)
+    logger.info("observations: %d in %d band(s) (%s)", len(obs), len(bands),
+                ", ".join(f"{lo:.1f}-{hi:.1f} m: {r['found']}" for (lo, hi), r in zip(bands, obs.per_band())))
+    return obs
+
+
+def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: ObservationConfig, stem_cfg: StemConfig,
+                       trajectory: Trajectory | None, origin: NDArray[np.float64], middle_m: float) -> Observations:
+    """The observations of one band, centres at ``middle_m`` above ground."""
+    if len(band) < cfg.min_points:
         return Observations.empty(origin, trajectory is not None)
     # 1. Stem surface, 2. generous candidates, 3. passes of each candidate (and the stems within a pass).
-    surface = stem_surface_mask(correction_slice.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
-    pts = correction_slice.subset(surface)
+    pts = band.subset(surface)
     labels = cluster_xy(pts.xyz_m[:, :2], cfg.cluster_eps_m, stem_cfg.cluster_min_samples)
     order = np.argsort(labels, kind="stable")
     groups = np.split(order, np.flatnonzero(np.diff(labels[order])) + 1)
@@ -195,13 +253,14 @@ def build_observations(correction_slice: SlicePoints, cfg: ObservationConfig | N
             idx = members[run]
             for part in _connected_parts(pts.xyz_m[idx, :2], stem_cfg.cluster_eps_m):
                 if len(part) >= cfg.min_points:
-                    passes.append((int(labels[members[0]]), idx[part]))
+                    for piece in _cut_long_pass(idx[part], pts.gps_time_s, cfg.max_span_s, cfg.min_points):
+                        passes.append((int(labels[members[0]]), piece))
     rng = np.random.default_rng(0)
     r_range = (cfg.min_diameter_m / 4, cfg.max_diameter_m / 2 * 1.5)
     hag = pts.height_above_ground_m
-    threshold = _noise_threshold(pts, passes, stem_cfg, r_range, slice_middle_m, rng)
+    threshold = _noise_threshold(pts, passes, stem_cfg, r_range, middle_m, rng)
     # 4. One circle per pass (a few, one after the other, when neighbours share a candidate).
-    all_tree = cKDTree(correction_slice.xyz_m[:, :2])
+    all_tree = cKDTree(band.xyz_m[:, :2])
     found: list[tuple] = []
     leftovers: list[tuple[int, NDArray[np.int64]]] = []
     for candidate, idx in passes:
@@ -211,13 +270,12 @@ def build_observations(correction_slice: SlicePoints, cfg: ObservationConfig | N
                 break
             fit = fit_circle(pts.xyz_m[remaining, :2], threshold_m=threshold,
                              iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
-                             height_m=hag[remaining] - slice_middle_m, bin_deg=stem_cfg.arc_bin_deg,
+                             height_m=hag[remaining] - middle_m, bin_deg=stem_cfg.arc_bin_deg,
                              adaptive_threshold=False, rng=rng)
-            if fit is None or not _passes_tests(fit, cfg, correction_slice, all_tree,
-                                                pts.gps_time_s[remaining], slice_middle_m):
+            if fit is None or not _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[remaining], middle_m):
                 leftovers.append((candidate, remaining))
                 break
-            remaining = _claim(found, candidate, remaining, fit, pts, hag, slice_middle_m, False)
+            remaining = _claim(found, candidate, remaining, fit, pts, hag, middle_m, False)
     n_free = len(found)
     # 5. Passes that saw only a sliver of a stem (a few % of its circle) cannot fix a radius, but they
     #    still locate the stem: take the radius of the nearest observation (the same tree on a better
@@ -235,15 +293,27 @@ def build_observations(correction_slice: SlicePoints, cfg: ObservationConfig | N
             away = _away_from_sensor(mean, pts.gps_time_s[idx], trajectory, origin, centres[j])
             fit = _fit_known_radius(xy, mean + radii[j] * away, float(radii[j]), threshold, stem_cfg.arc_bin_deg)
             if (fit is not None and fit.inlier_fraction >= _PRIOR_MIN_INLIER_FRACTION
-                    and _passes_tests(fit, cfg, correction_slice, all_tree, pts.gps_time_s[idx], slice_middle_m,
-                                      check_shape=False)):
-                _claim(found, candidate, idx, fit, pts, hag, slice_middle_m, True)
-    logger.info("observations: %d from %d passes over %d candidates (%d with a borrowed radius; inlier "
-                "threshold %.1f mm)", len(found), len(passes), len({c for c, _ in passes}),
-                len(found) - n_free, 1000 * threshold)
+                    and _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[idx], middle_m, check_shape=False)):
+                _claim(found, candidate, idx, fit, pts, hag, middle_m, True)
+    logger.debug("band at %.2f m: %d observations from %d passes over %d candidates (%d with a borrowed radius; "
+                 "inlier threshold %.1f mm)", middle_m, len(found), len(passes), len({c for c, _ in passes}),
+                 len(found) - n_free, 1000 * threshold)
     if not found:
         return Observations.empty(origin, trajectory is not None)
-    return _assemble(found, pts, cfg, trajectory, origin, slice_middle_m)
+    return _assemble(found, pts, cfg, trajectory, origin, middle_m)
+
+
+def _cut_long_pass(idx: NDArray[np.int64], times: NDArray[np.float64], max_span_s: float,
+                   min_points: int) -> list[NDArray[np.int64]]:
+    """A pass cut into pieces of at most ``max_span_s`` (equal in time), none under ``min_points``:
+    each piece is held by one pose, and the drift moves over seconds."""
+    t = times[idx]
+    span = float(t.max() - t.min())
+    n = min(int(np.ceil(span / max_span_s - 1e-9)), len(idx) // min_points)
+    if n <= 1:
+        return [idx]
+    piece = np.minimum(((t - t.min()) / span * n).astype(np.int64), n - 1)
+    return [idx[piece == k] for k in range(n) if np.count_nonzero(piece == k) >= min_points]
 
 
 def _connected_parts(xy: NDArray[np.float64], eps_m: float) -> list[NDArray[np.int64]]:
@@ -406,5 +476,5 @@ def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Traje
         t_start_s=t_start, t_end_s=t_end, t_mid_s=t_mid, centre_xy_m=np.array([f.centre_xy_m for f in fits]),
         z_m=ground + middle_m, radius_m=np.array([f.radius_m for f in fits]), arc_fraction=arc, rmse_m=rmse,
         n_points=sizes, n_inliers=n_in, tilt_xy=np.array([f.tilt_xy for f in fits]), quality=quality,
-        offsets=offsets, xyz_m=xyz, gps_time_s=times, inlier=inlier, point_index=pts.index[flat],
+        band=np.zeros(n, np.int64), offsets=offsets, xyz_m=xyz, gps_time_s=times, inlier=inlier, point_index=pts.index[flat],
         xyz_body_m=body, origin_m=origin)

@@ -18,11 +18,11 @@ def _pose(rpy_deg, t):
     return gtsam.Pose3(gtsam.Rot3(rotation_from_rpy_deg(np.asarray(rpy_deg, float)).as_matrix()), np.asarray(t, float))
 
 
-@pytest.mark.parametrize("lean", [(0.0, 0.0), (0.08, -0.05)])
-def test_circle_factor_jacobians_match_finite_differences(lean):
+@pytest.mark.parametrize("lean_taper", [(0.0, 0.0, 0.0), (0.08, -0.05, -0.006)])
+def test_circle_factor_jacobians_match_finite_differences(lean_taper):
     rng = np.random.default_rng(4)
     pose = _pose([2.0, -3.0, 40.0], [10.0, -4.0, 2.0])
-    landmark = np.array([13.0, -1.0, 0.15, *lean])
+    landmark = np.array([13.0, -1.0, 0.15, *lean_taper])
     p_body = rng.normal([2.0, 3.0, 1.2], 0.5, (25, 3))
     dz = rng.uniform(-0.3, 0.3, 25)   # heights above the landmark's reference, fixed from the input
     R, t = pose.rotation().matrix(), pose.translation()
@@ -37,8 +37,8 @@ def test_circle_factor_jacobians_match_finite_differences(lean):
         em = _circle_residuals(pm.rotation().matrix(), pm.translation(), landmark, dz, p_body, False)[0]
         num_pose[:, k] = (ep - em) / (2 * h)
     num_lm = np.empty_like(J_lm)
-    for k in range(5):
-        d = np.zeros(5)
+    for k in range(6):
+        d = np.zeros(6)
         d[k] = h
         num_lm[:, k] = (_circle_residuals(R, t, landmark + d, dz, p_body, False)[0]
                         - _circle_residuals(R, t, landmark - d, dz, p_body, False)[0]) / (2 * h)
@@ -51,7 +51,7 @@ def test_centre_factor_jacobians_match_finite_differences():
     poses = [_pose(rng.normal(0, 3, 3), rng.normal(0, 50, 3)) for _ in range(4)]
     R = np.array([p.rotation().matrix() for p in poses])
     t = np.array([p.translation() for p in poses])
-    lm = np.column_stack([rng.normal(0, 50, (4, 2)), np.full(4, 0.12), rng.normal(0, 0.05, (4, 2))])
+    lm = np.column_stack([rng.normal(0, 50, (4, 2)), np.full(4, 0.12), rng.normal(0, 0.05, (4, 2)), np.full(4, -0.01)])
     c_body, dz = rng.normal(0, 5, (4, 3)), rng.uniform(-0.5, 0.5, 4)
     e0, J_pose, J_lm = _centre_residuals(R, t, lm, dz, c_body)
     h = 1e-6
@@ -65,8 +65,8 @@ def test_centre_factor_jacobians_match_finite_differences():
         em = _centre_residuals(np.array([p.rotation().matrix() for p in pm]), np.array([p.translation() for p in pm]),
                                lm, dz, c_body)[0]
         np.testing.assert_allclose(J_pose[:, :, k], (ep - em) / (2 * h), atol=1e-6)
-    for k in range(5):
-        d = np.zeros(5)
+    for k in range(6):
+        d = np.zeros(6)
         d[k] = h
         num = (_centre_residuals(R, t, lm + d, dz, c_body)[0] - _centre_residuals(R, t, lm - d, dz, c_body)[0]) / (2 * h)
         np.testing.assert_allclose(J_lm[:, :, k], num, atol=1e-7)
@@ -130,7 +130,7 @@ def _synthetic_survey(rng):
             offsets.append(offsets[-1] + 60)
     nodes = np.array(nodes)
     # Landmark start: the mean of the observations' own circle fits, as the drifting trajectory places them.
-    init = np.zeros((8, 5))
+    init = np.zeros((8, 6))
     for j in range(8):
         fits = []
         for o in np.flatnonzero(np.array(lms) == j):

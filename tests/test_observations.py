@@ -48,7 +48,7 @@ def test_two_passes_offset_by_30cm_give_two_observations_with_their_own_centres(
     rng = np.random.default_rng(1)
     c_a, c_b = np.array([4.0, 2.0]), np.array([4.3, 2.0])  # the same tree, georeferenced 0.3 m apart
     parts = [pass_points(c_a, 0.12, -150, 0, 100.0, rng), pass_points(c_b, 0.12, 180, 330, 200.0, rng)]
-    obs = build_observations(as_slice(parts), ObservationConfig(), StemConfig(), slice_middle_m=3.25)
+    obs = build_observations(as_slice(parts), ObservationConfig(), StemConfig(), bands_m=((3.0, 3.5),))
     assert len(obs) == 2
     k_a, k_b = np.argsort(obs.t_mid_s)
     for k, c, t0 in ((k_a, c_a, 100.0), (k_b, c_b, 200.0)):
