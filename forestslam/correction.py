@@ -206,6 +206,14 @@ def _stretches(mask: NDArray[np.bool_], time_s: F64, min_s: float) -> list[list[
     return out
 
 
+def _stand_nodes(chain: Trajectory, obs: Observations, landmark: I64, count: int = 12) -> I64:
+    """``count`` samples of ``chain`` spread evenly in time over the stand (where associated stems were seen)."""
+    t = obs.t_mid_s[landmark >= 0]
+    if len(t) == 0:
+        return np.empty(0, np.int64)
+    return np.unique(_nearest_sample(chain, np.linspace(t.min(), t.max(), count)))
+
+
 def _revisited(landmark: I64, att: _Attached, gap_s: float) -> bool:
     """Whether some landmark holds observations of two passes (seen more than ``gap_s`` apart): pieces of
     one pass may share a landmark, but only a revisit ties the trajectory to itself."""
@@ -220,7 +228,8 @@ def _revisited(landmark: I64, att: _Attached, gap_s: float) -> bool:
     return bool(np.any(last_start - first_end > gap_s))
 
 
-def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64, control_ties: int = 0) -> dict:
+def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64, control_ties: int = 0,
+                       placement: dict | None = None) -> dict:
     """What was and was not constrained, and whether the correction stays within what the input's
     own 1-σ allows; plain-words ``summary`` lines for the report and the command line.
 
@@ -256,8 +265,17 @@ def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64
                 f"{absolute['open_sky_after_s']:.0f} s after"))
             if control_ties >= 2:  # two tied stems hold the block's heading as well
                 absolute.pop("orientation", None)
+        if placement is not None:
+            # What the survey knows of the block's place: the posterior of its common shift and turn.
+            sx, sy = placement["shift_sigma_m"]
+            absolute.update(stand_shift_sigma_m=[sx, sy], stand_turn_sigma_deg=placement["turn_sigma_deg"],
+                            placement=(f"the stand's common shift has a posterior 1-sigma of {100 * sx:.1f} cm (x) "
+                                       f"and {100 * sy:.1f} cm (y), its turn {placement['turn_sigma_deg']:.3f} deg "
+                                       "(the graph's marginal covariance): its absolute place is known no better"))
         out["absolute_reference"] = absolute
         lines.append(absolute["summary"])
+        if "placement" in absolute:
+            lines.append(absolute["placement"])
         if "orientation" in absolute:
             lines.append(absolute["orientation"])
     out["summary"] = lines
@@ -349,7 +367,8 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
             thin_now = current.thinned(rate)  # the same samples as thin_chain
             result, _ = optimize(thin_chain, _constraints(att_thin, landmark, _world_centres(att_thin, thin_now)),
                                  cfg.graph, initial_poses=gtsam_poses(thin_now) if warm else None,
-                                 kernel_m=kernel, coarse=coarse)
+                                 kernel_m=kernel, coarse=coarse,
+                                 placement_nodes=_stand_nodes(thin_chain, obs, landmark) if last else None)
             current = CorrectionField.between(thin_chain, result.trajectory).apply_to_trajectory(trajectory)
             thinned_stats = result.stats
         if thin_chain is None or last:
@@ -357,7 +376,9 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
                 priors, control, landmark = tie(current, result.landmarks, att, landmark)
             result, _ = optimize(trajectory, _constraints(att, landmark, _world_centres(att, current), priors),
                                  cfg.graph, initial_poses=gtsam_poses(current) if warm else None, kernel_m=kernel,
-                                 coarse=coarse)
+                                 coarse=coarse,
+                                 placement_nodes=_stand_nodes(trajectory, obs, landmark) if last and thin_chain is None
+                                 else None)
             current = result.trajectory
             if last and tie is not None and thin_chain is None:
                 # No thinned chain: tie the solved stand, then solve every sample once more with the ties.
@@ -370,7 +391,9 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
                 control["landmark_residual_after_m"] = np.round(priors.residuals_m(result.landmarks), 4).tolist()
             if thinned_stats is not None:
                 result = dataclasses.replace(result, stats={**result.stats, "thinned_start": {
-                    k: thinned_stats[k] for k in ("poses", "relinearisations", "build_s", "solve_s")}})
+                    k: thinned_stats[k] for k in ("poses", "relinearisations", "build_s", "solve_s")},
+                    **({"stand_placement": thinned_stats["stand_placement"]} if "stand_placement" in thinned_stats
+                       else {})})
         return result, current, landmark
 
     current = trajectory
@@ -406,7 +429,8 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
             progress("optimize", r + 1, n_rounds)
     assert result is not None
     used_t = obs.t_mid_s[landmark >= 0]
-    verdict = correction_verdict(trajectory, current, used_t, control.get("tied", 0))
+    verdict = correction_verdict(trajectory, current, used_t, control.get("tied", 0),
+                                 placement=result.stats.get("stand_placement"))
     return BackEnd(current, result.landmarks, landmark, result.motion, tuple(rounds),
                    verdict["constrained_fraction"], verdict, control)
 

@@ -546,6 +546,32 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
     return graph, values, motion, transitions
 
 
+def stand_placement(gtsam, graph, values, nodes: I64) -> dict:
+    """Posterior 1-σ of the stand's common shift (x, y, metres) and turn (degrees about the vertical).
+
+    The block the stems make can move and turn as a whole at the cost of the GNSS-IMU prior alone, so
+    its placement is as good as that prior says: the mean of the poses ``nodes`` (spread over the
+    stand), mapped to world x, y and heading, with the joint marginal covariance of those poses.
+    Pose3 tangents are [ω, v] in the body frame: world xy = R[:2] v, world heading = R[2] ω.
+    """
+    from gtsam.symbol_shorthand import X
+
+    nodes = np.unique(np.asarray(nodes, np.int64))
+    keys = gtsam.KeyVector([X(int(i)) for i in nodes])
+    t0 = time.perf_counter()
+    joint = gtsam.Marginals(graph, values).jointMarginalCovariance(keys).fullMatrix()
+    A = np.zeros((3, 6 * len(nodes)))
+    for k, i in enumerate(nodes):
+        R = values.atPose3(X(int(i))).rotation().matrix()
+        A[:2, 6 * k + 3:6 * k + 6] = R[:2] / len(nodes)
+        A[2, 6 * k:6 * k + 3] = R[2] / len(nodes)
+    cov = A @ joint @ A.T
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return {"shift_sigma_m": [round(float(sig[0]), 4), round(float(sig[1]), 4)],
+            "turn_sigma_deg": round(float(np.degrees(sig[2])), 4), "poses": int(len(nodes)),
+            "seconds": round(time.perf_counter() - t0, 2)}
+
+
 def _run_with_big_stack(fn, stack_mb: int = 512):
     """Run ``fn`` in a thread with a large stack: GTSAM's elimination recurses deeply on long chains."""
     out: dict = {}
@@ -577,7 +603,8 @@ def _pose_arrays(gtsam, values) -> tuple[F64, F64]:
 
 def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphConfig,
              initial_poses=None, initial_landmarks: F64 | None = None,
-             kernel_m: float | None = None, coarse: bool = False) -> tuple[GraphResult, list]:
+             kernel_m: float | None = None, coarse: bool = False,
+             placement_nodes: I64 | None = None) -> tuple[GraphResult, list]:
     """Build the graph and solve it: the poses and landmarks that make every stem one circle.
 
     An outer loop of iteratively reweighted least squares: the stem terms (nonlinear and robust) are
@@ -591,6 +618,9 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
     residuals of a 10-20 cm stem would stall in a local minimum. ``kernel_m`` is the RMS residual of
     an observation beyond which it loses weight; wide in the first round and tight later (default
     ``graph.observation_kernel_m``).
+
+    ``placement_nodes`` (poses spread over the stand): also the posterior 1-σ of the stand's common
+    shift and turn, from the graph's marginal covariance (:func:`stand_placement`), in the stats.
 
     Returns the result and the optimised gtsam poses (for warm starts).
     """
@@ -668,6 +698,8 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
         if step < cfg.convergence_m * (COARSE_CONVERGENCE_FACTOR if coarse else 1.0):
             break
     t_solve = time.perf_counter() - t1
+    placement = (_run_with_big_stack(lambda: stand_placement(gtsam, graph, values, placement_nodes))
+                 if placement_nodes is not None and len(placement_nodes) else None)
     n = len(trajectory)
     poses = [values.atPose3(X(i)) for i in range(n)]
     from scipy.spatial.transform import Rotation
@@ -683,6 +715,8 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
              "error_transitions_downweighted": jumps if transitions is not None else None,
              "control_ties": len(constraints.control.landmark) if constraints.control is not None else 0,
              "build_s": round(t_build, 3), "solve_s": round(t_solve, 3)}
+    if placement is not None:
+        stats["stand_placement"] = placement
     logger.info("graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
                 n, stats["factors"], initial_error, final_error, outer, inner, t_solve)
     return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats), poses

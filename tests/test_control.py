@@ -153,6 +153,11 @@ def test_control_stems_hold_the_sample_stand_where_they_were_surveyed(sample_wit
     assert n_tied >= n_plain - 1
     assert err_tied < 0.8 * err_plain
     assert plain.report()["control"] is None
+    # Without control stems the report says how well the GNSS places the stand; the sample's true
+    # common offset (measured 1.0 cm) lies within 2 sigma of it.
+    placed = plain.report()["verdict"]["absolute_reference"]
+    assert 0.003 < min(placed["stand_shift_sigma_m"]) <= max(placed["stand_shift_sigma_m"]) < 0.05
+    assert 0.001 < placed["stand_turn_sigma_deg"] < 0.2 and "posterior 1-sigma" in placed["placement"]
     absolute = tied.report()["verdict"]["absolute_reference"]
     assert absolute["control_stems_tied"] == 4 and "held by 4 control stem(s)" in absolute["summary"]
     assert rep["residual_at_1_3m_after"]["beyond_3_sigma"] == []

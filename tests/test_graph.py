@@ -182,3 +182,21 @@ def test_motion_model_comes_from_sigma_columns_or_config():
     assert "1-sigma" in m.source
     m2 = motion_model(nav, dataclasses.replace(GraphConfig(), position_random_walk_m_per_sqrt_s=0.02))
     assert m2.position_m_per_sqrt_s == 0.02 and m2.source == "configured"
+
+
+def test_stand_placement_is_the_marginal_of_the_mean_pose_in_world_axes():
+    """Four poses held only by their own priors: the mean's 1-σ is each pose's over √4, in world axes."""
+    from gtsam.symbol_shorthand import X
+
+    from forestslam.graph import stand_placement
+
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    # Body x points north (heading 90°): a body-x sigma is a world-y sigma.
+    sig_body = np.array([0.01, 0.01, 0.004, 0.10, 0.20, 0.3])   # [ω (rad), v (m)]
+    for i in range(4):
+        pose = _pose([0.0, 0.0, 90.0], [10.0 * i, 5.0, 1.0])
+        values.insert(X(i), pose)
+        graph.add(gtsam.PriorFactorPose3(X(i), pose, gtsam.noiseModel.Diagonal.Sigmas(sig_body)))
+    out = stand_placement(gtsam, graph, values, np.arange(4))
+    np.testing.assert_allclose(out["shift_sigma_m"], [0.20 / 2, 0.10 / 2], atol=1e-4)
+    assert out["turn_sigma_deg"] == pytest.approx(np.degrees(0.004 / 2), abs=1e-4)
