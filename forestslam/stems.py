@@ -12,6 +12,13 @@ The steps, each a plain function:
 4. :func:`fit_stems` keeps the circles with diameter ≥ ``min_diameter_m`` and arc coverage ≥
    ``min_arc_fraction`` (:func:`arc_fraction`), few outliers and a small residual, and measures DBH
    on the 1.0–1.6 m slice with the centre at 1.3 m above the ground at the stem.
+5. Optionally, the taller stem as evidence (``fit_stems(..., column=...)``, the points 1.0–4.0 m above
+   ground): the column is cut into 0.5 m layers, circles fitted in each are linked up the stem, and
+   where such a chain shows a stem the breast-height slice did not give, one leaning, tapering
+   cylinder (:func:`fit_tapered_axis`) is fitted to the column points near it and the stem reported
+   at 1.3 m, flagged ``FROM_COLUMN``. The evidence it needs: a circular (small residual), opaque (few
+   points inside) surface seen in at least three layers (≥ 1.5 m of stem) with ≥ ``min_arc_fraction``
+   of the circle covered; shrubs, foliage and branches give none of these together.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from .ground import GroundModel, SlicePoints
 __all__ = [
     "CircleFit",
     "FEW_POINTS",
+    "FROM_COLUMN",
     "HIGH_RMSE",
     "PARTIAL_ARC",
     "PASSES_DISAGREE",
@@ -41,6 +49,7 @@ __all__ = [
     "fit_circle_algebraic",
     "fit_circle_geometric",
     "fit_stems",
+    "fit_tapered_axis",
     "stem_surface_mask",
 ]
 
@@ -55,8 +64,9 @@ HIGH_RMSE = 2          # residual above half the allowed maximum
 PASSES_DISAGREE = 4    # time-separated passes give centres apart: a double stem (trajectory error)
 FEW_POINTS = 8         # fewer than twice the minimum of points
 RADIUS_PRIOR = 16      # observations: arc too short to fit a radius; it comes from a nearby observation
+FROM_COLUMN = 32       # stems: fitted on the 1.0–4.0 m column (leaning, tapering), not on the breast-height slice
 QUALITY_FLAGS = {PARTIAL_ARC: "partial_arc", HIGH_RMSE: "high_rmse", PASSES_DISAGREE: "passes_disagree",
-                 FEW_POINTS: "few_points", RADIUS_PRIOR: "radius_prior"}
+                 FEW_POINTS: "few_points", RADIUS_PRIOR: "radius_prior", FROM_COLUMN: "from_column"}
 
 _CLUSTER_CELL_M = 0.02   # DBSCAN runs on occupied cells of this size (weighted by their point counts)
 _RANSAC_SCORE_POINTS = 1500  # hypotheses are scored on at most this many points of a cluster
@@ -69,6 +79,19 @@ _NOISE_FACTOR = 2.5      # adaptive inlier threshold: this many robust sigmas of
 _MAX_THRESHOLD_FACTOR = 3.0  # ... between the configured threshold and this multiple of it
 _NOISE_CLUSTERS = 40     # the largest clusters measure the cloud's noise
 _MAX_STEMS_PER_CLUSTER = 3  # circles tried per cluster, one after the other
+# The column (fit_stems(..., column=...)): circles per layer, linked up the stem, one tapered fit.
+_LAYER_M = 0.5           # the column is cut into layers of this height above the ground
+_LAYER_MIN_POINTS = 10   # fewest inliers of a layer circle
+_LAYER_MIN_ARC = 0.15    # smallest arc of a layer circle (the whole stem must still cover min_arc_fraction)
+_LINK_M = 0.03           # layer circles are one stem when their centres lie this close, plus _MAX_TILT per metre apart
+_MIN_LAYERS = 3          # a column stem has >= _LAYER_SUPPORT inliers in this many layers (>= 1.5 m of stem)
+_LAYER_SUPPORT = 5
+_CIRCULAR_RMSE = 0.5     # a column circle's RMSE is at most this fraction of the inlier threshold: a circle
+                         # through the arcs of two neighbouring stems, or a shrub's edge, fits worse
+_TAPER_RANGE = (-0.10, 0.03)  # radius change per metre of height a stem may show, per metre of its radius
+_TAPER_SLACK = 0.002     # ... give or take this many metres per metre (noise)
+_CHAIN_AGREE = 0.25      # the cylinder's radius lies within this fraction (or 2 cm) of its layer circles'
+_SAME_STEM_M = 0.05      # a column stem this close to another stem's surface (centres < r1 + r2 + this) is that stem
 
 
 # --- circles ------------------------------------------------------------------------------------
@@ -285,6 +308,75 @@ def _lm_circle(d0, h, p, tilted, huber, iterations, fix_radius):  # pragma: no c
         if not improved or np.sqrt(np.sum(step * step)) < _STEP_TOLERANCE_M:
             break
     return p
+
+
+def fit_tapered_axis(xy_m: Points2, height_m: NDArray[np.float64], centre_xy_m: NDArray[np.float64],
+                     radius_m: float, tilt_xy: NDArray[np.float64] | None = None, taper: float = 0.0,
+                     huber_m: float | None = None, iterations: int = 30
+                     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64], float]:
+    """Geometric fit of a leaning, tapering stem: minimise Σ ρ(‖p_i − c − t·h_i‖ − (r + k·h_i)) by
+    Levenberg–Marquardt (6 unknowns: centre c, radius r, tilt t, taper k).
+
+    Parameters
+    ----------
+    xy_m : (n, 2) points.
+    height_m : (n,) their heights relative to where centre and radius are wanted (e.g. h − 1.3 m); they
+        must span some height, or tilt and taper are not determined.
+    centre_xy_m, radius_m, tilt_xy, taper : starting cylinder (tilt zeros when None).
+    huber_m : residuals beyond this get Huber weights; None: plain least squares.
+    iterations : most LM iterations.
+
+    Returns
+    -------
+    centre_xy_m : (2,) at height 0; radius_m : at height 0; tilt_xy : (2,) metres of centre shift per
+    metre of height; taper : metres of radius change per metre of height (negative: narrowing upward).
+
+    >>> h = np.repeat([-0.3, 0.5, 1.5, 2.5], 90)
+    >>> a = np.radians(np.tile(np.arange(0, 180, 2.0), 4))
+    >>> r = 0.12 - 0.01 * h
+    >>> xy = np.column_stack([3 + 0.05 * h + r * np.cos(a), -2 - 0.02 * h + r * np.sin(a)])
+    >>> c, r0, t, k = fit_tapered_axis(xy, h, np.array([3.02, -2.01]), 0.1)
+    >>> np.round(c, 9).tolist(), round(r0, 9), np.round(t, 9).tolist(), round(k, 9)
+    ([3.0, -2.0], 0.12, [0.05, -0.02], -0.01)
+    """
+    xy = np.asarray(xy_m, dtype=np.float64)
+    h = np.asarray(height_m, dtype=np.float64)
+    mean = xy.mean(axis=0)
+    d = xy - mean  # centred: well conditioned in map coordinates
+    t0 = np.zeros(2) if tilt_xy is None else np.asarray(tilt_xy, dtype=np.float64)
+    p = np.concatenate([np.asarray(centre_xy_m, dtype=np.float64) - mean, [radius_m], t0, [taper]])
+
+    def evaluate(q):
+        dx = d - q[:2] - np.outer(h, q[3:5])
+        rho = np.maximum(np.hypot(*dx.T), 1e-12)
+        res = rho - (q[2] + q[5] * h)
+        w = np.ones(len(res)) if huber_m is None else np.minimum(1.0, huber_m / np.maximum(np.abs(res), 1e-15))
+        return res, dx / rho[:, None], w, float(np.sum(w * res * res))
+
+    res, u, w, cost = evaluate(p)
+    lam = 1e-3
+    for _ in range(iterations):
+        J = np.column_stack([-u, -np.ones(len(h)), -u * h[:, None], -h])
+        A = J.T @ (w[:, None] * J)
+        g = J.T @ (w * res)
+        improved = False
+        for _ in range(10):
+            try:
+                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            q = p + step
+            res_q, u_q, w_q, cost_q = evaluate(q)
+            if cost_q <= cost:
+                p, res, u, w, cost = q, res_q, u_q, w_q, cost_q
+                lam = max(lam / 10, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.sqrt(np.sum(step * step)) < _STEP_TOLERANCE_M:
+            break
+    return p[:2] + mean, float(p[2]), p[3:5].copy(), float(p[5])
 
 
 def arc_fraction(xy_m: Points2, centre_xy_m: NDArray[np.float64], bin_deg: float = 10.0) -> float:
@@ -612,7 +704,8 @@ class StemFits:
 
 def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None = None,
               slices: SliceConfig | None = None, origin_m=None, gap_s: float = 1.0,
-              surface_mask: NDArray[np.bool_] | None = None) -> StemFits:
+              surface_mask: NDArray[np.bool_] | None = None, column: SlicePoints | None = None,
+              column_surface_mask: NDArray[np.bool_] | None = None) -> StemFits:
     """Stems and their DBH from the points of the breast-height slice.
 
     Parameters
@@ -627,17 +720,25 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
     surface_mask : (n,) the slice's stem-surface points (:func:`stem_surface_mask`) when already known,
         e.g. from the same slice before a trajectory correction moved it: normals are local to a pass,
         and a pass moves rigidly.
+    column : optional points of the taller stem, about 1.0–4.0 m above ground (with gps_time and
+        heights above ground, as :func:`~forestslam.ground.extract_slice` gives them). Where the
+        column shows a stem that the breast-height slice did not give (too few points there, too
+        short an arc, neighbours merged), the stem is fitted on the column with a leaning axis and a
+        linear taper and reported at 1.3 m, flagged ``FROM_COLUMN`` (see the module's step 5). None:
+        the breast-height slice alone, exactly as without this argument.
+    column_surface_mask : (len(column),) the column's stem-surface points when already known.
 
     Returns
     -------
     StemFits
         Stems whose circle passes every test: diameter in [min, max], arc ≥ ``min_arc_fraction``,
         points inside the circle ≤ ``max_inside_fraction`` of the inliers, RMSE ≤ ``max_rmse_m``, ≥ ``min_points`` inliers.
+        Stems from the column follow those found in the breast-height slice (whose ids are as without it).
     """
     cfg = cfg if cfg is not None else StemConfig()
     slices = slices if slices is not None else SliceConfig()
     origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
-    if len(dbh_slice) < cfg.min_points:
+    if len(dbh_slice) < cfg.min_points and (column is None or len(column) < cfg.min_points):
         return StemFits.empty(origin)
     # 1. Stem surface only, 2. clusters in x, y.
     surface = (stem_surface_mask(dbh_slice.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
@@ -681,6 +782,13 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
             remaining = remaining[~used]
     logger.info("stems: %d kept; clusters rejected: %d too small, %d without a circle, %d failing the tests",
                 len(rows), rejected["points"], rejected["fit"], rejected["tests"])
+    # 5. The taller stem as evidence where the breast-height slice gave no stem.
+    if column is not None:
+        col_surface = (stem_surface_mask(column.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
+                       if column_surface_mask is None else np.asarray(column_surface_mask, dtype=bool))
+        if len(col_surface) != len(column):
+            raise ValueError(f"column_surface_mask has {len(col_surface)} entries for a column of {len(column)} points")
+        rows += _column_stems(column, col_surface, model, cfg, slices, radius_range, rng, threshold_m, gap_s, rows)
     if not rows:
         return StemFits.empty(origin)
     cols = list(zip(*rows))
@@ -719,7 +827,7 @@ def _cloud_threshold(pts: SlicePoints, clusters: list[NDArray[np.int64]], cfg: S
 def _fit_one_stem(pts: SlicePoints, model: GroundModel, cfg: StemConfig, slices: SliceConfig,
                   radius_range: tuple[float, float], rng: np.random.Generator, all_xy, all_z,
                   threshold_m: float, gap_s: float):
-    """One cluster → (row, used) with row = (x, y, z, r, n, arc, rmse, t0, t1, quality), None (no
+    """One cluster → (row, used) with row = (x, y, z, r, n, arc, rmse, t0, t1, quality, tilt), None (no
     circle) or "rejected"; ``used`` (n,) marks the points the circle explains (inliers and inside)."""
     used = np.zeros(len(pts), dtype=bool)
     fit_args = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations, radius_range_m=radius_range,
@@ -773,7 +881,7 @@ def _fit_one_stem(pts: SlicePoints, model: GroundModel, cfg: StemConfig, slices:
         if _passes_disagree(xy, times, fit, cfg, rng, gap_s):
             quality |= PASSES_DISAGREE
     row = (float(fit.centre_xy_m[0]), float(fit.centre_xy_m[1]), ground_z + 1.3, fit.radius_m,
-           fit.n_inliers, fit.arc_fraction, fit.rmse_m, t0, t1, quality)
+           fit.n_inliers, fit.arc_fraction, fit.rmse_m, t0, t1, quality, fit.tilt_xy)
     return row, used
 
 
@@ -798,3 +906,243 @@ def _passes_disagree(xy: Points2, times: NDArray[np.float64], fit: CircleFit, cf
     c = np.asarray(centres)
     spread = np.max(np.hypot(*(c[:, None, :] - c[None, :, :]).transpose(2, 0, 1)))
     return bool(spread > max(_DISAGREE_M, 3 * fit.rmse_m))
+
+
+# --- stems from the column ----------------------------------------------------------------------
+
+
+def _column_stems(column: SlicePoints, surface: NDArray[np.bool_], model: GroundModel, cfg: StemConfig,
+                  slices: SliceConfig, radius_range: tuple[float, float], rng: np.random.Generator,
+                  threshold_m: float, gap_s: float, known_rows: list[tuple]) -> list[tuple]:
+    """Rows (as :func:`_fit_one_stem`'s) of the stems the column shows and ``known_rows`` lack."""
+    from scipy.spatial import cKDTree
+
+    pts = column.subset(surface)
+    if len(pts) < cfg.min_points:
+        return []
+    # 1. Circles in each layer, where no stem already found stands (its axis carried up its lean),
+    # 2. linked up the stem into chains of >= _MIN_LAYERS layers.
+    free = ~_on_known_stems(pts, known_rows, 2 * threshold_m)
+    circles = _layer_circles(pts.subset(free), cfg, slices, radius_range, rng, threshold_m)
+    chains = _link_layers(circles)
+    known_xy = [np.array(r[:2]) for r in known_rows]
+    known_r = [r[3] for r in known_rows]
+    surface_xy, all_xy = cKDTree(pts.xyz_m[:, :2]), cKDTree(column.xyz_m[:, :2])
+    rows: list[tuple] = []
+    rejected = {"known": 0, "tests": 0}
+    # 3. One tapered cylinder per chain the breast-height slice did not give, biggest chains first.
+    for chain in sorted(chains, key=lambda c: -sum(circles[i][3] for i in c)):
+        centre, tilt, radius, chain_h = _chain_axis([circles[i] for i in chain], slices.dbh_min_m)
+        if _near_known(centre, radius, known_xy, known_r):
+            rejected["known"] += 1
+            continue
+        row = _fit_column_stem(pts, column, surface_xy, all_xy, model, cfg, slices, centre, tilt, radius, chain_h,
+                               threshold_m, rng, gap_s)
+        if row is None or _near_known(np.array(row[:2]), row[3], known_xy, known_r):
+            rejected["tests"] += 1
+            continue
+        rows.append(row)
+        known_xy.append(np.array(row[:2]))
+        known_r.append(row[3])
+    logger.info("column: %d layer circles, %d chains; %d stems added, %d already found, %d failing the tests",
+                len(circles), len(chains), len(rows), rejected["known"], rejected["tests"])
+    return rows
+
+
+def _on_known_stems(pts: SlicePoints, rows: list[tuple], margin_m: float) -> NDArray[np.bool_]:
+    """(n,) True for the points on or inside the stems of ``rows`` (axis with its tilt, radius + margin)."""
+    from scipy.spatial import cKDTree
+
+    on = np.zeros(len(pts), dtype=bool)
+    if not rows or not len(pts):
+        return on
+    tree = cKDTree(pts.xyz_m[:, :2])
+    top = float(pts.height_above_ground_m.max()) - 1.3
+    for row in rows:
+        c, r, tilt = np.array(row[:2]), row[3], row[10]
+        ground_z = row[2] - 1.3
+        near = np.asarray(tree.query_ball_point(c + tilt * top / 2, r + margin_m + np.hypot(*tilt) * (top / 2 + 0.6)),
+                          dtype=np.int64)
+        h = pts.xyz_m[near, 2] - ground_z - 1.3
+        on[near[np.hypot(*(pts.xyz_m[near, :2] - c - np.outer(h, tilt)).T) <= r + margin_m]] = True
+    return on
+
+
+def _layer_circles(pts: SlicePoints, cfg: StemConfig, slices: SliceConfig, radius_range: tuple[float, float],
+                   rng: np.random.Generator, threshold_m: float) -> list[tuple[int, NDArray[np.float64], float, int]]:
+    """(layer, centre at the layer's middle, radius, inliers) of the circles in each layer of the column."""
+    hag = pts.height_above_ground_m
+    layer = np.floor((hag - slices.dbh_min_m) / _LAYER_M).astype(np.int64)
+    fit_args = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations, radius_range_m=radius_range,
+                    bin_deg=cfg.arc_bin_deg, adaptive_threshold=False, rng=rng)
+    out = []
+    for k in np.unique(layer[layer >= 0]):
+        idx = np.flatnonzero(layer == k)
+        middle = slices.dbh_min_m + (k + 0.5) * _LAYER_M
+        xy, h = pts.xyz_m[idx, :2], hag[idx] - middle
+        labels = cluster_xy(xy, cfg.cluster_eps_m, cfg.cluster_min_samples)
+        pending = [(np.flatnonzero(labels == lab), False) for lab in np.unique(labels[labels >= 0])]
+        while pending:
+            members, was_split = pending.pop()
+            # Circles one after the other; a cluster giving no circle is split at half the eps once:
+            # neighbouring stems a few centimetres apart merge, and one circle drawn through both fails.
+            remaining, found = members, 0
+            for _ in range(_MAX_STEMS_PER_CLUSTER):
+                if len(remaining) < _LAYER_MIN_POINTS:
+                    break
+                fit = fit_circle(xy[remaining], height_m=h[remaining], **fit_args)
+                if fit is None or not (fit.n_inliers >= _LAYER_MIN_POINTS and fit.arc_fraction >= _LAYER_MIN_ARC
+                                       and fit.rmse_m <= _CIRCULAR_RMSE * fit.threshold_m
+                                       and fit.inside_fraction <= cfg.max_inside_fraction
+                                       and cfg.min_diameter_m / 2 <= 2 * fit.radius_m <= cfg.max_diameter_m):
+                    break
+                out.append((int(k), fit.centre_xy_m, fit.radius_m, fit.n_inliers))
+                found += 1
+                shift = np.outer(h[remaining], fit.tilt_xy)
+                resid = np.hypot(*(xy[remaining] - fit.centre_xy_m - shift).T) - fit.radius_m
+                remaining = remaining[resid > fit.threshold_m]
+            if found == 0 and not was_split and len(members) >= 2 * _LAYER_MIN_POINTS:
+                sub = cluster_xy(xy[members], cfg.cluster_eps_m / 2, cfg.cluster_min_samples)
+                if len(np.unique(sub[sub >= 0])) > 1:
+                    pending.extend((members[sub == lab], True) for lab in np.unique(sub[sub >= 0]))
+    return out
+
+
+def _link_layers(circles: list[tuple[int, NDArray[np.float64], float, int]]) -> list[list[int]]:
+    """Chains of layer circles that are one stem: mutually nearest in neighbouring layers (one layer
+    may be skipped), centres within the largest lean's reach, radii alike; >= _MIN_LAYERS layers."""
+    n = len(circles)
+    if n == 0:
+        return []
+    layer = np.array([c[0] for c in circles])
+    centre = np.array([c[1] for c in circles])
+    radius = np.array([c[2] for c in circles])
+    parent = np.arange(n)
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    def nearest(i, target_layer):
+        cand = np.flatnonzero(layer == target_layer)
+        if len(cand) == 0:
+            return -1
+        d = np.hypot(*(centre[cand] - centre[i]).T)
+        gate = _LINK_M + _MAX_TILT * abs(target_layer - layer[i]) * _LAYER_M
+        alike = np.abs(radius[cand] - radius[i]) <= np.maximum(0.02, _CHAIN_AGREE * np.maximum(radius[cand], radius[i]))
+        ok = (d <= gate) & alike
+        return int(cand[ok][np.argmin(d[ok])]) if ok.any() else -1
+
+    for i in range(n):
+        for step in (1, 2):
+            j = nearest(i, layer[i] + step)
+            if j >= 0 and nearest(j, layer[i]) == i:
+                parent[root(i)] = root(j)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(root(i), []).append(i)
+    return [g for g in groups.values() if len(np.unique(layer[g])) >= _MIN_LAYERS]
+
+
+def _chain_axis(circles: list[tuple[int, NDArray[np.float64], float, int]], base_m: float
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+    """Centre at 1.3 m above ground, tilt, radius and its height above 1.3 m of a chain of layer circles
+    (weighted by inliers); layer k's middle lies ``base_m + (k + 0.5)·_LAYER_M`` above ground."""
+    h = np.array([base_m + _LAYER_M * (c[0] + 0.5) - 1.3 for c in circles])
+    c = np.array([c[1] for c in circles])
+    w = np.array([c[3] for c in circles], dtype=np.float64)
+    sw = np.sqrt(w)
+    coef, *_ = np.linalg.lstsq(np.column_stack([np.ones(len(h)), h]) * sw[:, None], c * sw[:, None], rcond=None)
+    return coef[0], coef[1], float(np.median([c[2] for c in circles])), float(np.average(h, weights=w))
+
+
+def _near_known(centre: NDArray[np.float64], radius: float, known_xy: list, known_r: list) -> bool:
+    """Whether a stem at ``centre`` overlaps one already found (two stems cannot overlap)."""
+    if not known_xy:
+        return False
+    d = np.hypot(*(np.asarray(known_xy) - centre).T)
+    return bool(np.any(d < np.asarray(known_r) + radius + _SAME_STEM_M))
+
+
+def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, model: GroundModel,
+                     cfg: StemConfig, slices: SliceConfig, centre: NDArray[np.float64], tilt: NDArray[np.float64],
+                     radius: float, chain_h: float, threshold_m: float, rng: np.random.Generator, gap_s: float):
+    """One leaning, tapering cylinder fitted to the column's stem-surface points ``pts`` near an axis
+    (centre at 1.3 m, tilt, radius at ``chain_h`` above 1.3 m: its layer circles') → a row as
+    :func:`_fit_one_stem`'s, or None when a test fails."""
+    thr = threshold_m
+    chain_radius = radius
+    hag = column.height_above_ground_m
+    lo, hi = float(hag.min()) - 1.3, float(hag.max()) - 1.3  # the column's heights, relative to 1.3 m
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 + 0.3  # (+0.3 m: the ground at the stem is not below each point)
+
+    def around(tree, c, t, r):
+        return np.asarray(tree.query_ball_point(c + t * mid, r + np.hypot(*t) * half + 3 * thr + 0.05), dtype=np.int64)
+
+    cand = around(surface_xy, centre, tilt, radius)
+    if len(cand) < cfg.min_points:
+        return None
+    xy, z = pts.xyz_m[cand, :2], pts.xyz_m[cand, 2]
+    taper, inliers = 0.0, None
+    for _ in range(2):  # the ground at the stem, then the fit, twice: the centre moves the ground on a slope
+        ground_z = float(model.height_at(np.array(centre[0]), np.array(centre[1])))
+        h = z - ground_z - 1.3
+        gate = max(2 * thr, thr + 0.02)  # generous first: the chain's axis is a few centimetres off
+        for _ in range(6):
+            resid = np.hypot(*(xy - centre - np.outer(h, tilt)).T) - (radius + taper * h)
+            sel = np.abs(resid) <= gate
+            if np.array_equal(sel, inliers) or sel.sum() < cfg.min_points:
+                break
+            inliers = sel
+            centre, radius, tilt, taper = fit_tapered_axis(xy[sel], h[sel], centre, radius, tilt, taper,
+                                                           huber_m=_HUBER_FACTOR * thr)
+            if not (np.all(np.isfinite(centre)) and radius > 0 and np.hypot(*tilt) <= _MAX_TILT):
+                return None
+            gate = thr
+    ground_z = float(model.height_at(np.array(centre[0]), np.array(centre[1])))
+    h = z - ground_z - 1.3
+    resid = np.hypot(*(xy - centre - np.outer(h, tilt)).T) - (radius + taper * h)
+    inl = np.abs(resid) <= thr
+    n_in = int(inl.sum())
+    if n_in < cfg.min_points:
+        return None
+    h_in = h[inl]
+    counts = np.bincount(np.floor((h_in + 1.3 - slices.dbh_min_m) / _LAYER_M).clip(0).astype(np.int64))
+    rmse = float(np.sqrt(np.mean(resid[inl] ** 2)))
+    arc = arc_fraction(xy[inl] - np.outer(h_in, tilt), centre, cfg.arc_bin_deg)
+    # Opaque: every column point (surface or not) at the inliers' heights, inside the cylinder.
+    near = around(all_xy, centre, tilt, radius)
+    hh = column.xyz_m[near, 2] - ground_z - 1.3
+    near, hh = near[(hh >= h_in.min()) & (hh <= h_in.max())], hh[(hh >= h_in.min()) & (hh <= h_in.max())]
+    rr = np.hypot(*(column.xyz_m[near, :2] - centre - np.outer(hh, tilt)).T)
+    n_inside = int(np.count_nonzero(rr < radius + taper * hh - thr))
+    logger.debug("column stem at (%.2f, %.2f): d %.3f m (layers %.3f), %d inliers in %d layers, arc %.2f, "
+                 "rmse %.1f mm, %d inside, tilt %.3f, taper %.4f", centre[0], centre[1], 2 * radius,
+                 2 * chain_radius, n_in, np.count_nonzero(counts >= _LAYER_SUPPORT), arc, 1000 * rmse, n_inside,
+                 np.hypot(*tilt), taper)
+    if not (np.count_nonzero(counts >= _LAYER_SUPPORT) >= _MIN_LAYERS
+            and cfg.min_diameter_m <= 2 * radius <= cfg.max_diameter_m and arc >= cfg.min_arc_fraction
+            and rmse <= min(cfg.max_rmse_m, _CIRCULAR_RMSE * thr) and n_inside <= cfg.max_inside_fraction * n_in
+            and _TAPER_RANGE[0] * radius - _TAPER_SLACK <= taper <= _TAPER_RANGE[1] * radius + _TAPER_SLACK
+            and abs(radius + taper * chain_h - chain_radius) <= max(0.02, _CHAIN_AGREE * chain_radius)):
+        return None
+    quality = FROM_COLUMN
+    if arc < 0.5:
+        quality |= PARTIAL_ARC
+    if rmse > 0.5 * cfg.max_rmse_m:
+        quality |= HIGH_RMSE
+    if n_in < 2 * cfg.min_points:
+        quality |= FEW_POINTS
+    t0 = t1 = np.nan
+    if pts.gps_time_s is not None:
+        times = pts.gps_time_s[cand][inl]
+        t0, t1 = float(times.min()), float(times.max())
+        # Passes compared at 1.3 m: each inlier carried along the axis and scaled to the radius there.
+        q = centre + (xy[inl] - centre - np.outer(h_in, tilt)) * (radius / (radius + taper * h_in))[:, None]
+        at_13 = CircleFit(centre, radius, rmse, np.ones(n_in, bool), arc, threshold_m=thr)
+        if _passes_disagree(q, times, at_13, cfg, rng, gap_s):
+            quality |= PASSES_DISAGREE
+    return (float(centre[0]), float(centre[1]), ground_z + 1.3, float(radius), n_in, arc, rmse, t0, t1, quality,
+            tilt)

@@ -251,3 +251,105 @@ def test_geojson_writer_names_the_crs_and_writes_nan_as_null(tmp_path):
     doc = json.loads(path.read_text())
     assert doc["features"][0]["properties"] == {"dbh": None, "id": 7}
     assert doc["features"][0]["geometry"]["coordinates"] == [385000.5, 6790000.25]
+
+
+# --- stems from the column (1.0–4.0 m) ----------------------------------------------------------
+
+LEANING = dict(centre=(3.0, -2.0), radius=0.12, lean=(0.08, -0.04), taper=-0.008)  # r(h) = 0.12 - 0.008 (h - 1.3)
+
+
+def tapered_stem(rng, n, z, fraction, start_rad=0.4, noise_m=0.003, centre=(3.0, -2.0), radius=0.12,
+                 lean=(0.08, -0.04), taper=-0.008):
+    """n points on the visible arc of a leaning, linearly tapering stem between heights z."""
+    a = start_rad + rng.uniform(0, 2 * np.pi * fraction, n)
+    h = rng.uniform(*z, n)
+    r = radius + taper * (h - 1.3) + rng.normal(0, noise_m, n)
+    return np.column_stack([centre[0] + lean[0] * (h - 1.3) + r * np.cos(a),
+                            centre[1] + lean[1] * (h - 1.3) + r * np.sin(a), h])
+
+
+def cut(xyz: np.ndarray, lo: float, hi: float) -> SlicePoints:
+    """The points lo <= z < hi above the flat ground, with times."""
+    p = xyz[(xyz[:, 2] >= lo) & (xyz[:, 2] < hi)]
+    return slice_points(p, np.arange(len(p)) * 1e-4)
+
+
+def slice_and_column(xyz: np.ndarray) -> tuple[SlicePoints, SlicePoints]:
+    """The breast-height slice as the front-end gathers it (0.7–1.9 m) and the 1.0–4.0 m column."""
+    return cut(xyz, 0.7, 1.9), cut(xyz, 1.0, 4.0)
+
+
+@pytest.fixture(scope="module")
+def hidden_stem():
+    """A leaning (5°), tapering stem: 25 hits on a quarter of its circle at breast height (a shrub hides
+    the rest), 1200 on 60 % of it from 1.6 to 4 m."""
+    rng = np.random.default_rng(21)
+    return np.concatenate([tapered_stem(rng, 25, (1.0, 1.6), 0.25),
+                           tapered_stem(rng, 1200, (1.6, 4.0), 0.6)])
+
+
+def test_a_stem_hidden_at_breast_height_is_found_on_the_column(hidden_stem):
+    dbh_slice, column = slice_and_column(hidden_stem)
+    assert np.count_nonzero((hidden_stem[:, 2] >= 1.0) & (hidden_stem[:, 2] < 1.6)) == 25
+    assert len(fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig())) == 0
+    found = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column)
+    assert len(found) == 1
+    assert found.quality[0] & stems_module.FROM_COLUMN
+    assert stems_module.QUALITY_FLAGS[stems_module.FROM_COLUMN] == "from_column"
+    # At 1.3 m above the ground at the stem, to millimetres of the exact cylinder.
+    assert np.hypot(found.x_m[0] - 3.0, found.y_m[0] + 2.0) < 0.003
+    assert abs(found.dbh_m[0] - 0.24) < 0.004
+    assert found.z_m[0] == pytest.approx(1.3)
+    assert found.n_points[0] > 1000 and 0.5 < found.arc_fraction[0] < 0.7
+    assert 0 <= found.t_start_s[0] < found.t_end_s[0]
+
+
+def test_tapered_axis_fit_recovers_lean_and_taper(hidden_stem):
+    from forestslam.stems import fit_tapered_axis
+
+    p = hidden_stem
+    c, r, tilt, taper = fit_tapered_axis(p[:, :2], p[:, 2] - 1.3, np.array([3.03, -1.98]), 0.1)
+    np.testing.assert_allclose(c, [3.0, -2.0], atol=0.002)
+    np.testing.assert_allclose(tilt, [0.08, -0.04], atol=0.002)
+    assert abs(r - 0.12) < 0.002 and abs(taper + 0.008) < 0.002
+
+
+def _clutter(kind: str, rng) -> np.ndarray:
+    if kind == "blob":  # a shrub or a low crown: returns scattered through its volume
+        n = 4000
+        return np.column_stack([-3 + rng.normal(0, 0.25, n), 4 + rng.normal(0, 0.25, n), rng.uniform(1.0, 3.5, n)])
+    if kind == "shell":  # a dense shrub: returns from its near side, a few centimetres deep
+        n = 4000
+        a, z = rng.uniform(-np.pi / 2, np.pi / 2, n), rng.uniform(1.2, 3.4, n)
+        r = 0.35 * np.sqrt(np.clip(1 - ((z - 2.3) / 1.2) ** 2, 0, 1)) - rng.exponential(0.03, n)
+        return np.column_stack([-3 + r * np.cos(a), 4 + r * np.sin(a), z])
+    # A horizontal branch, 10 cm thick, 2 m long, 2.5 m up: its upper and side surface.
+    n = 3000
+    s, a = rng.uniform(0, 2.0, n), rng.uniform(-0.2, np.pi + 0.2, n)
+    r = 0.05 + rng.normal(0, 0.003, n)
+    return np.column_stack([-2 + s, -5 + r * np.cos(a), 2.5 + r * np.sin(a)])
+
+
+@pytest.mark.parametrize("kind", ["blob", "shell", "branch"])
+def test_shrubs_and_branches_in_the_column_do_not_become_stems(kind):
+    xyz = _clutter(kind, np.random.default_rng(8))
+    found = fit_stems(*slice_and_column(xyz)[:1], flat_ground(), StemConfig(), SliceConfig(),
+                      column=slice_and_column(xyz)[1])
+    assert len(found) == 0
+
+
+def test_column_stems_follow_the_breast_height_stems_unchanged(synthetic_plot, hidden_stem):
+    _, pts = synthetic_plot
+    clutter = np.concatenate([_clutter(k, np.random.default_rng(8)) + shift for k, shift in
+                              (("blob", (-6, 0, 0)), ("shell", (0, 6, 0)), ("branch", (0, 0, 0)))])
+    xyz = np.concatenate([pts.xyz_m, hidden_stem, clutter])
+    dbh_slice, column = slice_and_column(xyz)
+    before = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig())
+    none = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=None)
+    after = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column)
+    n = len(before)
+    assert n == 3 and len(after) == n + 1 and after.quality[n] & stems_module.FROM_COLUMN
+    for name, a in before.columns().items():
+        np.testing.assert_array_equal(none.columns()[name], a)
+        np.testing.assert_array_equal(after.columns()[name][:n], a)
+    assert not np.any(after.quality[:n] & stems_module.FROM_COLUMN)
