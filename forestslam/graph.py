@@ -157,7 +157,7 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
         sig_xy, sig_z, sig_yaw, sig_rp = (cfg.default_sigma_xy_m, cfg.default_sigma_z_m,
                                           cfg.default_sigma_yaw_deg, cfg.default_sigma_roll_pitch_deg)
         source = "graph.default_sigma_* (the trajectory has no 1-sigma columns) over drift_time_s"
-    root_tau = np.sqrt(cfg.drift_time_s) / cfg.motion_stiffness
+    root_tau = np.sqrt(cfg.drift_time_s) * cfg.motion_stiffness  # stiffer: a smaller density
     return MotionModel(max(sig_xy, 0.01) / root_tau, max(sig_z, 0.005) / root_tau,
                        max(sig_yaw, 0.005) / root_tau, max(sig_rp, 0.001) / root_tau, source)
 
@@ -181,7 +181,7 @@ def edge_densities(trajectory: Trajectory, motion: MotionModel, cfg: GraphConfig
     sz = np.maximum(trajectory.sigma_xyz_m[:, 2], 0.005)
     syaw = np.radians(np.maximum(trajectory.sigma_rpy_deg[:, 2], 0.005))
     srp = np.radians(np.maximum(trajectory.sigma_rpy_deg[:, :2].max(axis=1), 0.001))
-    per_sample = np.column_stack([srp, srp, syaw, sx, sx, sz]) * cfg.motion_stiffness ** -1 / np.sqrt(cfg.drift_time_s)
+    per_sample = np.column_stack([srp, srp, syaw, sx, sx, sz]) / (cfg.motion_stiffness * np.sqrt(cfg.drift_time_s))
     return np.maximum(per_sample[:-1], per_sample[1:])
 
 

@@ -182,6 +182,9 @@ def test_motion_model_comes_from_sigma_columns_or_config():
     assert "1-sigma" in m.source
     m2 = motion_model(nav, dataclasses.replace(GraphConfig(), position_random_walk_m_per_sqrt_s=0.02))
     assert m2.position_m_per_sqrt_s == 0.02 and m2.source == "configured"
+    # motion_stiffness > 1 is a stiffer chain: a smaller density.
+    stiff = motion_model(nav, dataclasses.replace(GraphConfig(), motion_stiffness=2.0))
+    assert stiff.position_m_per_sqrt_s == pytest.approx(m.position_m_per_sqrt_s / 2, rel=1e-9)
 
 
 def test_stand_placement_is_the_marginal_of_the_mean_pose_in_world_axes():
