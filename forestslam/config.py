@@ -121,6 +121,7 @@ class ObservationConfig:
     max_rmse_m: float = param(0.02, "m", "largest RMS distance of an observation's inliers from its circle", 0.0005, 0.5)
     max_inside_fraction: float = param(0.25, "1", "most points of the same pass inside the circle, per inlier (rejects foliage; other passes may lie inside)", 0.0, 10.0)
     prior_search_m: float = param(1.0, "m", "a pass too short to fit a radius borrows it from an observation whose circle lies this close", 0.0, 10.0)
+    min_height_fraction: float = param(0.25, "1", "an observation's inliers must span this fraction of its band's height (a stem is vertical; branch stubs and shrubs are not)", 0.0, 1.0)
     max_span_s: float = param(1.0, "s", "a pass seen for longer (a spinning multi-beam scanner sees a stem for seconds) is cut into observations this long, each held by the pose at its middle", 0.05, 3600.0)
 
     def __post_init__(self) -> None:

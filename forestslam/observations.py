@@ -223,7 +223,7 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
     for b, (lo, hi) in enumerate(bands):
         in_band = (column.height_above_ground_m >= lo) & (column.height_above_ground_m < hi)
         band = column.subset(in_band) if not in_band.all() else column
-        part = _band_observations(band, surface[in_band], cfg, stem_cfg, trajectory, origin, 0.5 * (lo + hi))
+        part = _band_observations(band, surface[in_band], cfg, stem_cfg, trajectory, origin, 0.5 * (lo + hi), hi - lo)
         parts.append(dataclasses.replace(part, band=np.full(len(part), b, np.int64), bands_m=bands))
     obs = Observations.concatenate(parts)
     logger.info("observations: %d in %d band(s) (%s)", len(obs), len(bands),
@@ -232,8 +232,10 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
 
 
 def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: ObservationConfig, stem_cfg: StemConfig,
-                       trajectory: Trajectory | None, origin: NDArray[np.float64], middle_m: float) -> Observations:
-    """The observations of one band, centres at ``middle_m`` above ground."""
+                       trajectory: Trajectory | None, origin: NDArray[np.float64], middle_m: float,
+                       height_m: float) -> Observations:
+    """The observations of one band (``height_m`` tall), centres at ``middle_m`` above ground."""
+    min_extent = cfg.min_height_fraction * height_m
     if len(band) < cfg.min_points:
         return Observations.empty(origin, trajectory is not None)
     # 1. Stem surface, 2. generous candidates, 3. passes of each candidate (and the stems within a pass).
@@ -272,7 +274,8 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
                              iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
                              height_m=hag[remaining] - middle_m, bin_deg=stem_cfg.arc_bin_deg,
                              adaptive_threshold=False, rng=rng)
-            if fit is None or not _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[remaining], middle_m):
+            if (fit is None or not _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[remaining], middle_m)
+                    or np.ptp(hag[remaining][fit.inliers]) < min_extent):
                 leftovers.append((candidate, remaining))
                 break
             remaining = _claim(found, candidate, remaining, fit, pts, hag, middle_m, False)
@@ -293,7 +296,8 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
             away = _away_from_sensor(mean, pts.gps_time_s[idx], trajectory, origin, centres[j])
             fit = _fit_known_radius(xy, mean + radii[j] * away, float(radii[j]), threshold, stem_cfg.arc_bin_deg)
             if (fit is not None and fit.inlier_fraction >= _PRIOR_MIN_INLIER_FRACTION
-                    and _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[idx], middle_m, check_shape=False)):
+                    and _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[idx], middle_m, check_shape=False)
+                    and np.ptp(hag[idx][fit.inliers]) >= min_extent):
                 _claim(found, candidate, idx, fit, pts, hag, middle_m, True)
     logger.debug("band at %.2f m: %d observations from %d passes over %d candidates (%d with a borrowed radius; "
                  "inlier threshold %.1f mm)", middle_m, len(found), len(passes), len({c for c, _ in passes}),

@@ -114,3 +114,15 @@ def test_a_pass_seen_for_seconds_is_cut_into_pieces_of_at_most_max_span():
     assert len(_cut_long_pass(np.arange(400), t, 5.0, 10)) == 1
     short = _cut_long_pass(np.arange(25), t[:25], 0.01, 10)   # at most 25 // 10 pieces, none under 10 points
     assert 1 <= len(short) <= 2 and all(len(p) >= 10 for p in short)
+
+
+def test_a_circle_seen_over_a_sliver_of_the_band_height_is_no_stem():
+    rng = np.random.default_rng(7)
+    # A 20 cm tall ring (a branch whorl's stubs, a shrub's rim) in the 3 m column, and a real stem.
+    ring = stem_pass(-160, 10, 100.0, rng, n=600, z=(2.0, 2.2))
+    stem = stem_pass(-160, 10, 100.0, rng, shift=(3.0, 0.0))
+    obs = build_observations(column([ring, stem]), ObservationConfig(), StemConfig(), bands_m=((1.0, 4.0),))
+    assert len(obs) == 1 and obs.centre_xy_m[0, 0] > 6.0
+    # In a 0.5 m band the same ring spans enough of its band's height (0.2 m >= 0.25 x 0.5 m).
+    obs = build_observations(column([ring]), ObservationConfig(), StemConfig(), bands_m=((1.9, 2.4),))
+    assert len(obs) == 1
