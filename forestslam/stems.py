@@ -15,8 +15,9 @@ The steps, each a plain function:
 5. Optionally, the taller stem as evidence (``fit_stems(..., column=...)``, the points 1.0–4.0 m above
    ground): the column is cut into 0.5 m layers, circles fitted in each are linked up the stem, and
    where such a chain shows a stem the breast-height slice did not give, one leaning, tapering
-   cylinder (:func:`fit_tapered_axis`) is fitted to the column points near it and the stem reported
-   at 1.3 m, flagged ``FROM_COLUMN``. The evidence it needs: a circular (small residual), opaque (few
+   cylinder (:func:`fit_tapered_axis`) is fitted to the column points near it, refitted on its points
+   up to 2.5 m where they suffice (nearer breast height: the axis sweeps and the taper curves), and the
+   stem reported at 1.3 m, flagged ``FROM_COLUMN``. The evidence it needs: a circular (small residual), opaque (few
    points inside) surface seen in at least three layers (≥ 1.5 m of stem) with ≥ ``min_arc_fraction``
    of the circle covered; shrubs, foliage and branches give none of these together.
 """
@@ -91,6 +92,10 @@ _CIRCULAR_RMSE = 0.5     # a column circle's RMSE is at most this fraction of th
 _TAPER_RANGE = (-0.10, 0.03)  # radius change per metre of height a stem may show, per metre of its radius
 _TAPER_SLACK = 0.002     # ... give or take this many metres per metre (noise)
 _CHAIN_AGREE = 0.25      # the cylinder's radius lies within this fraction (or 2 cm) of its layer circles'
+_MEASURE_TOP_M = 2.5     # a column stem is measured on its points up to this height above ground when they
+                         # span >= _MEASURE_SPAN_M: the axis sweeps and the taper curves, nearer 1.3 m is better
+_MEASURE_SPAN_M = 1.0
+_COLUMN_CELL_M = 0.01     # the column is thinned to its first point in each cell of this size (x, y, z)
 _SAME_STEM_M = 0.05      # a column stem this close to another stem's surface (centres < r1 + r2 + this) is that stem
 
 
@@ -724,8 +729,10 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
         heights above ground, as :func:`~forestslam.ground.extract_slice` gives them). Where the
         column shows a stem that the breast-height slice did not give (too few points there, too
         short an arc, neighbours merged), the stem is fitted on the column with a leaning axis and a
-        linear taper and reported at 1.3 m, flagged ``FROM_COLUMN`` (see the module's step 5). None:
-        the breast-height slice alone, exactly as without this argument.
+        linear taper and reported at 1.3 m, flagged ``FROM_COLUMN`` (see the module's step 5); its
+        ``n_points``, ``arc_fraction`` and ``rmse_m`` are those of the whole column's fit, its centre and
+        DBH come from the fit's inliers up to 2.5 m. None: the breast-height slice alone, exactly as
+        without this argument.
     column_surface_mask : (len(column),) the column's stem-surface points when already known.
 
     Returns
@@ -782,13 +789,19 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
             remaining = remaining[~used]
     logger.info("stems: %d kept; clusters rejected: %d too small, %d without a circle, %d failing the tests",
                 len(rows), rejected["points"], rejected["fit"], rejected["tests"])
-    # 5. The taller stem as evidence where the breast-height slice gave no stem.
+    # 5. The taller stem as evidence where the breast-height slice gave no stem: on the column points
+    #    off the stems already found (their axes carried up their leans), thinned to one point per 1 cm
+    #    cell (a spinning scanner close by puts millions of points there).
     if column is not None:
-        col_surface = (stem_surface_mask(column.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
-                       if column_surface_mask is None else np.asarray(column_surface_mask, dtype=bool))
-        if len(col_surface) != len(column):
-            raise ValueError(f"column_surface_mask has {len(col_surface)} entries for a column of {len(column)} points")
-        rows += _column_stems(column, col_surface, model, cfg, slices, radius_range, rng, threshold_m, gap_s, rows)
+        if column_surface_mask is not None and len(column_surface_mask) != len(column):
+            raise ValueError(f"column_surface_mask has {len(column_surface_mask)} entries for a column of "
+                             f"{len(column)} points")
+        free = np.flatnonzero(~_on_known_stems(column, rows, 2 * threshold_m))
+        free = free[_thin(column.xyz_m[free], _COLUMN_CELL_M)]
+        rest = column.subset(free)
+        col_surface = (stem_surface_mask(rest.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
+                       if column_surface_mask is None else np.asarray(column_surface_mask, dtype=bool)[free])
+        rows += _column_stems(rest, col_surface, model, cfg, slices, radius_range, rng, threshold_m, gap_s, rows)
     if not rows:
         return StemFits.empty(origin)
     cols = list(zip(*rows))
@@ -914,16 +927,15 @@ def _passes_disagree(xy: Points2, times: NDArray[np.float64], fit: CircleFit, cf
 def _column_stems(column: SlicePoints, surface: NDArray[np.bool_], model: GroundModel, cfg: StemConfig,
                   slices: SliceConfig, radius_range: tuple[float, float], rng: np.random.Generator,
                   threshold_m: float, gap_s: float, known_rows: list[tuple]) -> list[tuple]:
-    """Rows (as :func:`_fit_one_stem`'s) of the stems the column shows and ``known_rows`` lack."""
+    """Rows (as :func:`_fit_one_stem`'s) of the stems the column shows and ``known_rows`` lack; ``column``
+    holds the points off the known stems, ``surface`` marks its stem-surface points."""
     from scipy.spatial import cKDTree
 
     pts = column.subset(surface)
     if len(pts) < cfg.min_points:
         return []
-    # 1. Circles in each layer, where no stem already found stands (its axis carried up its lean),
-    # 2. linked up the stem into chains of >= _MIN_LAYERS layers.
-    free = ~_on_known_stems(pts, known_rows, 2 * threshold_m)
-    circles = _layer_circles(pts.subset(free), cfg, slices, radius_range, rng, threshold_m)
+    # 1. Circles in each layer, 2. linked up the stem into chains of >= _MIN_LAYERS layers.
+    circles = _layer_circles(pts, cfg, slices, radius_range, rng, threshold_m)
     chains = _link_layers(circles)
     known_xy = [np.array(r[:2]) for r in known_rows]
     known_r = [r[3] for r in known_rows]
@@ -949,22 +961,49 @@ def _column_stems(column: SlicePoints, surface: NDArray[np.bool_], model: Ground
     return rows
 
 
+def _thin(xyz_m: Points3, cell_m: float) -> NDArray[np.int64]:
+    """Sorted indices of the first point in each occupied cube of ``cell_m``."""
+    if len(xyz_m) == 0:
+        return np.empty(0, dtype=np.int64)
+    keys = np.floor((xyz_m - xyz_m.min(axis=0)) / cell_m).astype(np.int64)
+    span = keys.max(axis=0) + 1
+    _, first = np.unique((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2], return_index=True)
+    return np.sort(first)
+
+
 def _on_known_stems(pts: SlicePoints, rows: list[tuple], margin_m: float) -> NDArray[np.bool_]:
     """(n,) True for the points on or inside the stems of ``rows`` (axis with its tilt, radius + margin)."""
-    from scipy.spatial import cKDTree
-
     on = np.zeros(len(pts), dtype=bool)
     if not rows or not len(pts):
         return on
-    tree = cKDTree(pts.xyz_m[:, :2])
-    top = float(pts.height_above_ground_m.max()) - 1.3
-    for row in rows:
-        c, r, tilt = np.array(row[:2]), row[3], row[10]
-        ground_z = row[2] - 1.3
-        near = np.asarray(tree.query_ball_point(c + tilt * top / 2, r + margin_m + np.hypot(*tilt) * (top / 2 + 0.6)),
-                          dtype=np.int64)
-        h = pts.xyz_m[near, 2] - ground_z - 1.3
-        on[near[np.hypot(*(pts.xyz_m[near, :2] - c - np.outer(h, tilt)).T) <= r + margin_m]] = True
+    centre = np.array([r[:2] for r in rows])
+    ground_z = np.array([r[2] for r in rows]) - 1.3
+    radius = np.array([r[3] for r in rows]) + margin_m
+    tilt = np.array([r[10] for r in rows])
+    # A grid of 0.5 m cells, each listing the stems whose leaning cylinder (over the points' heights)
+    # reaches into it; each point is tested against its cell's stems only.
+    cell = 0.5
+    origin = pts.xyz_m[:, :2].min(axis=0)
+    shape = np.floor((pts.xyz_m[:, :2].max(axis=0) - origin) / cell).astype(np.int64) + 1
+    h = pts.xyz_m[:, 2].min() - ground_z - 1.3, pts.xyz_m[:, 2].max() - ground_z - 1.3
+    ends = np.stack([centre + tilt * h[0][:, None], centre + tilt * h[1][:, None]])
+    lo = np.clip(np.floor((ends.min(axis=0) - radius[:, None] - origin) / cell).astype(np.int64), 0, shape - 1)
+    hi = np.clip(np.floor((ends.max(axis=0) + radius[:, None] - origin) / cell).astype(np.int64), 0, shape - 1)
+    lists: dict[tuple[int, int], list[int]] = {}
+    for s, (a, b) in enumerate(zip(lo, hi)):
+        for i in range(a[0], b[0] + 1):
+            for j in range(a[1], b[1] + 1):
+                lists.setdefault((i, j), []).append(s)
+    grid = np.full((shape[0], shape[1], max(len(v) for v in lists.values())), -1, dtype=np.int64)
+    for (i, j), v in lists.items():
+        grid[i, j, :len(v)] = v
+    ij = np.floor((pts.xyz_m[:, :2] - origin) / cell).astype(np.int64)
+    cand = grid[ij[:, 0], ij[:, 1]]
+    for k in range(cand.shape[1]):
+        idx = np.flatnonzero(cand[:, k] >= 0)
+        s = cand[idx, k]
+        hh = pts.xyz_m[idx, 2] - ground_z[s] - 1.3
+        on[idx[np.hypot(*(pts.xyz_m[idx, :2] - centre[s] - tilt[s] * hh[:, None]).T) <= radius[s]]] = True
     return on
 
 
@@ -1128,6 +1167,7 @@ def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, 
             and _TAPER_RANGE[0] * radius - _TAPER_SLACK <= taper <= _TAPER_RANGE[1] * radius + _TAPER_SLACK
             and abs(radius + taper * chain_h - chain_radius) <= max(0.02, _CHAIN_AGREE * chain_radius)):
         return None
+    centre, radius, tilt, taper = _measure_low(xy, h, inl, centre, radius, tilt, taper, thr, cfg)
     quality = FROM_COLUMN
     if arc < 0.5:
         quality |= PARTIAL_ARC
@@ -1146,3 +1186,23 @@ def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, 
             quality |= PASSES_DISAGREE
     return (float(centre[0]), float(centre[1]), ground_z + 1.3, float(radius), n_in, arc, rmse, t0, t1, quality,
             tilt)
+
+
+def _measure_low(xy: Points2, h: NDArray[np.float64], inliers: NDArray[np.bool_], centre: NDArray[np.float64],
+                 radius: float, tilt: NDArray[np.float64], taper: float, thr: float, cfg: StemConfig):
+    """The cylinder refitted on its inliers up to ``_MEASURE_TOP_M`` above ground (heights ``h`` relative
+    to 1.3 m) when they are enough and span ``_MEASURE_SPAN_M``; else the cylinder given."""
+    top = _MEASURE_TOP_M - 1.3
+    sel = inliers & (h <= top)
+    if sel.sum() < cfg.min_points or np.ptp(h[sel]) < _MEASURE_SPAN_M:
+        return centre, radius, tilt, taper
+    c, r, t, k = centre, radius, tilt, taper
+    for _ in range(4):
+        c, r, t, k = fit_tapered_axis(xy[sel], h[sel], c, r, t, k, huber_m=_HUBER_FACTOR * thr)
+        if not (np.all(np.isfinite(c)) and r > 0 and np.hypot(*t) <= _MAX_TILT):
+            return centre, radius, tilt, taper
+        new = (np.abs(np.hypot(*(xy - c - np.outer(h, t)).T) - (r + k * h)) <= thr) & (h <= top)
+        if np.array_equal(new, sel) or new.sum() < cfg.min_points:
+            break
+        sel = new
+    return c, r, t, k
