@@ -353,3 +353,15 @@ def test_column_stems_follow_the_breast_height_stems_unchanged(synthetic_plot, h
         np.testing.assert_array_equal(none.columns()[name], a)
         np.testing.assert_array_equal(after.columns()[name][:n], a)
     assert not np.any(after.quality[:n] & stems_module.FROM_COLUMN)
+
+
+def test_a_stem_found_at_breast_height_is_not_found_again_on_the_column():
+    rng = np.random.default_rng(5)
+    xyz = tapered_stem(rng, 3000, (0.7, 4.0), 0.55, lean=(0.12, 0.05), taper=-0.006)  # 7° lean, seen to 4 m
+    dbh_slice, column = slice_and_column(xyz)
+    without = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig())
+    found = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column)
+    assert len(without) == 1 and len(found) == 1 and found.quality[0] == without.quality[0]
+    with pytest.raises(ValueError, match="column_surface_mask"):
+        fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column,
+                  column_surface_mask=np.ones(3, bool))
