@@ -152,7 +152,7 @@ def test_each_preset_loads_and_validates(name):
     if name == "backpack_spinning":
         assert (sc.kind, sc.beams, sc.elevation_min_deg, sc.elevation_max_deg) == ("spinning", 16, -15.0, 15.0)
         assert (sc.rotation_rate_hz, sc.azimuth_step_deg, sc.max_range_m) == (10.0, 0.2, 100.0)
-        assert (pf.kind, pf.speed_mps) == ("backpack", 1.2)
+        assert (pf.kind, pf.speed_mps, pf.lane_count, pf.road_length_m) == ("backpack", 1.2, 2, 25.0)
         assert height_m == pytest.approx(1.8)
     else:
         assert (sc.kind, sc.profile_rate_hz, sc.angular_step_deg, sc.blind_sector_deg) == ("profiler", 50.0, 0.5, 60.0)
