@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pickle
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -181,9 +182,18 @@ def main() -> None:
                          f"{me / el:.3f} | {md / max(det, 1):.3f} | {det - md} | {m1} / {m2} / {m3} | | | | |")
             print(lines[-1], flush=True)
     if args.out is not None:
-        cmd = "    .venv/bin/python bench/bench_detection.py " + " ".join(sys.argv[1:])
+        # The command without --cache (which only skips re-simulating: the simulator is deterministic).
+        argv, skip = [], False
+        for a in sys.argv[1:]:
+            if skip or a == "--cache" or a.startswith("--cache="):
+                skip = a == "--cache"
+                continue
+            argv.append(a)
+        code = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(f"{cmd}\n\n" + "\n".join(lines) + "\n")
+        args.out.write_text(f"`.venv/bin/python bench/bench_detection.py {' '.join(argv)}`\n\n"
+                            f"{time.strftime('%Y-%m-%d')}, code {code}; definitions in the script's docstring.\n\n"
+                            + "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
