@@ -103,6 +103,7 @@ class StemConfig:
     max_inside_fraction: float = param(0.1, "1", "a circle with more points inside it than this fraction of its inliers is not a stem (stems are opaque)", 0.0, 10.0)
     max_rmse_m: float = param(0.03, "m", "a circle whose inliers lie farther from it (RMS) is not a stem", 0.0005, 0.5)
     arc_bin_deg: float = param(20.0, "deg", "gaps between points narrower than this count as covered when measuring the arc (MLS profiles leave regular gaps)", 1.0, 90.0)
+    from_column: bool = param(True, "-", "stems the breast-height slice misses are looked for on the stem column (slices.correction_min_m to correction_max_m), fitted with a leaning, tapering axis and reported at 1.3 m (quality flag from_column)")
 
     def __post_init__(self) -> None:
         if self.min_diameter_m >= self.max_diameter_m:

@@ -708,15 +708,17 @@ def _beside(fn: Callable, *args):
 
 def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config) -> StemFits:
     """Refit the stems on the DBH slice reprojected with the corrected trajectory."""
-    return _refit(fe, _moved_dbh_slice(fe, CorrectionField.between(source, target)), cfg)
+    field = CorrectionField.between(source, target)
+    return _refit(fe, _moved_dbh_slice(fe, field), cfg, field)
 
 
 def _refit_and_measure(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config):
     """The refitted stems and the double stems measured on them (report data), from one moved slice."""
     from .report.passes import report_data
 
-    moved = _moved_dbh_slice(fe, CorrectionField.between(source, target))
-    stems = _refit(fe, moved, cfg)
+    field = CorrectionField.between(source, target)
+    moved = _moved_dbh_slice(fe, field)
+    stems = _refit(fe, moved, cfg, field)
     before, after, times = ((fe.dbh_slice.xyz_m, moved.xyz_m, moved.gps_time_s) if moved is not None
                             else (np.empty((0, 3)), np.empty((0, 3)), np.empty(0)))
     return stems, report_data(before, after, times, source.span_s[0], stems, fe.stems, gap_s=cfg.observations.gap_s)
@@ -748,9 +750,15 @@ def _stems_near(fe: FrontEnd, field: CorrectionField, xy_m: F64, reach_m: float,
     return fit_stems(moved.subset(near), fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=mask)
 
 
-def _refit(fe: FrontEnd, moved, cfg: Config) -> StemFits:
+def _refit(fe: FrontEnd, moved, cfg: Config, field: CorrectionField | None = None) -> StemFits:
+    from .ground import SlicePoints
     from .stems import fit_stems
 
     if moved is None:
         return fe.stems
-    return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=fe.dbh_surface_mask)
+    column = None
+    if fe.column is not None and field is not None and fe.column.gps_time_s is not None:
+        xyz = field.apply(fe.column.xyz_m, fe.column.gps_time_s)
+        column = SlicePoints(xyz, fe.column.gps_time_s, fe.ground.height_above_ground(xyz), fe.column.index)
+    return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=fe.dbh_surface_mask,
+                     column=column, column_surface_mask=fe.column_surface_mask if column is not None else None)

@@ -61,6 +61,8 @@ class FrontEnd:
     dbh_slice : the breast-height slice itself (gathered 0.3 m wider on both sides; heights above the
         final DTM), e.g. to refit the stems after a trajectory correction moved its points.
     dbh_surface_mask : (dbh_slice_points,) its stem-surface points, for such a refit.
+    column, column_surface_mask : the stem column (heights above the final DTM) and its stem-surface
+        points, when stems were also looked for on it (``stems.from_column``), for the same refit.
     """
 
     ground: GroundModel
@@ -72,6 +74,8 @@ class FrontEnd:
     correction_slice_points: int
     dbh_slice: SlicePoints | None = None
     dbh_surface_mask: NDArray[np.bool_] | None = None
+    column: SlicePoints | None = None
+    column_surface_mask: NDArray[np.bool_] | None = None
 
 
 def detect_stems(las_path: str | os.PathLike, config: Config | None = None,
@@ -178,20 +182,26 @@ def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Conf
     ground = refiner.finish() if refiner is not None else first
     dbh_slice = _recut(SlicePoints.concatenate(dbh_parts), ground, sl.dbh_min_m - _DBH_MARGIN_M,
                        sl.dbh_max_m + _DBH_MARGIN_M)
-    # 3. Stems and DBH at 1.3 m.
+    corr = (_recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
+            if observe else None)
+    corr_surface = (stem_surface_mask(corr.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
+                    if corr is not None and len(corr) else None)
+    # 3. Stems and DBH at 1.3 m; where the breast-height slice misses one, the taller column shows it.
     surface = stem_surface_mask(dbh_slice.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
+    column = corr if cfg.stems.from_column and corr_surface is not None else None
     stems = fit_stems(dbh_slice, ground, cfg.stems, sl, origin_m=origin, gap_s=cfg.observations.gap_s,
-                      surface_mask=surface)
-    # 4. One observation per pass over each stem, in the correction slice.
+                      surface_mask=surface, column=column,
+                      column_surface_mask=corr_surface if column is not None else None)
+    # 4. One observation per pass and band over each stem, in the stem column.
     observations, n_corr = None, 0
-    if observe:
-        corr = _recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
+    if corr is not None:
         n_corr = len(corr)
         observations = build_observations(corr, cfg.observations, cfg.stems, trajectory, origin_m=origin,
-                                          bands_m=sl.correction_bands_m)
+                                          bands_m=sl.correction_bands_m, surface_mask=corr_surface)
     logger.info("front-end: %d points, %d stems, %s observations", total, len(stems),
                 "no" if observations is None else len(observations))
-    return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice, surface)
+    return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice, surface,
+                    column, corr_surface if column is not None else None)
 
 
 def _read_ahead(items: Iterable[T]) -> Iterator[T]:

@@ -183,7 +183,8 @@ def split_by_time_gaps(gps_time_s: NDArray[np.float64], gap_s: float) -> list[ND
 
 def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None,
                        stem_cfg: StemConfig | None = None, trajectory: Trajectory | None = None,
-                       origin_m=None, bands_m=((3.0, 3.5),)) -> Observations:
+                       origin_m=None, bands_m=((3.0, 3.5),), surface_mask: NDArray[np.bool_] | None = None
+                       ) -> Observations:
     """Observations of stems in the column: per band, candidates → passes → one circle per pass.
 
     Parameters
@@ -197,6 +198,7 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
         (or zeros without one).
     bands_m : (lower, upper) heights above ground of the bands (:attr:`SliceConfig.correction_bands_m`);
         each band is fitted on its own, its centres reported at its middle height.
+    surface_mask : (len(column),) the column's stem-surface points when already known.
 
     Returns
     -------
@@ -218,7 +220,8 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
     if len(column) < cfg.min_points:
         return Observations.empty(origin, trajectory is not None, bands)
     # Normals once over the whole column: a band's edge keeps its neighbours above and below.
-    surface = stem_surface_mask(column.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
+    surface = (stem_surface_mask(column.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
+               if surface_mask is None else np.asarray(surface_mask, dtype=bool))
     parts = []
     for b, (lo, hi) in enumerate(bands):
         in_band = (column.height_above_ground_m >= lo) & (column.height_above_ground_m < hi)
