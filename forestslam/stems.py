@@ -17,9 +17,9 @@ The steps, each a plain function:
    where such a chain shows a stem the breast-height slice did not give, one leaning, tapering
    cylinder (:func:`fit_tapered_axis`) is fitted to the column points near it, refitted on its points
    up to 2.5 m where they suffice (nearer breast height: the axis sweeps and the taper curves), and the
-   stem reported at 1.3 m, flagged ``FROM_COLUMN``. The evidence it needs: a circular (small residual), opaque (few
-   points inside) surface seen in at least three layers (≥ 1.5 m of stem) with ≥ ``min_arc_fraction``
-   of the circle covered; shrubs, foliage and branches give none of these together.
+   stem reported at 1.3 m, flagged ``FROM_COLUMN``. The evidence it needs: a circular (small
+   residual), opaque (few points inside) surface seen in at least three layers (≥ 1.5 m of stem) with
+   ≥ ``min_arc_fraction`` of the circle covered; shrubs, foliage and branches give none of these together.
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ _CHAIN_AGREE = 0.25      # the cylinder's radius lies within this fraction (or 2
 _MEASURE_TOP_M = 2.5     # a column stem is measured on its points up to this height above ground when they
                          # span >= _MEASURE_SPAN_M: the axis sweeps and the taper curves, nearer 1.3 m is better
 _MEASURE_SPAN_M = 1.0
-_COLUMN_CELL_M = 0.01     # the column is thinned to its first point in each cell of this size (x, y, z)
+_COLUMN_CELL_M = 0.01    # the column is thinned to its first point in each cell of this size (x, y, z)
 _SAME_STEM_M = 0.05      # a column stem this close to another stem's surface (centres < r1 + r2 + this) is that stem
 
 
@@ -994,7 +994,7 @@ def _on_known_stems(pts: SlicePoints, rows: list[tuple], margin_m: float) -> NDA
         for i in range(a[0], b[0] + 1):
             for j in range(a[1], b[1] + 1):
                 lists.setdefault((i, j), []).append(s)
-    grid = np.full((shape[0], shape[1], max(len(v) for v in lists.values())), -1, dtype=np.int64)
+    grid = np.full((shape[0], shape[1], max(len(v) for v in lists.values())), -1, dtype=np.int32)
     for (i, j), v in lists.items():
         grid[i, j, :len(v)] = v
     ij = np.floor((pts.xyz_m[:, :2] - origin) / cell).astype(np.int64)
