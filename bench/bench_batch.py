@@ -19,7 +19,7 @@ from pathlib import Path
 
 from forestslam.batch import read_manifest, run_batch, trajectory_digest
 from forestslam.config import load_config
-from forestslam.correction import correct
+from forestslam.pipeline import correct
 
 
 def main() -> None:

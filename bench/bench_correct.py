@@ -71,8 +71,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from forestslam.config import load_config
-from forestslam.correction import correct
-from forestslam.pose import reproject_points
+from forestslam.pipeline import correct
+from forestslam.geometry.pose import reproject_points
 from forestslam.simulate import load_scene, save_survey, simulate_survey, stem_passes
 from forestslam.simulate.forest import stem_surface_residual_m
 

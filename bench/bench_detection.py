@@ -44,11 +44,11 @@ from scipy.spatial.distance import cdist
 from bench_correct import SCANNERS, match, scene_with_scanner  # bench/ is on sys.path when this runs
 from forestslam.config import Config
 from forestslam.frontend import run_frontend_points
-from forestslam.ground import extract_slice
+from forestslam.frontend.ground import extract_slice
 from forestslam.simulate import load_scene, simulate_survey
 from forestslam.simulate.scanner import STEM
-from forestslam import stems as stems_module
-from forestslam.stems import arc_fraction, fit_stems
+from forestslam.frontend import stems as stems_module
+from forestslam.frontend.stems import arc_fraction, fit_stems
 
 GATE_M = 0.25
 MIN_DBH_M, MIN_HITS, MIN_ARC = 0.10, 20, 0.30

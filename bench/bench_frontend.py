@@ -42,10 +42,10 @@ from scipy.spatial.distance import cdist
 
 from forestslam.config import Config, GroundConfig
 from forestslam.frontend import run_frontend, run_frontend_points
-from forestslam.ground import build_dtm
+from forestslam.frontend.ground import build_dtm
 from forestslam.simulate import load_scene, simulate_survey, stem_passes
 from forestslam.simulate.scanner import STEM
-from forestslam.stems import arc_fraction
+from forestslam.frontend.stems import arc_fraction
 
 MATCH_M = 0.5
 

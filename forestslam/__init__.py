@@ -12,10 +12,10 @@ The public API, one function per job:
 __version__ = "0.1.0"
 
 from .config import Config, load_config
-from .correction import CorrectionResult, correct
+from .pipeline import CorrectionResult, correct
 from .errors import ForestSlamError
 from .frontend import detect_stems
-from .pose import Trajectory
+from .geometry.pose import Trajectory
 from .report import AccuracyReport, accuracy_report
 
 __all__ = ["AccuracyReport", "Config", "CorrectionResult", "ForestSlamError", "Trajectory", "accuracy_report", "correct",

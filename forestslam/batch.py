@@ -1,6 +1,6 @@
 """Campaigns: correct many surveys as tasks on a Dask cluster, one output subfolder each.
 
-manifest → jobs (validated up front) → one :func:`forestslam.correction.correct` per job on a Dask
+manifest → jobs (validated up front) → one :func:`forestslam.pipeline.correct` per job on a Dask
 worker → one small :class:`BatchRow` back per job → :class:`BatchSummary`, written as
 ``batch_summary.csv`` and ``batch_summary.json``. A job that fails becomes a "failed" row; the others go on.
 
@@ -397,7 +397,7 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
 
 def run_job(job: BatchJob, out_dir: str, config: Config, overwrite: bool = False) -> BatchRow:
     """Correct one job into ``out_dir/NAME`` (runs on a worker); every error becomes the row's status."""
-    from .correction import correct
+    from .pipeline import correct
     from .outputs import OUTPUT_FILES
 
     t0 = time.perf_counter()

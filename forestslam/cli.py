@@ -186,11 +186,11 @@ def stems(
     import numpy as np
 
     from .config import load_config
-    from .frontend import detect_stems
+    from .frontend.run import detect_stems
     from .io.geojson import epsg_from_wkt, write_point_geojson
     from .io.las import read_las_info
     from .io.stems_table import write_stem_table
-    from .stems import QUALITY_FLAGS
+    from .frontend.stems import QUALITY_FLAGS
 
     cfg = load_config(config)
     info = read_las_info(cloud)
@@ -257,7 +257,7 @@ def correct(
     Example: forestslam correct survey.laz -t trajectory.csv -o corrected/ --control control_stems.csv
     """
     from .config import load_config
-    from .correction import correct as run_correction
+    from .pipeline import correct as run_correction
 
     cfg = load_config(config)
     created = not out.exists()

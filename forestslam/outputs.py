@@ -11,7 +11,7 @@ from .io.atomic import write_text
 from .io.jsonio import write_json
 from .io.stems_table import write_stem_table
 from .io.trajectory import write_trajectory
-from .pose import Trajectory
+from .geometry.pose import Trajectory
 from .reproject import reproject_cloud
 
 
@@ -45,9 +45,9 @@ def write_corrected_cloud(survey_path: str | Path, out_dir: Path, source: Trajec
 
 def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path,
                              double_stems):
-    """Every output of :func:`forestslam.correction.correct` but the cloud (:func:`write_corrected_cloud`,
+    """Every output of :func:`forestslam.pipeline.correct` but the cloud (:func:`write_corrected_cloud`,
     recorded in ``result.reprojection``); the report goes last. ``double_stems`` is the
-    :class:`~forestslam.report.passes.ReportData` measured on the refitted stems.
+    :class:`~forestslam.frontend.passes.ReportData` measured on the refitted stems.
 
     Besides the trajectory, stems and config: ``stems_input.csv`` (the stems of the uncorrected
     cloud) and ``report_data.npz`` (double stems' slice points before and after, a few hundred kB), so

@@ -7,7 +7,7 @@ from typing import Callable
 
 from .io.las import PointBlock, rewrite_xyz
 from .io.timebase import count_outside
-from .pose import CorrectionField, Points3, Times, Trajectory
+from .geometry.pose import CorrectionField, Points3, Times, Trajectory
 
 
 def reproject_block(xyz_m: Points3, gps_time_s: Times, correction: CorrectionField) -> tuple[Points3, int]:

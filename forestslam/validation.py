@@ -33,7 +33,7 @@ from .errors import InputFormatError
 from .io.las import LasInfo, PointScan, check_survey_header, read_las_info, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary
-from .pose import Trajectory
+from .geometry.pose import Trajectory
 
 __all__ = ["CheckedInputs", "validate_inputs"]
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from forestslam.association import AMBIGUOUS, INCONSISTENT, UNMATCHED, associate, consensus_shifts
+from forestslam.backend.association import AMBIGUOUS, INCONSISTENT, UNMATCHED, associate, consensus_shifts
 from forestslam.config import AssociationConfig
 
 

@@ -35,7 +35,7 @@ from forestslam.io.las import read_las_info, read_points, rewrite_xyz, write_poi
 from forestslam.io.timebase import ADJUSTED_STANDARD_OFFSET_S, SECONDS_PER_WEEK
 from forestslam.io.trajectory import write_trajectory
 from forestslam.outputs import OUTPUT_FILES
-from forestslam.pose import Trajectory
+from forestslam.geometry.pose import Trajectory
 from forestslam.validation import validate_inputs
 
 # --- surveys and builders ------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import pytest
 from forestslam.batch import (STATUS_FAILED, STATUS_NOTHING, STATUS_OK, BatchJob, BatchRow, BatchSummary,
                               ClusterError, read_manifest, run_batch, run_job, trajectory_digest)
 from forestslam.config import Config
-from forestslam.correction import correct
+from forestslam.pipeline import correct
 from forestslam.errors import InputFormatError, NothingToCorrectError, OutputError, TimeBaseError
 from forestslam.outputs import OUTPUT_FILES
 from forestslam.simulate import load_scene, save_survey, simulate_survey
@@ -108,7 +108,7 @@ def test_job_errors_become_rows(tmp_path, monkeypatch):
     for exc, status, code, message in cases:
         def fake(*args, exc=exc, **kwargs):
             raise exc
-        monkeypatch.setattr("forestslam.correction.correct", fake)
+        monkeypatch.setattr("forestslam.pipeline.correct", fake)
         row = run_job(job, str(tmp_path / "out"), Config())
         assert (row.status, row.exit_code, row.error) == (status, code, message)
         assert row.time_s >= 0 and (tmp_path / "out" / "j").is_dir()
@@ -120,7 +120,7 @@ def test_overwrite_removes_the_outputs_of_an_earlier_run(tmp_path, monkeypatch):
 
     def fail(*args, **kwargs):
         raise NothingToCorrectError("no stems")
-    monkeypatch.setattr("forestslam.correction.correct", fail)
+    monkeypatch.setattr("forestslam.pipeline.correct", fail)
     run_job(BatchJob("j", tmp_path / "a.laz", tmp_path / "t.csv"), str(tmp_path / "out"), Config(), overwrite=True)
     assert [p.name for p in sub.iterdir()] == ["notes.txt"]   # a failed job leaves no stale results
 

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forestslam.association import stack_passes
+from forestslam.backend.association import stack_passes
 from forestslam.config import AssociationConfig, ObservationConfig, SliceConfig, StemConfig
 from forestslam.errors import ConfigError
-from forestslam.graph import _circle_residuals
-from forestslam.ground import SlicePoints
-from forestslam.observations import _cut_long_pass, build_observations
+from forestslam.backend.graph import _circle_residuals
+from forestslam.frontend.ground import SlicePoints
+from forestslam.frontend.observations import _cut_long_pass, build_observations
 
 LEAN = np.array([0.06, -0.03])   # centre shift per metre of height (3.4°, 1.7°)
 TAPER = -0.008                   # radius change per metre of height

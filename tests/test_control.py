@@ -12,11 +12,11 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
-from forestslam.association import AMBIGUOUS_STEM, NO_CONSENSUS, NO_STEM, OTHER_SIZE, match_control_stems
+from forestslam.backend.association import AMBIGUOUS_STEM, NO_CONSENSUS, NO_STEM, OTHER_SIZE, match_control_stems
 from forestslam.cli import main
 from forestslam.config import Config, ControlConfig, GraphConfig
-from forestslam.correction import correct
-from forestslam.graph import ControlPriors, optimize
+from forestslam.pipeline import correct
+from forestslam.backend.graph import ControlPriors, optimize
 from forestslam.io.stems_table import read_reference_stems
 
 from test_graph import _synthetic_survey

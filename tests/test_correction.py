@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from forestslam.correction import correct
+from forestslam.pipeline import correct
 from forestslam.errors import NothingToCorrectError
 from forestslam.io.las import read_las_info, read_points
 from forestslam.outputs import OUTPUT_FILES
-from forestslam.pose import reproject_points
+from forestslam.geometry.pose import reproject_points
 from forestslam.simulate import load_scene, save_survey, simulate_survey, stem_passes
 from forestslam.simulate.forest import stem_surface_residual_m
 
@@ -98,8 +98,8 @@ def test_survey_without_revisits_is_refused(tmp_path):
 
 
 def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_reported_sigma():
-    from forestslam.correction import correction_verdict
-    from forestslam.pose import Trajectory
+    from forestslam.pipeline import correction_verdict
+    from forestslam.geometry.pose import Trajectory
 
     t = np.arange(0, 100, 0.005)
     xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
@@ -124,8 +124,8 @@ def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_report
 
 
 def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
-    from forestslam.correction import correction_verdict
-    from forestslam.pose import Trajectory
+    from forestslam.pipeline import correction_verdict
+    from forestslam.geometry.pose import Trajectory
 
     t = np.arange(0, 100, 0.005)
     xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
@@ -145,8 +145,8 @@ def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
 
 
 def test_verdict_warns_when_open_sky_holds_only_one_end_of_the_stand():
-    from forestslam.correction import correction_verdict
-    from forestslam.pose import Trajectory
+    from forestslam.pipeline import correction_verdict
+    from forestslam.geometry.pose import Trajectory
 
     t = np.arange(0, 100, 0.005)
     xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
@@ -171,7 +171,7 @@ def test_a_full_disk_is_found_before_the_long_stages(corrected, tmp_path, monkey
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10 << 30, 10 << 30, 1 << 20))
     started = []
-    monkeypatch.setattr("forestslam.frontend.run_frontend", lambda *a, **k: started.append(1))
+    monkeypatch.setattr("forestslam.frontend.run.run_frontend", lambda *a, **k: started.append(1))
     with pytest.raises(OutputError, match="MB free, but the outputs need about"):
         correct(root / "survey.laz", root / "trajectory.csv", out)
     assert not started and list(out.iterdir()) == []
@@ -198,7 +198,7 @@ def _fails(message):
 def test_work_beside_the_cloud_rewrite_returns_its_value_or_its_error():
     import os
 
-    from forestslam.correction import _beside
+    from forestslam.pipeline import _beside
 
     with _beside(os.getpid) as wait:
         pid, seconds = wait()
@@ -211,7 +211,7 @@ def test_work_beside_the_cloud_rewrite_returns_its_value_or_its_error():
 def test_work_beside_is_stopped_when_the_caller_fails_first():
     import time
 
-    from forestslam.correction import _beside
+    from forestslam.pipeline import _beside
 
     with pytest.raises(KeyboardInterrupt):
         with _beside(time.sleep, 30) as wait:

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from forestslam.config import GraphConfig
-from forestslam.graph import (StemConstraints, _centre_residuals, _circle_residuals,
+from forestslam.backend.graph import (StemConstraints, _centre_residuals, _circle_residuals,
                               motion_model, optimize, smooth_error_transition)
-from forestslam.pose import Trajectory, rotation_from_rpy_deg
+from forestslam.geometry.pose import Trajectory, rotation_from_rpy_deg
 
 
 def _pose(rpy_deg, t):
@@ -75,7 +75,7 @@ def test_centre_factor_jacobians_match_finite_differences():
 @pytest.mark.parametrize("h_s", [0.005, 1.0, 17.0])
 def test_smooth_error_process_is_stationary_with_unit_variance(h_s):
     """Φ P Φᵀ + Q = P with Var(u) = 1: the prior neither grows nor shrinks the error over time."""
-    from forestslam.graph import _stationary_covariance
+    from forestslam.backend.graph import _stationary_covariance
 
     P = _stationary_covariance(30.0)
     phi, Q = smooth_error_transition(h_s, 30.0)
@@ -191,7 +191,7 @@ def test_stand_placement_is_the_marginal_of_the_mean_pose_in_world_axes():
     """Four poses held only by their own priors: the mean's 1-σ is each pose's over √4, in world axes."""
     from gtsam.symbol_shorthand import X
 
-    from forestslam.graph import stand_placement
+    from forestslam.backend.graph import stand_placement
 
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     # Body x points north (heading 90°): a body-x sigma is a world-y sigma.

@@ -8,10 +8,10 @@ import doctest
 import numpy as np
 import pytest
 
-import forestslam.ground as ground_module
+import forestslam.frontend.ground as ground_module
 from forestslam.config import GroundConfig, config_from_dict
 from forestslam.errors import ConfigError
-from forestslam.ground import (
+from forestslam.frontend.ground import (
     DtmAccumulator,
     GroundModel,
     SlicePoints,

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from forestslam.errors import InputFormatError, OutputError
 from forestslam.io.trajectory import read_trajectory, trajectory_summary, write_trajectory
-from forestslam.pose import Trajectory
+from forestslam.geometry.pose import Trajectory
 
 WORLD_ORIGIN_M = np.array([385_000.0, 6_790_000.0, 100.0])
 

@@ -1,4 +1,4 @@
-"""Rotation conventions, interpolation and reprojection of forestslam.pose against known answers."""
+"""Rotation conventions, interpolation and reprojection of forestslam.geometry.pose against known answers."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
 from forestslam.errors import InputFormatError
-from forestslam.pose import (
+from forestslam.geometry.pose import (
     Trajectory,
     reproject_points,
     rotation_from_rpy_deg,
@@ -244,7 +244,7 @@ def _drifted_pair(t, drift_scale=1.0):
 def test_correction_field_matches_exact_reprojection():
     """Linear interpolation of the correction between 200 Hz samples agrees with composing the two
     interpolated poses to well below a micrometre, for decimetre drifts and tenths of a degree."""
-    from forestslam.pose import CorrectionField
+    from forestslam.geometry.pose import CorrectionField
 
     rng = np.random.default_rng(11)
     t = np.arange(0.0, 60.0, 0.005)
@@ -264,7 +264,7 @@ def test_correction_field_matches_exact_reprojection():
 def test_correction_field_does_not_depend_on_the_order_of_the_points():
     """Sorted times (the interval search starts from the previous point's) and shuffled ones (binary
     search) give the same bits; uneven sample spacing, the first and last sample included."""
-    from forestslam.pose import CorrectionField
+    from forestslam.geometry.pose import CorrectionField
 
     rng = np.random.default_rng(12)
     t = np.cumsum(rng.uniform(0.002, 0.008, 3000))
@@ -280,7 +280,7 @@ def test_correction_field_does_not_depend_on_the_order_of_the_points():
 
 
 def test_correction_field_leaves_points_outside_the_span_unchanged():
-    from forestslam.pose import CorrectionField
+    from forestslam.geometry.pose import CorrectionField
 
     t = np.arange(10.0, 20.0, 0.005)
     field = CorrectionField.between(*_drifted_pair(t))
@@ -293,7 +293,7 @@ def test_correction_field_leaves_points_outside_the_span_unchanged():
 
 def test_correction_field_tiny_rotations_use_the_series():
     """Corrections below 1e-4 rad take the series branch of Rodrigues' formula; still exact to 1e-9 m."""
-    from forestslam.pose import CorrectionField
+    from forestslam.geometry.pose import CorrectionField
 
     rng = np.random.default_rng(13)
     t = np.arange(0.0, 30.0, 0.005)
@@ -307,7 +307,7 @@ def test_correction_field_tiny_rotations_use_the_series():
 
 
 def test_correction_field_checks_shapes():
-    from forestslam.pose import CorrectionField
+    from forestslam.geometry.pose import CorrectionField
 
     t = np.arange(0.0, 1.0, 0.005)
     field = CorrectionField.between(*_drifted_pair(t))
@@ -318,7 +318,7 @@ def test_correction_field_checks_shapes():
 def test_a_correction_found_on_a_thinned_trajectory_carries_to_every_sample():
     """What the coarse round relies on: the correction of a 10 Hz copy, applied to the 200 Hz poses,
     gives the corrected 200 Hz poses (exactly at the kept samples, to well under a millimetre between)."""
-    from forestslam.pose import CorrectionField
+    from forestslam.geometry.pose import CorrectionField
 
     t = np.arange(0.0, 60.0, 0.005)
     sigma = np.column_stack([0.1 + 0.001 * t] * 3)

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from forestslam.errors import InputFormatError
 from forestslam.io.trajectory import REQUIRED_COLUMNS, read_trajectory
-from forestslam.pose import Trajectory
+from forestslam.geometry.pose import Trajectory
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 ORIGIN_M = np.array([385_000.0, 6_790_000.0, 100.0])

@@ -7,7 +7,7 @@ import pytest
 
 from forestslam.errors import OutputError
 from forestslam.io.las import read_las_info, read_points, write_points
-from forestslam.pose import Trajectory, reproject_points
+from forestslam.geometry.pose import Trajectory, reproject_points
 from forestslam.reproject import reproject_cloud
 
 ORIGIN_M = np.array([385_000.0, 6_790_000.0, 0.0])

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forestslam.correction import correct
+from forestslam.pipeline import correct
 from forestslam.io.las import read_las_info, read_points
 from forestslam.io.stems_table import read_reference_stems
 from forestslam.io.timebase import classify_time_values
 from forestslam.io.trajectory import read_trajectory
-from forestslam.pose import reproject_points
+from forestslam.geometry.pose import reproject_points
 from forestslam.simulate import RESIMULATED_FILES, ResimulationParams, resimulate, save_resimulated
 
 REAL = Path("/work/shared/data/real")

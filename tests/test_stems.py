@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import forestslam.stems as stems_module
+import forestslam.frontend.stems as stems_module
 from forestslam.config import SliceConfig, StemConfig, config_from_dict
 from forestslam.errors import ConfigError
-from forestslam.ground import GroundModel, SlicePoints
-from forestslam.stems import (
+from forestslam.frontend.ground import GroundModel, SlicePoints
+from forestslam.frontend.stems import (
     StemFits,
     arc_fraction,
     fit_circle,
@@ -305,7 +305,7 @@ def test_a_stem_hidden_at_breast_height_is_found_on_the_column(hidden_stem):
 
 
 def test_tapered_axis_fit_recovers_lean_and_taper(hidden_stem):
-    from forestslam.stems import fit_tapered_axis
+    from forestslam.frontend.stems import fit_tapered_axis
 
     p = hidden_stem
     c, r, tilt, taper = fit_tapered_axis(p[:, :2], p[:, 2] - 1.3, np.array([3.03, -1.98]), 0.1)

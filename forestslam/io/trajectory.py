@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InputFormatError, OutputError
-from ..pose import Trajectory, rotation_from_rpy_deg, rpy_deg_from_rotation
+from ..geometry.pose import Trajectory, rotation_from_rpy_deg, rpy_deg_from_rotation
 from .atomic import atomic_output
 
 REQUIRED_COLUMNS = ("time", "x", "y", "z", "roll", "pitch", "yaw")

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from ..io.stems_table import StemTable, check_stems_in_extent, read_reference_stems
-from ..pose import Trajectory
+from ..geometry.pose import Trajectory
 from .folder import RunFolder, read_run_folder, stem_columns_with_match, write_report_files
 from .metrics import (ReportParams, StemSetAccuracy, TrajectoryAccuracy, _clean, auto_arrow_scale, error_histograms,
                       inside_stand, stem_accuracy, thin_index, trajectory_accuracy)
-from .passes import CROP_HALF_M, pass_offset_summary
+from ..frontend.passes import CROP_HALF_M, pass_offset_summary
 
 logger = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ class AccuracyReport:
     before, after : stems of the input and of the corrected cloud against the reference (None
         without a reference; ``before`` also None when the folder lacks stems_input.csv).
     trajectory : correction magnitude and, with a truth, errors before and after.
-    double_stems : pass-to-pass offsets before/after (see :func:`forestslam.report.passes.pass_offset_summary`).
+    double_stems : pass-to-pass offsets before/after (see :func:`forestslam.frontend.passes.pass_offset_summary`).
     figures : figure name → PNG bytes.
     figure_numbers : the numbers each figure draws, JSON-ready.
     warnings : plain-words remarks (also in the report).

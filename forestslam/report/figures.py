@@ -15,7 +15,7 @@ import sys
 import numpy as np
 from numpy.typing import NDArray
 
-from .passes import ExampleStem
+from ..frontend.passes import ExampleStem
 
 F64 = NDArray[np.float64]
 

@@ -20,8 +20,8 @@ from ..io.geojson import write_point_geojson
 from ..io.jsonio import write_json
 from ..io.stems_table import StemTable, read_reference_stems, write_stem_table
 from ..io.trajectory import read_text, read_trajectory
-from ..pose import Trajectory
-from .passes import ReportData
+from ..geometry.pose import Trajectory
+from ..frontend.passes import ReportData
 
 REPORT_DATA = "report_data.npz"
 STEMS_BEFORE = "stems_input.csv"

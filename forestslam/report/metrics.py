@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import ConfigError, InputFormatError
-from ..pose import Trajectory
+from ..geometry.pose import Trajectory
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -468,7 +468,7 @@ def pose_differences(trajectory: Trajectory, reference: Trajectory) -> PoseDiffe
             "are both in the same time base (GPS week seconds or adjusted standard GPS time)?")
     t = trajectory.time_s[inside]
     xyz_ref, rot_ref = reference.interpolate(t)
-    from ..pose import rpy_deg_from_rotation
+    from ..geometry.pose import rpy_deg_from_rotation
 
     yaw = trajectory.rpy_deg[inside, 2]
     return PoseDifferences(t, trajectory.xyz_m[inside] - xyz_ref, wrap_deg(yaw - rpy_deg_from_rotation(rot_ref)[:, 2]))

@@ -16,7 +16,7 @@ from scipy.signal import lfilter
 from scipy.special import expit
 from scipy.ndimage import gaussian_filter
 
-from ..pose import Trajectory, rotation_from_rpy_deg
+from ..geometry.pose import Trajectory, rotation_from_rpy_deg
 from .forest import Stand
 from .scene import GnssSection, Scene
 

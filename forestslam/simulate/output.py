@@ -13,7 +13,7 @@ from ..io.las import write_points
 from ..io.stems_table import write_stem_table
 from ..io.timebase import adjusted_standard_to_week_seconds
 from ..io.trajectory import write_trajectory
-from ..pose import Trajectory
+from ..geometry.pose import Trajectory
 from .survey import SimulatedSurvey
 
 SURVEY_FILES = ("survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "scene.json")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ..pose import Trajectory
+from ..geometry.pose import Trajectory
 from .forest import Terrain, lane_y_m
 from .scene import Scene
 

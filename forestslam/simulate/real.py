@@ -49,7 +49,7 @@ from scipy.ndimage import gaussian_filter, minimum_filter
 
 from ..config import Config, _check_value, param
 from ..errors import ConfigError
-from ..pose import Trajectory, reproject_points
+from ..geometry.pose import Trajectory, reproject_points
 from .forest import Terrain
 from .gnss import navigation_with_degradation
 from .platform import _arc, _curvature, _line
@@ -175,7 +175,7 @@ def ground_from_cloud(xyz_m: Points3, smooth_m: float = 1.0) -> Terrain:
     around the stem bases, so most cells' lowest point is a branch metres up; the filter's plane windows
     bridge them. Outside the cloud the heights continue as the edge values (:meth:`Terrain.height`).
     """
-    from ..ground import DtmAccumulator
+    from ..frontend.ground import DtmAccumulator
 
     acc = DtmAccumulator()
     acc.add(xyz_m)
@@ -486,7 +486,7 @@ def reference_stems(true_xyz_m: Points3, origin_m: F64, config: Config | None = 
 
     Returns columns ``id, x, y, z, dbh, arc_fraction, rmse`` (local metres around ``origin_m``).
     """
-    from ..frontend import run_frontend_points
+    from ..frontend.run import run_frontend_points
 
     stems = run_frontend_points(true_xyz_m, None, config, origin_m=origin_m, observe=False).stems
     return {"id": np.array([f"R{i:04d}" for i in stems.id]), "x": np.asarray(stems.x_m), "y": np.asarray(stems.y_m),

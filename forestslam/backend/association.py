@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .config import AssociationConfig, ControlConfig
+from ..config import AssociationConfig, ControlConfig
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from .config import GroundConfig
+from ..config import GroundConfig
 
 __all__ = [
     "DtmAccumulator",

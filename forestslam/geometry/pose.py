@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from .errors import InputFormatError
+from ..errors import InputFormatError
 
 Times = NDArray[np.float64]  # (n,)  seconds
 Points3 = NDArray[np.float64]  # (n, 3) metres

@@ -3,14 +3,14 @@
 Two passes over the cloud, one chunk in memory at a time (a cloud larger than memory is fine), each
 decompressing only what it uses (x, y, z; then x, y, z and gps_time):
 
-1. ground candidates → first DTM (:class:`~forestslam.ground.DtmAccumulator`);
-2. DTM refinement with every ground point (:class:`~forestslam.ground.DtmRefiner`), and, in the same
+1. ground candidates → first DTM (:class:`~forestslam.frontend.ground.DtmAccumulator`);
+2. DTM refinement with every ground point (:class:`~forestslam.frontend.ground.DtmRefiner`), and, in the same
    pass, the breast-height slice and the correction slice (gathered a little wider than asked, since
    the refinement still moves the ground by centimetres; cut to the exact bands afterwards);
 
-then stems and DBH from the breast-height slice (:func:`~forestslam.stems.fit_stems`) and one
+then stems and DBH from the breast-height slice (:func:`~forestslam.frontend.stems.fit_stems`) and one
 observation per pass and band over each stem from the stem column (the correction slice)
-(:func:`~forestslam.observations.build_observations`).
+(:func:`~forestslam.frontend.observations.build_observations`).
 """
 
 from __future__ import annotations
@@ -23,11 +23,11 @@ from typing import Callable, Iterable, Iterator, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from .config import Config
-from .errors import InputFormatError
+from ..config import Config
+from ..errors import InputFormatError
 from .ground import DtmAccumulator, DtmRefiner, GroundModel, SlicePoints, extract_slice
 from .observations import Observations, build_observations
-from .pose import Trajectory
+from ..geometry.pose import Trajectory
 from .stems import StemFits, fit_stems, stem_surface_mask
 
 __all__ = ["FrontEnd", "detect_stems", "run_frontend", "run_frontend_points"]
@@ -112,7 +112,7 @@ def run_frontend(las_path: str | os.PathLike, config: Config | None = None, traj
     -------
     FrontEnd
     """
-    from .io.las import iter_point_chunks, read_las_info
+    from ..io.las import iter_point_chunks, read_las_info
 
     cfg = config if config is not None else Config()
     info = read_las_info(las_path)

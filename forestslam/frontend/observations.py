@@ -22,9 +22,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .config import ObservationConfig, StemConfig
+from ..config import ObservationConfig, StemConfig
 from .ground import SlicePoints
-from .pose import Trajectory
+from ..geometry.pose import Trajectory
 from .stems import (FEW_POINTS, HIGH_RMSE, PARTIAL_ARC, RADIUS_PRIOR, CircleFit, arc_fraction, cluster_xy,
                     fit_circle, fit_circle_geometric, stem_surface_mask)
 
@@ -57,7 +57,7 @@ class Observations:
     rmse_m : (n,) RMS distance of the inliers from the circle, metres.
     n_points : (n,) points of the observation; n_inliers : (n,) of them within the inlier threshold.
     tilt_xy : (n, 2) centre shift per metre of height (stem lean) fitted with the circle.
-    quality : (n,) uint8 bit flags as in :data:`forestslam.stems.QUALITY_FLAGS`.
+    quality : (n,) uint8 bit flags as in :data:`forestslam.frontend.stems.QUALITY_FLAGS`.
     band : (n,) int64 band of the stem column the observation was fitted in (row of ``bands_m``).
 
     Points (N rows, CSR)

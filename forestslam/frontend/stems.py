@@ -31,7 +31,7 @@ import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
-from .config import SliceConfig, StemConfig
+from ..config import SliceConfig, StemConfig
 from .ground import GroundModel, SlicePoints
 
 __all__ = [
@@ -726,7 +726,7 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
         e.g. from the same slice before a trajectory correction moved it: normals are local to a pass,
         and a pass moves rigidly.
     column : optional points of the taller stem, about 1.0–4.0 m above ground (with gps_time and
-        heights above ground, as :func:`~forestslam.ground.extract_slice` gives them). Where the
+        heights above ground, as :func:`~forestslam.frontend.ground.extract_slice` gives them). Where the
         column shows a stem that the breast-height slice did not give (too few points there, too
         short an arc, neighbours merged), the stem is fitted on the column with a leaning axis and a
         linear taper and reported at 1.3 m, flagged ``FROM_COLUMN`` (see the module's step 5); its

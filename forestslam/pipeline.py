@@ -19,15 +19,15 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .association import (CONTROL_STATUS, UNMATCHED as UNMATCHED_OBSERVATION, Association, associate, consensus_shifts,
+from .backend.association import (CONTROL_STATUS, UNMATCHED as UNMATCHED_OBSERVATION, Association, associate, consensus_shifts,
                           match_control_stems, stack_passes)
 from .config import Config, config_to_dict
 from .errors import NothingToCorrectError
-from .frontend import FrontEnd
-from .graph import LANDMARK_DIM, ControlPriors, GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
-from .observations import Observations
-from .pose import CorrectionField, Trajectory, inverse_transform_points
-from .stems import StemFits
+from .frontend.run import FrontEnd
+from .backend.graph import LANDMARK_DIM, ControlPriors, GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
+from .frontend.observations import Observations
+from .geometry.pose import CorrectionField, Trajectory, inverse_transform_points
+from .frontend.stems import StemFits
 
 if TYPE_CHECKING:
     from .io.stems_table import StemTable
@@ -440,7 +440,7 @@ def control_tie(fe: FrontEnd, trajectory: Trajectory, control: "StemTable", sigm
     ``sigma`` their horizontal 1-σ, from :func:`read_control_stems`).
 
     The stems are refitted at 1.3 m in the cloud as the current correction moves it, matched to the
-    control stems (:func:`forestslam.association.match_control_stems`), and each matched tree's landmark
+    control stems (:func:`forestslam.backend.association.match_control_stems`), and each matched tree's landmark
     (its circle 3-3.5 m up) is tied to the surveyed position carried up the tree's own lean: the
     landmark's centre minus the refitted 1.3 m centre, both in the corrected cloud, where the block's
     offset cancels.
@@ -549,7 +549,7 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
         world metres at 1.3 m, same CRS as the cloud): where they can be tied to stems of the corrected
         cloud one to one, they hold the stand's absolute position instead of the GNSS alone.
     """
-    from .frontend import run_frontend
+    from .frontend.run import run_frontend
     from .io.timebase import check_time_overlap
     from .validation import validate_inputs
 
@@ -714,7 +714,7 @@ def _stems_after(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Conf
 
 def _refit_and_measure(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config):
     """The refitted stems and the double stems measured on them (report data), from one moved slice."""
-    from .report.passes import report_data
+    from .frontend.passes import report_data
 
     field = CorrectionField.between(source, target)
     moved = _moved_dbh_slice(fe, field)
@@ -727,7 +727,7 @@ def _refit_and_measure(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg
 def _moved_dbh_slice(fe: FrontEnd, field: CorrectionField):
     """The front-end's DBH slice as the corrected cloud has it (points outside the span stay), or None
     when there is no slice with times."""
-    from .ground import SlicePoints
+    from .frontend.ground import SlicePoints
 
     sl = fe.dbh_slice
     if sl is None or len(sl) == 0 or sl.gps_time_s is None:
@@ -744,15 +744,15 @@ def _stems_near(fe: FrontEnd, field: CorrectionField, xy_m: F64, reach_m: float,
         return fe.stems
     dist, _ = cKDTree(xy_m).query(moved.xyz_m[:, :2], distance_upper_bound=reach_m, p=np.inf)
     near = np.isfinite(dist)
-    from .stems import fit_stems
+    from .frontend.stems import fit_stems
 
     mask = fe.dbh_surface_mask[near] if fe.dbh_surface_mask is not None else None
     return fit_stems(moved.subset(near), fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=mask)
 
 
 def _refit(fe: FrontEnd, moved, cfg: Config, field: CorrectionField | None = None) -> StemFits:
-    from .ground import SlicePoints
-    from .stems import fit_stems
+    from .frontend.ground import SlicePoints
+    from .frontend.stems import fit_stems
 
     if moved is None:
         return fe.stems

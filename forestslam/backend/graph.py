@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .config import GraphConfig
-from .errors import OptimizationError
-from .pose import Trajectory
+from ..config import GraphConfig
+from ..errors import OptimizationError
+from ..geometry.pose import Trajectory
 
 logger = logging.getLogger(__name__)
 
@@ -85,7 +85,7 @@ class ControlPriors:
     ``xy_m[i]`` (local metres) with 1-σ ``sigma_m[i]``, Huber-robust at ``huber_k`` σ.
 
     The target is the surveyed position at 1.3 m carried up the tree's own lean, as the corrected cloud
-    shows it (see :func:`forestslam.correction.control_tie`): the landmark's lean, fitted on a half-metre slice, is
+    shows it (see :func:`forestslam.pipeline.control_tie`): the landmark's lean, fitted on a half-metre slice, is
     too loose to carry a 1.3 m position two metres up.
     """
 
