@@ -408,12 +408,10 @@ def run_job(job: BatchJob, out_dir: str, config: Config, overwrite: bool = False
             for name in OUTPUT_FILES:
                 (sub / name).unlink(missing_ok=True)
         result = correct(job.survey, job.trajectory, sub, config, control_path=job.control)
-        rep = result.report()
-        assoc = rep["rounds"][-1]["association"] if rep["rounds"] else {}
-        h = rep["correction"]["horizontal_m"]
-        return BatchRow(job.name, STATUS_OK, 0, time.perf_counter() - t0, stems=len(result.stems),
-                        landmarks=assoc.get("landmarks"), observations_used=assoc.get("used"),
-                        correction_mean_m=h["mean"], correction_max_m=h["max"], out_dir=str(sub),
+        s = result.summary()
+        return BatchRow(job.name, STATUS_OK, 0, time.perf_counter() - t0, stems=s.stems,
+                        landmarks=s.landmarks, observations_used=s.observations_used,
+                        correction_mean_m=s.correction_mean_m, correction_max_m=s.correction_max_m, out_dir=str(sub),
                         trajectory_sha256=trajectory_digest(result.corrected_trajectory))
     except Exception as exc:  # noqa: BLE001 - one survey's failure, of any kind, must not stop the batch
         logger.debug("job %s failed", job.name, exc_info=True)

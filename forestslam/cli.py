@@ -277,22 +277,8 @@ def correct(
         raise
     finally:
         progress.close()
-    rep = result.report()
-    last = rep["rounds"][-1]
-    c = rep["correction"]["horizontal_m"]
-    typer.echo(f"{survey.name}: {rep['survey']['points']:,} points, {rep['observations']['total']} stem observations, "
-               f"{last['association']['landmarks']} stems seen on 2+ passes "
-               f"({last['association']['used']} observations used, {last['association']['ambiguous']} ambiguous)")
-    typer.echo(f"  {len(rep['rounds'])} rounds; graph {last['graph']['poses']:,} poses, {last['graph']['factors']:,} "
-               f"factors, error {rep['rounds'][0]['graph']['initial_error']:.4g} -> {last['graph']['final_error']:.4g}; "
-               f"{100 * rep['constrained_fraction']:.0f} % of the survey constrained by stems")
-    for line in rep.get("verdict", {}).get("summary", [])[1:]:
-        typer.echo(f"  {line}")
-    if rep.get("control"):
-        typer.echo(f"  {rep['control']['summary']}")
-    typer.echo(f"  horizontal correction: mean {c['mean']:.3f} m, max {c['max']:.3f} m; "
-               f"{rep['stems_detected']} stems in the corrected cloud")
-    typer.echo(f"  done in {rep['timings_s']['total']:.1f} s -> {out}")
+    for line in result.summary().lines(survey.name, out):
+        typer.echo(line)
     if reference is not None or truth_trajectory is not None:
         from .report import accuracy_report
 

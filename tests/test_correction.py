@@ -98,7 +98,7 @@ def test_survey_without_revisits_is_refused(tmp_path):
 
 
 def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_reported_sigma():
-    from forestslam.pipeline import correction_verdict
+    from forestslam.backend.verdict import correction_verdict
     from forestslam.geometry.pose import Trajectory
 
     t = np.arange(0, 100, 0.005)
@@ -124,7 +124,7 @@ def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_report
 
 
 def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
-    from forestslam.pipeline import correction_verdict
+    from forestslam.backend.verdict import correction_verdict
     from forestslam.geometry.pose import Trajectory
 
     t = np.arange(0, 100, 0.005)
@@ -145,7 +145,7 @@ def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
 
 
 def test_verdict_warns_when_open_sky_holds_only_one_end_of_the_stand():
-    from forestslam.pipeline import correction_verdict
+    from forestslam.backend.verdict import correction_verdict
     from forestslam.geometry.pose import Trajectory
 
     t = np.arange(0, 100, 0.005)
