@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from forestslam.backend.association import stack_passes
+from forestslam.backend.landmarks import circle_residuals
 from forestslam.config import AssociationConfig, ObservationConfig, SliceConfig, StemConfig
 from forestslam.errors import ConfigError
-from forestslam.backend.graph import _circle_residuals
 from forestslam.frontend.ground import SlicePoints
 from forestslam.frontend.observations import _cut_long_pass, build_observations
 
@@ -96,12 +96,12 @@ def test_landmark_with_lean_and_taper_fits_every_band_exactly():
     xyz_exact[:, :2] = c + r[:, None] * np.column_stack([np.cos(a), np.sin(a)])
     z_ref = 2.5   # the landmark's reference height
     lm = np.array([*(BASE + 1.5 * LEAN), R_BASE + 1.5 * TAPER, *LEAN, TAPER])
-    e, _, _ = _circle_residuals(np.eye(3), np.zeros(3), lm, h - z_ref, xyz_exact, False)
+    e, _, _ = circle_residuals(np.eye(3), np.zeros(3), lm, h - z_ref, xyz_exact, False)
     assert np.abs(e).max() < 1e-12
     # Without the taper term the top and bottom bands miss by the taper over 1.5 m.
     flat = lm.copy()
     flat[5] = 0.0
-    e, _, _ = _circle_residuals(np.eye(3), np.zeros(3), flat, h - z_ref, xyz_exact, False)
+    e, _, _ = circle_residuals(np.eye(3), np.zeros(3), flat, h - z_ref, xyz_exact, False)
     assert np.abs(e).max() == pytest.approx(1.5 * abs(TAPER), rel=0.02)
 
 

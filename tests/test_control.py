@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
+from test_graph import _synthetic_survey
 
 from forestslam.backend.association import AMBIGUOUS_STEM, NO_CONSENSUS, NO_STEM, OTHER_SIZE, match_control_stems
+from forestslam.backend.graph import optimize
+from forestslam.backend.landmarks import ControlPriors
 from forestslam.cli import main
 from forestslam.config import Config, ControlConfig, GraphConfig
-from forestslam.pipeline import correct
-from forestslam.backend.graph import ControlPriors, optimize
 from forestslam.io.stems_table import read_reference_stems
-
-from test_graph import _synthetic_survey
+from forestslam.pipeline import correct
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_clouds" / "boreal_sample"
 CONTROL_IDS = ("T00008", "T00012", "T00027", "T00045")  # spread over the sample plot, DBH >= 15 cm

@@ -8,9 +8,10 @@ import gtsam
 import numpy as np
 import pytest
 
+from forestslam.backend.gnss_error import motion_model, smooth_error_transition
+from forestslam.backend.graph import optimize
+from forestslam.backend.landmarks import StemConstraints, centre_residuals, circle_residuals
 from forestslam.config import GraphConfig
-from forestslam.backend.graph import (StemConstraints, _centre_residuals, _circle_residuals,
-                              motion_model, optimize, smooth_error_transition)
 from forestslam.geometry.pose import Trajectory, rotation_from_rpy_deg
 
 
@@ -26,22 +27,22 @@ def test_circle_factor_jacobians_match_finite_differences(lean_taper):
     p_body = rng.normal([2.0, 3.0, 1.2], 0.5, (25, 3))
     dz = rng.uniform(-0.3, 0.3, 25)   # heights above the landmark's reference, fixed from the input
     R, t = pose.rotation().matrix(), pose.translation()
-    e0, J_pose, J_lm = _circle_residuals(R, t, landmark, dz, p_body, True)
+    e0, J_pose, J_lm = circle_residuals(R, t, landmark, dz, p_body, True)
     h = 1e-6
     num_pose = np.empty_like(J_pose)
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
         pp, pm = pose.retract(d), pose.retract(-d)
-        ep = _circle_residuals(pp.rotation().matrix(), pp.translation(), landmark, dz, p_body, False)[0]
-        em = _circle_residuals(pm.rotation().matrix(), pm.translation(), landmark, dz, p_body, False)[0]
+        ep = circle_residuals(pp.rotation().matrix(), pp.translation(), landmark, dz, p_body, False)[0]
+        em = circle_residuals(pm.rotation().matrix(), pm.translation(), landmark, dz, p_body, False)[0]
         num_pose[:, k] = (ep - em) / (2 * h)
     num_lm = np.empty_like(J_lm)
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
-        num_lm[:, k] = (_circle_residuals(R, t, landmark + d, dz, p_body, False)[0]
-                        - _circle_residuals(R, t, landmark - d, dz, p_body, False)[0]) / (2 * h)
+        num_lm[:, k] = (circle_residuals(R, t, landmark + d, dz, p_body, False)[0]
+                        - circle_residuals(R, t, landmark - d, dz, p_body, False)[0]) / (2 * h)
     np.testing.assert_allclose(J_pose, num_pose, atol=1e-7)
     np.testing.assert_allclose(J_lm, num_lm, atol=1e-7)
 
@@ -53,31 +54,31 @@ def test_centre_factor_jacobians_match_finite_differences():
     t = np.array([p.translation() for p in poses])
     lm = np.column_stack([rng.normal(0, 50, (4, 2)), np.full(4, 0.12), rng.normal(0, 0.05, (4, 2)), np.full(4, -0.01)])
     c_body, dz = rng.normal(0, 5, (4, 3)), rng.uniform(-0.5, 0.5, 4)
-    e0, J_pose, J_lm = _centre_residuals(R, t, lm, dz, c_body)
+    e0, J_pose, J_lm = centre_residuals(R, t, lm, dz, c_body)
     h = 1e-6
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
         pp = [p.retract(d) for p in poses]
         pm = [p.retract(-d) for p in poses]
-        ep = _centre_residuals(np.array([p.rotation().matrix() for p in pp]), np.array([p.translation() for p in pp]),
+        ep = centre_residuals(np.array([p.rotation().matrix() for p in pp]), np.array([p.translation() for p in pp]),
                                lm, dz, c_body)[0]
-        em = _centre_residuals(np.array([p.rotation().matrix() for p in pm]), np.array([p.translation() for p in pm]),
+        em = centre_residuals(np.array([p.rotation().matrix() for p in pm]), np.array([p.translation() for p in pm]),
                                lm, dz, c_body)[0]
         np.testing.assert_allclose(J_pose[:, :, k], (ep - em) / (2 * h), atol=1e-6)
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
-        num = (_centre_residuals(R, t, lm + d, dz, c_body)[0] - _centre_residuals(R, t, lm - d, dz, c_body)[0]) / (2 * h)
+        num = (centre_residuals(R, t, lm + d, dz, c_body)[0] - centre_residuals(R, t, lm - d, dz, c_body)[0]) / (2 * h)
         np.testing.assert_allclose(J_lm[:, :, k], num, atol=1e-7)
 
 
 @pytest.mark.parametrize("h_s", [0.005, 1.0, 17.0])
 def test_smooth_error_process_is_stationary_with_unit_variance(h_s):
     """Φ P Φᵀ + Q = P with Var(u) = 1: the prior neither grows nor shrinks the error over time."""
-    from forestslam.backend.graph import _stationary_covariance
+    from forestslam.backend.gnss_error import stationary_covariance
 
-    P = _stationary_covariance(30.0)
+    P = stationary_covariance(30.0)
     phi, Q = smooth_error_transition(h_s, 30.0)
     assert P[0, 0] == pytest.approx(1.0)
     np.testing.assert_allclose(phi @ P @ phi.T + Q, P, rtol=1e-8, atol=1e-12)

@@ -13,8 +13,9 @@ from scipy.spatial import cKDTree
 from ..config import Config
 from ..frontend.stems import StemFits
 from ..geometry.pose import CorrectionField, Trajectory
-from .association import CONTROL_STATUS, UNMATCHED as UNMATCHED_OBSERVATION, match_control_stems
-from .graph import ControlPriors
+from .association import CONTROL_STATUS, match_control_stems
+from .association import UNMATCHED as UNMATCHED_OBSERVATION
+from .landmarks import ControlPriors
 from .rounds import AttachedObservations, ControlTie, world_centres
 
 if TYPE_CHECKING:

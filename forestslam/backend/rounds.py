@@ -17,7 +17,9 @@ from ..errors import NothingToCorrectError
 from ..frontend.observations import Observations
 from ..geometry.pose import CorrectionField, Trajectory, inverse_transform_points
 from .association import Association, associate, consensus_shifts, stack_passes
-from .graph import LANDMARK_DIM, ControlPriors, GraphResult, MotionModel, StemConstraints, gtsam_poses, optimize
+from .gnss_error import MotionModel
+from .graph import GraphResult, gtsam_poses, optimize
+from .landmarks import LANDMARK_DIM, ControlPriors, StemConstraints
 from .verdict import correction_verdict, horizontal_sigma
 
 logger = logging.getLogger(__name__)
