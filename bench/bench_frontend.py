@@ -40,9 +40,9 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
-from forestslam.config import Config, GroundConfig
+from forestslam.config import Config
 from forestslam.frontend import run_frontend, run_frontend_points
-from forestslam.frontend.ground import build_dtm
+from forestslam.frontend.ground import DtmAccumulator
 from forestslam.simulate import load_scene, simulate_survey, stem_passes
 from forestslam.simulate.scanner import STEM
 from forestslam.frontend.stems import arc_fraction
@@ -201,7 +201,9 @@ def bench_scene(name: str, seed: int, duration_s: float, cfg: Config, dendro: st
     t0 = time.perf_counter()
     fe = run_frontend_points(xyz_true, t, cfg, trajectory=survey.truth, origin_m=survey.origin_m, observe=False)
     truth_s = time.perf_counter() - t0
-    one_pass = build_dtm(iter([xyz_true]), GroundConfig(**{**cfg.ground.__dict__, "refine_band_m": 0.0}))
+    first_pass = DtmAccumulator(cfg.ground)  # the front-end's first pass alone: ground candidates, no refinement
+    first_pass.add(xyz_true)
+    one_pass = first_pass.finish()
     elig, _ = eligible_stems(survey, xyz_true, cfg.stems.arc_bin_deg)
     row = {"scene": name, "points": len(t), "simulate_s": sim_s, "truth_frontend_s": truth_s,
            "dtm": dtm_scores(fe.ground, survey), "dtm_one_pass": dtm_scores(one_pass, survey),

@@ -13,10 +13,9 @@ from forestslam.config import GroundConfig, config_from_dict
 from forestslam.errors import ConfigError
 from forestslam.frontend.ground import (
     DtmAccumulator,
+    DtmRefiner,
     GroundModel,
     SlicePoints,
-    build_dtm,
-    classify_ground,
     extract_slice,
 )
 
@@ -69,6 +68,22 @@ def test_doctests():
     assert doctest.testmod(ground_module).failed == 0
 
 
+def build_dtm(chunks, cfg):
+    """The front-end's two streamed passes over the chunks (a list, or a function returning a fresh
+    iterator): ground candidates, then the refinement with every ground point."""
+    fresh = chunks if callable(chunks) else (lambda: chunks)
+    acc = DtmAccumulator(cfg)
+    for xyz in fresh():
+        acc.add(xyz)
+    model = acc.finish()
+    if cfg.refine_band_m <= 0:
+        return model
+    refiner = DtmRefiner(model, cfg)
+    for xyz in fresh():
+        refiner.add(xyz)
+    return refiner.finish()
+
+
 @pytest.fixture(scope="module")
 def slope():
     return cluttered_slope()
@@ -117,9 +132,7 @@ def test_streaming_dtm_equals_one_shot(slope):
     np.testing.assert_array_equal(acc_a.finish().heights_m, acc_b.finish().heights_m)
 
 
-def test_two_pass_dtm_refuses_a_one_shot_iterator(slope):
-    with pytest.raises(TypeError, match="two passes"):
-        build_dtm(iter([slope[0]]), GroundConfig())
+def test_a_dtm_from_no_points_is_refused():
     with pytest.raises(ValueError, match="no points"):
         DtmAccumulator().finish()
 
@@ -135,14 +148,6 @@ def test_height_at_is_bilinear_between_nodes_and_clamped_outside():
     np.testing.assert_allclose(m.height_above_ground(xyz), [5.0])
     with pytest.raises(ValueError, match="finite"):
         GroundModel(0.0, 0.0, 1.0, np.array([[np.nan]]), np.ones((1, 1), bool))
-
-
-def test_ground_classification_keeps_ground_and_drops_clutter(slope, model):
-    xyz, label = slope
-    is_ground = classify_ground(xyz, model)
-    assert is_ground[label == 1].mean() > 0.99
-    assert is_ground[label == 2].mean() < 0.05  # stem points within 15 cm of the ground only
-    assert is_ground[label == 5].mean() < 0.01
 
 
 def test_extract_slice_selects_the_band_and_keeps_source_indices(slope, model):

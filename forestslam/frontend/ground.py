@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Iterable
 
 import numba as nb
 import numpy as np
@@ -43,8 +43,6 @@ __all__ = [
     "DtmRefiner",
     "GroundModel",
     "SlicePoints",
-    "build_dtm",
-    "classify_ground",
     "extract_slice",
 ]
 
@@ -395,44 +393,6 @@ def _planes_from_moments(sums: NDArray[np.float64], cell: float, half_cells: int
     return np.where(ok, mz - b * mx - c * my, np.nan)
 
 
-def build_dtm(xyz_chunks: Iterable[Points3] | Callable[[], Iterable[Points3]],
-              cfg: GroundConfig | None = None) -> GroundModel:
-    """A DTM from (n, 3) local point chunks, streamed: one chunk in memory at a time.
-
-    Two passes over the chunks: ground candidates (:class:`DtmAccumulator`), then the refinement
-    with every ground point (:class:`DtmRefiner`, skipped when ``cfg.refine_band_m`` is 0).
-
-    Parameters
-    ----------
-    xyz_chunks : a re-iterable collection of (n_k, 3) float64 arrays in local metres (a list), or a
-        function returning a fresh iterator of them, e.g.
-        ``lambda: (b.xyz_m for b in iter_point_chunks(path, 2_000_000))``. A one-shot iterator is
-        accepted only without refinement.
-    cfg : ground parameters; defaults when None.
-
-    Returns
-    -------
-    GroundModel
-        Nodes every ``cfg.cell_m`` over the points' extent.
-    """
-    cfg = cfg if cfg is not None else GroundConfig()
-    fresh = xyz_chunks if callable(xyz_chunks) else (lambda: xyz_chunks)
-    first = fresh()
-    if cfg.refine_band_m > 0 and not callable(xyz_chunks) and iter(first) is first:
-        raise TypeError("build_dtm makes two passes over the chunks: pass a list, or a function that "
-                        "returns a fresh iterator of chunks (or set ground.refine_band_m = 0)")
-    acc = DtmAccumulator(cfg)
-    for xyz in first:
-        acc.add(xyz)
-    model = acc.finish()
-    if cfg.refine_band_m <= 0:
-        return model
-    refiner = DtmRefiner(model, cfg)
-    for xyz in fresh():
-        refiner.add(xyz)
-    return refiner.finish()
-
-
 # --- the robust surface -------------------------------------------------------------------------
 
 
@@ -579,12 +539,6 @@ def _ground_weights(residual_m: Grid, has: NDArray[np.bool_], tol_m: float) -> G
     with np.errstate(invalid="ignore"):
         ok = has & (residual_m <= tol_m) & (residual_m >= -_BELOW_FACTOR * tol_m)
     return ok.astype(np.float64)
-
-
-def classify_ground(xyz_m: Points3, model: GroundModel, cfg: GroundConfig | None = None) -> NDArray[np.bool_]:
-    """(n,) True for points within ``cfg.point_tolerance_m`` of the terrain (above or below)."""
-    cfg = cfg if cfg is not None else GroundConfig()
-    return np.abs(model.height_above_ground(xyz_m)) <= cfg.point_tolerance_m
 
 
 # --- height slices ------------------------------------------------------------------------------
