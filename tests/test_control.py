@@ -14,7 +14,7 @@ from scipy.spatial.distance import cdist
 from test_graph import _synthetic_survey
 
 from forestslam.backend.association import AMBIGUOUS_STEM, NO_CONSENSUS, NO_STEM, OTHER_SIZE, match_control_stems
-from forestslam.backend.graph import optimize
+from forestslam.backend.graph import gtsam_poses, optimize
 from forestslam.backend.landmarks import ControlPriors
 from forestslam.cli import main
 from forestslam.config import Config, ControlConfig, GraphConfig
@@ -93,9 +93,9 @@ def test_ties_to_surveyed_stems_remove_the_offset_the_stems_cannot_see():
     cfg = GraphConfig()
 
     def solve(c):
-        result, poses = optimize(nav, c, cfg, kernel_m=0.5, coarse=True)
+        result = optimize(nav, c, cfg, kernel_m=0.5, coarse=True)
         for kernel in (0.2, 0.05):
-            result, poses = optimize(nav, c, cfg, poses, result.landmarks, kernel_m=kernel)
+            result = optimize(nav, c, cfg, gtsam_poses(result.trajectory), result.landmarks, kernel_m=kernel)
         err = result.trajectory.xyz_m[c.node, :2] - truth.xyz_m[c.node, :2]
         return result, np.hypot(*err.mean(axis=0))
 

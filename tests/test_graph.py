@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from forestslam.backend.gnss_error import motion_model, smooth_error_transition
-from forestslam.backend.graph import optimize
+from forestslam.backend.graph import gtsam_poses, optimize
 from forestslam.backend.landmarks import StemConstraints, centre_residuals, circle_residuals
 from forestslam.config import GraphConfig
 from forestslam.geometry.pose import Trajectory, rotation_from_rpy_deg
@@ -153,9 +153,9 @@ def test_small_graph_recovers_injected_drift(gnss_error_model):
     truth, nav, constraints, stems, radius = _synthetic_survey(rng)
     cfg = dataclasses.replace(GraphConfig(), gnss_error_model=gnss_error_model)
     # Coarse round on the observations' circle centres (passes 0.7 m apart), then circularity rounds.
-    result, poses = optimize(nav, constraints, cfg, kernel_m=0.5, coarse=True)
+    result = optimize(nav, constraints, cfg, kernel_m=0.5, coarse=True)
     for kernel in (0.2, 0.05):
-        result, poses = optimize(nav, constraints, cfg, poses, result.landmarks, kernel_m=kernel)
+        result = optimize(nav, constraints, cfg, gtsam_poses(result.trajectory), result.landmarks, kernel_m=kernel)
     nodes = constraints.node
     before = nav.xyz_m[nodes, :2] - truth.xyz_m[nodes, :2]
     after = result.trajectory.xyz_m[nodes, :2] - truth.xyz_m[nodes, :2]

@@ -190,7 +190,7 @@ def _pose_arrays(gtsam, values) -> tuple[F64, F64]:
 def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphConfig,
              initial_poses=None, initial_landmarks: F64 | None = None,
              kernel_m: float | None = None, coarse: bool = False,
-             placement_nodes: I64 | None = None) -> tuple[GraphResult, list]:
+             placement_nodes: I64 | None = None) -> GraphResult:
     """Build the graph and solve it: the poses and landmarks that make every stem one circle.
 
     An outer loop of iteratively reweighted least squares: the stem terms (nonlinear and robust) are
@@ -211,7 +211,7 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
     Returns the result and the optimised gtsam poses (for warm starts).
     """
     import gtsam
-    from gtsam.symbol_shorthand import L, X
+    from gtsam.symbol_shorthand import L
 
     t0 = time.perf_counter()
     base, values, motion, transitions = build_graph(trajectory, constraints, cfg, initial_poses, initial_landmarks)
@@ -287,7 +287,6 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
     placement = (_run_with_big_stack(lambda: stand_placement(gtsam, graph, values, placement_nodes))
                  if placement_nodes is not None and len(placement_nodes) else None)
     n = len(trajectory)
-    poses = [values.atPose3(X(i)) for i in range(n)]
     from scipy.spatial.transform import Rotation
 
     quat = Rotation.from_matrix(R_all).as_quat()
@@ -305,7 +304,7 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
         stats["stand_placement"] = placement
     logger.info("graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
                 n, stats["factors"], initial_error, final_error, outer, inner, t_solve)
-    return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats), poses
+    return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats)
 
 
 __all__ = ["GraphResult", "build_graph", "gtsam_poses", "optimize", "stand_placement"]

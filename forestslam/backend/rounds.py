@@ -178,7 +178,7 @@ def _solve_round(ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float
     if ctx.thin_chain is not None:
         assert ctx.att_thin is not None
         thin_now = current.thinned(ctx.rate_hz)  # the same samples as thin_chain
-        thinned, _ = optimize(ctx.thin_chain, _constraints(ctx.att_thin, landmark, world_centres(ctx.att_thin, thin_now)),
+        thinned = optimize(ctx.thin_chain, _constraints(ctx.att_thin, landmark, world_centres(ctx.att_thin, thin_now)),
                               cfg.graph, initial_poses=gtsam_poses(thin_now) if warm else None, kernel_m=kernel,
                               coarse=coarse, placement_nodes=_stand_nodes(ctx.thin_chain, ctx.obs, landmark) if last else None)
         current = CorrectionField.between(ctx.thin_chain, thinned.trajectory).apply_to_trajectory(trajectory)
@@ -187,7 +187,7 @@ def _solve_round(ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float
     priors, control = None, None
     if last and ctx.tie is not None and thinned is not None:
         priors, control, landmark = ctx.tie(current, thinned.landmarks, att, landmark)
-    result, _ = optimize(trajectory, _constraints(att, landmark, world_centres(att, current), priors), cfg.graph,
+    result = optimize(trajectory, _constraints(att, landmark, world_centres(att, current), priors), cfg.graph,
                          initial_poses=gtsam_poses(current) if warm else None, kernel_m=kernel, coarse=coarse,
                          placement_nodes=_stand_nodes(trajectory, ctx.obs, landmark) if last and thinned is None else None)
     current = result.trajectory
@@ -195,7 +195,7 @@ def _solve_round(ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float
         # No thinned chain: tie the solved stand, then solve every sample once more with the ties.
         priors, control, landmark = ctx.tie(current, result.landmarks, att, landmark)
         if priors is not None:
-            result, _ = optimize(trajectory, _constraints(att, landmark, world_centres(att, current), priors), cfg.graph,
+            result = optimize(trajectory, _constraints(att, landmark, world_centres(att, current), priors), cfg.graph,
                                  initial_poses=gtsam_poses(current), kernel_m=kernel)
             current = result.trajectory
     if priors is not None and control is not None:
