@@ -7,13 +7,13 @@ from pathlib import Path
 from typing import Callable
 
 from .config import config_to_toml
+from .geometry.pose import Trajectory
 from .io.atomic import write_text
 from .io.jsonio import write_json
+from .io.npz import write_npz
 from .io.stems_table import write_stem_table
 from .io.trajectory import write_trajectory
-from .geometry.pose import Trajectory
 from .reproject import reproject_cloud
-
 
 OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "stems.csv", "stems_input.csv", "report_data.npz",
                 "report.json", "config.toml")
@@ -53,8 +53,6 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     cloud) and ``report_data.npz`` (double stems' slice points before and after, a few hundred kB), so
     ``forestslam report`` can measure the run against a reference from this folder and the inputs alone.
     """
-    from .report.folder import write_report_data
-
     inputs = (Path(survey_path), Path(trajectory_path))
     paths = {name: out_dir / name for name in OUTPUT_FILES}
     # The corrected trajectory keeps the input's timestamps (undo the configured time offset).
@@ -66,7 +64,7 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     fe = result.frontend
     write_stem_table(paths["stems_input.csv"], fe.stems.columns(), origin_m=fe.stems.origin_m, protect=inputs)
     # Double stems before and after: the slice points are gone once this run ends, so keep a few.
-    write_report_data(paths["report_data.npz"], double_stems, protect=inputs)
+    write_npz(paths["report_data.npz"], double_stems.to_arrays(), protect=inputs)
     write_text(paths["config.toml"], config_to_toml(result.config), protect=inputs)
     result = dataclasses.replace(result, outputs={k: str(v) for k, v in paths.items()})
     write_json(paths["report.json"], {**result.report(), "inputs": _inputs_record(*inputs)})

@@ -5,7 +5,6 @@ Every file is written complete or not at all (``forestslam.io.atomic``); ``repor
 
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,13 +14,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputFormatError
-from ..io.atomic import atomic_output, write_text
+from ..frontend.passes import ReportData
+from ..geometry.pose import Trajectory
+from ..io.atomic import write_text
 from ..io.geojson import write_point_geojson
 from ..io.jsonio import write_json
 from ..io.stems_table import StemTable, read_reference_stems, write_stem_table
 from ..io.trajectory import read_text, read_trajectory
-from ..geometry.pose import Trajectory
-from ..frontend.passes import ReportData
 
 REPORT_DATA = "report_data.npz"
 STEMS_BEFORE = "stems_input.csv"
@@ -128,16 +127,6 @@ def read_run_folder(out_dir: str | Path, trajectory: str | Path | None = None) -
         missing.append(REPORT_DATA)
     return RunFolder(folder, report, origin, stems_after, stems_before, input_traj, corrected, Path(trajectory),
                      data, tuple(missing))
-
-
-def write_report_data(path: str | Path, data: ReportData, *, protect: tuple[str | Path, ...] = ()) -> Path:
-    """Write :class:`ReportData` as a compressed ``.npz``, atomically."""
-    path = Path(path)
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **data.to_arrays())
-    with atomic_output(path, protect=protect) as tmp:
-        tmp.write_bytes(buffer.getvalue())
-    return path
 
 
 def stem_columns_with_match(table: StemTable, match_columns: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
