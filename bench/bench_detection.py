@@ -47,13 +47,13 @@ from forestslam.frontend import run_frontend_points
 from forestslam.frontend.ground import extract_slice
 from forestslam.simulate import load_scene, simulate_survey
 from forestslam.simulate.scanner import STEM
-from forestslam.frontend import stems as stems_module
-from forestslam.frontend.stems import arc_fraction, fit_stems
+from forestslam.frontend.quality import FROM_COLUMN
+from forestslam.frontend.stems import fit_stems
+from forestslam.geometry.circles import arc_fraction
 
 GATE_M = 0.25
 MIN_DBH_M, MIN_HITS, MIN_ARC = 0.10, 20, 0.30
 COLUMN_M = (1.0, 4.0)
-FROM_COLUMN = getattr(stems_module, "FROM_COLUMN", 0)
 
 
 def prepare(name: str, seed: int, scanner: str, duration_s: float | None, cfg: Config, cache: Path | None) -> dict:
@@ -101,7 +101,7 @@ def score(stems, data: dict) -> dict:
     r, c = match(stems.xy_m, ref_xy, gate=GATE_M)
     me = elig[c]
     rms = lambda a: float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")  # noqa: E731
-    col = (stems.quality & FROM_COLUMN) > 0 if FROM_COLUMN else np.zeros(len(stems), bool)
+    col = (stems.quality & FROM_COLUMN) > 0
     col_matched = col[r]
     missed = np.setdiff1d(np.flatnonzero(elig), c[me])
     at_limit = ref_dbh[missed] < 0.105

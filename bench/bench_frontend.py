@@ -45,7 +45,7 @@ from forestslam.frontend import run_frontend, run_frontend_points
 from forestslam.frontend.ground import build_dtm
 from forestslam.simulate import load_scene, simulate_survey, stem_passes
 from forestslam.simulate.scanner import STEM
-from forestslam.frontend.stems import arc_fraction
+from forestslam.geometry.circles import arc_fraction
 
 MATCH_M = 0.5
 

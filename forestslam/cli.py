@@ -190,7 +190,7 @@ def stems(
     from .io.geojson import epsg_from_wkt, write_point_geojson
     from .io.las import read_las_info
     from .io.stems_table import write_stem_table
-    from .frontend.stems import QUALITY_FLAGS
+    from .frontend.quality import QUALITY_FLAGS
 
     cfg = load_config(config)
     info = read_las_info(cloud)

@@ -13,9 +13,10 @@ import forestslam.frontend.observations as observations_module
 from forestslam.config import ObservationConfig, StemConfig, config_from_dict
 from forestslam.errors import ConfigError
 from forestslam.frontend.ground import SlicePoints
-from forestslam.frontend.observations import build_observations, split_by_time_gaps
+from forestslam.frontend.observations import build_observations
+from forestslam.frontend.quality import RADIUS_PRIOR
+from forestslam.geometry.clusters import split_by_time_gaps
 from forestslam.geometry.pose import Trajectory
-from forestslam.frontend.stems import RADIUS_PRIOR
 
 
 def pass_points(centre, radius, a0_deg, a1_deg, t0, rng, n=300, noise_m=0.003, duration_s=0.3):

@@ -9,18 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import forestslam.frontend.stems as stems_module
+import forestslam.frontend.quality as quality_module
+import forestslam.geometry.circles as circles_module
+import forestslam.geometry.clusters as clusters_module
+import forestslam.geometry.cylinder as cylinder_module
 from forestslam.config import SliceConfig, StemConfig, config_from_dict
 from forestslam.errors import ConfigError
 from forestslam.frontend.ground import GroundModel, SlicePoints
-from forestslam.frontend.stems import (
-    StemFits,
-    arc_fraction,
-    fit_circle,
-    fit_circle_algebraic,
-    fit_circle_geometric,
-    fit_stems,
-)
+from forestslam.frontend.quality import FROM_COLUMN, PARTIAL_ARC, QUALITY_FLAGS
+from forestslam.frontend.stems import StemFits, fit_stems
+from forestslam.geometry.circles import arc_fraction, fit_circle, fit_circle_algebraic, fit_circle_geometric
 
 PINE_PLOT = Path("/work/shared/data/real/treels_pine_plot/pine_plot.laz")
 CENTRE = np.array([385_012.3, 6_790_045.6])  # map-sized coordinates: the fits must stay well conditioned
@@ -50,8 +48,9 @@ def stem_points(cx, cy, radius, fraction, rng, n=400, noise_m=0.004, lean=(0.0, 
     return np.column_stack([cx + lean[0] * (h - 1.3) + r * np.cos(a), cy + lean[1] * (h - 1.3) + r * np.sin(a), h])
 
 
-def test_doctests():
-    assert doctest.testmod(stems_module).failed == 0
+@pytest.mark.parametrize("module", [circles_module, clusters_module, cylinder_module, quality_module])
+def test_doctests(module):
+    assert doctest.testmod(module).failed == 0
 
 
 @pytest.mark.parametrize("fraction", [1.0, 0.3])
@@ -125,7 +124,7 @@ def test_fit_stems_finds_the_stems_and_nothing_else(synthetic_plot):
         assert found.z_m[k] == pytest.approx(1.3)
         assert abs(found.arc_fraction[k] - min(f, 1.0)) < 0.1
         assert found.t_start_s[k] <= found.t_end_s[k]
-    assert np.all(found.quality[found.arc_fraction < 0.5] & stems_module.PARTIAL_ARC)
+    assert np.all(found.quality[found.arc_fraction < 0.5] & PARTIAL_ARC)
     np.testing.assert_array_equal(found.id, np.arange(1, 4))
 
 
@@ -294,8 +293,8 @@ def test_a_stem_hidden_at_breast_height_is_found_on_the_column(hidden_stem):
     assert len(fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig())) == 0
     found = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column)
     assert len(found) == 1
-    assert found.quality[0] & stems_module.FROM_COLUMN
-    assert stems_module.QUALITY_FLAGS[stems_module.FROM_COLUMN] == "from_column"
+    assert found.quality[0] & FROM_COLUMN
+    assert QUALITY_FLAGS[FROM_COLUMN] == "from_column"
     # At 1.3 m above the ground at the stem, to millimetres of the exact cylinder.
     assert np.hypot(found.x_m[0] - 3.0, found.y_m[0] + 2.0) < 0.003
     assert abs(found.dbh_m[0] - 0.24) < 0.004
@@ -305,7 +304,7 @@ def test_a_stem_hidden_at_breast_height_is_found_on_the_column(hidden_stem):
 
 
 def test_tapered_axis_fit_recovers_lean_and_taper(hidden_stem):
-    from forestslam.frontend.stems import fit_tapered_axis
+    from forestslam.geometry.cylinder import fit_tapered_axis
 
     p = hidden_stem
     c, r, tilt, taper = fit_tapered_axis(p[:, :2], p[:, 2] - 1.3, np.array([3.03, -1.98]), 0.1)
@@ -348,11 +347,11 @@ def test_column_stems_follow_the_breast_height_stems_unchanged(synthetic_plot, h
     none = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=None)
     after = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column)
     n = len(before)
-    assert n == 3 and len(after) == n + 1 and after.quality[n] & stems_module.FROM_COLUMN
+    assert n == 3 and len(after) == n + 1 and after.quality[n] & FROM_COLUMN
     for name, a in before.columns().items():
         np.testing.assert_array_equal(none.columns()[name], a)
         np.testing.assert_array_equal(after.columns()[name][:n], a)
-    assert not np.any(after.quality[:n] & stems_module.FROM_COLUMN)
+    assert not np.any(after.quality[:n] & FROM_COLUMN)
 
 
 def test_a_stem_found_at_breast_height_is_not_found_again_on_the_column():

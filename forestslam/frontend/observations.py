@@ -17,25 +17,26 @@ import dataclasses
 import logging
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from ..config import ObservationConfig, StemConfig
-from .ground import SlicePoints
+from ..geometry.circles import (HUBER_FACTOR, NOISE_GROUPS, CircleFit, arc_fraction, fit_circle, fit_circle_geometric,
+                                inside_circle, noise_threshold, radius_search_range)
+from ..geometry.clusters import cluster_xy, connected_parts, split_by_time_gaps
+from ..geometry.normals import stem_surface_mask
 from ..geometry.pose import Trajectory
-from .stems import (FEW_POINTS, HIGH_RMSE, PARTIAL_ARC, RADIUS_PRIOR, CircleFit, arc_fraction, cluster_xy,
-                    fit_circle, fit_circle_geometric, stem_surface_mask)
+from .ground import SlicePoints
+from .quality import RADIUS_PRIOR, quality_flags
 
-__all__ = ["Observations", "build_observations", "split_by_time_gaps"]
+__all__ = ["Observations", "build_observations"]
 
 logger = logging.getLogger(__name__)
 
 Points3 = NDArray[np.float64]  # (n, 3) metres
 
 _MAX_CIRCLES_PER_PASS = 3  # a generous candidate may hold neighbouring stems seen in one pass
-_NOISE_SEGMENTS = 40       # the largest passes measure the cloud's noise (inlier threshold)
 _OWN_FACTOR = 3.0          # an observation keeps the points of its pass within this many thresholds
 _PRIOR_MIN_INLIER_FRACTION = 0.7  # a borrowed-radius arc must explain most of its pass
 
@@ -57,7 +58,7 @@ class Observations:
     rmse_m : (n,) RMS distance of the inliers from the circle, metres.
     n_points : (n,) points of the observation; n_inliers : (n,) of them within the inlier threshold.
     tilt_xy : (n, 2) centre shift per metre of height (stem lean) fitted with the circle.
-    quality : (n,) uint8 bit flags as in :data:`forestslam.frontend.stems.QUALITY_FLAGS`.
+    quality : (n,) uint8 bit flags as in :data:`forestslam.frontend.quality.QUALITY_FLAGS`.
     band : (n,) int64 band of the stem column the observation was fitted in (row of ``bands_m``).
 
     Points (N rows, CSR)
@@ -169,18 +170,6 @@ class Observations:
         return out
 
 
-def split_by_time_gaps(gps_time_s: NDArray[np.float64], gap_s: float) -> list[NDArray[np.int64]]:
-    """Indices of runs of points, in time order, separated by pauses longer than ``gap_s``.
-
-    >>> [r.tolist() for r in split_by_time_gaps(np.array([0.0, 0.1, 5.0, 0.2, 5.1]), 1.0)]
-    [[0, 1, 3], [2, 4]]
-    """
-    t = np.asarray(gps_time_s, dtype=np.float64)
-    order = np.argsort(t, kind="stable")
-    cut = np.flatnonzero(np.diff(t[order]) > gap_s) + 1
-    return np.split(order, cut)
-
-
 def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None,
                        stem_cfg: StemConfig | None = None, trajectory: Trajectory | None = None,
                        origin_m=None, bands_m=((3.0, 3.5),), surface_mask: NDArray[np.bool_] | None = None
@@ -256,12 +245,12 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
             # Within one pass the georeferencing barely moves (a stem is swept in ~0.2 s), so a tight
             # spatial split separates neighbouring stems the generous candidate joined, arcs intact.
             idx = members[run]
-            for part in _connected_parts(pts.xyz_m[idx, :2], stem_cfg.cluster_eps_m):
+            for part in connected_parts(pts.xyz_m[idx, :2], stem_cfg.cluster_eps_m):
                 if len(part) >= cfg.min_points:
                     for piece in _cut_long_pass(idx[part], pts.gps_time_s, cfg.max_span_s, cfg.min_points):
                         passes.append((int(labels[members[0]]), piece))
     rng = np.random.default_rng(0)
-    r_range = (cfg.min_diameter_m / 4, cfg.max_diameter_m / 2 * 1.5)
+    r_range = radius_search_range(cfg.min_diameter_m, cfg.max_diameter_m)
     hag = pts.height_above_ground_m
     threshold = _noise_threshold(pts, passes, stem_cfg, r_range, middle_m, rng)
     # 4. One circle per pass (a few, one after the other, when neighbours share a candidate).
@@ -323,48 +312,6 @@ def _cut_long_pass(idx: NDArray[np.int64], times: NDArray[np.float64], max_span_
     return [idx[piece == k] for k in range(n) if np.count_nonzero(piece == k) >= min_points]
 
 
-def _connected_parts(xy: NDArray[np.float64], eps_m: float) -> list[NDArray[np.int64]]:
-    """Index sets of the points linked by chains of neighbours closer than ``eps_m`` (single linkage),
-    in the order of their first point."""
-    if len(xy) == 0:
-        return []
-    pairs = cKDTree(xy).query_pairs(eps_m, output_type="ndarray")
-    label = _component_labels(len(xy), pairs.astype(np.int64).reshape(-1, 2))
-    if label.max(initial=0) == 0:
-        return [np.arange(len(xy))]
-    order = np.argsort(label, kind="stable")
-    return np.split(order, np.flatnonzero(np.diff(label[order])) + 1)
-
-
-# Union-find in numba: building a sparse graph for scipy's connected_components cost more than the
-# neighbour search, for thousands of small passes.
-@nb.njit(cache=True, nogil=True)
-def _component_labels(n, pairs):  # pragma: no cover - numba
-    """(n,) component of every node of the graph with edges ``pairs`` (m, 2), numbered by first node."""
-    parent = np.arange(n)
-    for e in range(pairs.shape[0]):
-        a, b = pairs[e, 0], pairs[e, 1]
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        while parent[b] != b:
-            parent[b] = parent[parent[b]]
-            b = parent[b]
-        if a != b:
-            parent[max(a, b)] = min(a, b)
-    label = np.full(n, -1)
-    count = 0
-    for i in range(n):
-        r = i
-        while parent[r] != r:
-            r = parent[r]
-        if label[r] < 0:
-            label[r] = count
-            count += 1
-        label[i] = label[r]
-    return label
-
-
 def _claim(found: list, candidate: int, idx: NDArray[np.int64], fit: CircleFit, pts: SlicePoints,
            hag: NDArray[np.float64], middle_m: float, prior: bool) -> NDArray[np.int64]:
     """Record an observation owning the points near its circle; return the pass's other points.
@@ -396,7 +343,7 @@ def _fit_known_radius(xy, centre0, radius_m: float, threshold_m: float, bin_deg:
     centre = np.asarray(centre0, dtype=np.float64)
     inliers = np.ones(len(xy), dtype=bool)
     for _ in range(3):
-        centre, _, _ = fit_circle_geometric(xy[inliers], centre, radius_m, huber_m=0.5 * threshold_m,
+        centre, _, _ = fit_circle_geometric(xy[inliers], centre, radius_m, huber_m=HUBER_FACTOR * threshold_m,
                                             fix_radius=True)
         resid = np.hypot(*(xy - centre).T) - radius_m
         new = np.abs(resid) <= threshold_m
@@ -412,17 +359,14 @@ def _fit_known_radius(xy, centre0, radius_m: float, threshold_m: float, bin_deg:
 
 def _noise_threshold(pts: SlicePoints, passes, stem_cfg: StemConfig, r_range, middle_m: float,
                      rng: np.random.Generator) -> float:
-    """One inlier threshold for the cloud: the median adapted threshold of the largest passes."""
-    largest = sorted(passes, key=lambda p: len(p[1]), reverse=True)[:_NOISE_SEGMENTS]
-    found = []
-    for _, idx in largest:
-        fit = fit_circle(pts.xyz_m[idx, :2], threshold_m=stem_cfg.ransac_threshold_m,
-                         iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
-                         height_m=pts.height_above_ground_m[idx] - middle_m, bin_deg=stem_cfg.arc_bin_deg,
-                         adaptive_threshold=True, rng=rng)
-        if fit is not None and fit.arc_fraction >= 0.3 and fit.n_inliers >= stem_cfg.min_points:
-            found.append(fit.threshold_m)
-    return float(np.median(found)) if found else stem_cfg.ransac_threshold_m
+    """One inlier threshold for the cloud: its largest passes measure the noise, on the circles seen on
+    30 % of their circumference or more (a pass sees one side of a stem)."""
+    largest = sorted(passes, key=lambda p: len(p[1]), reverse=True)[:NOISE_GROUPS]
+    arcs = ((pts.xyz_m[idx, :2], pts.height_above_ground_m[idx] - middle_m) for _, idx in largest)
+    threshold, _ = noise_threshold(
+        arcs, threshold_m=stem_cfg.ransac_threshold_m, iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
+        bin_deg=stem_cfg.arc_bin_deg, min_points=stem_cfg.min_points, min_arc_fraction=0.3, rng=rng)
+    return threshold
 
 
 def _passes_tests(fit: CircleFit, cfg: ObservationConfig, all_pts: SlicePoints, all_tree: cKDTree,
@@ -445,8 +389,8 @@ def _passes_tests(fit: CircleFit, cfg: ObservationConfig, all_pts: SlicePoints, 
     if len(near) == 0:
         return True
     h = all_pts.height_above_ground_m[near] - middle_m
-    r = np.hypot(*(all_pts.xyz_m[near, :2] - fit.centre_xy_m - np.outer(h, fit.tilt_xy)).T)
-    return int(np.count_nonzero(r < fit.radius_m - fit.threshold_m)) <= cfg.max_inside_fraction * fit.n_inliers
+    inside = inside_circle(all_pts.xyz_m[near, :2], h, fit.centre_xy_m, fit.tilt_xy, fit.radius_m, fit.threshold_m)
+    return int(np.count_nonzero(inside)) <= cfg.max_inside_fraction * fit.n_inliers
 
 
 def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Trajectory | None,
@@ -466,10 +410,7 @@ def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Traje
     arc = np.array([f.arc_fraction for f in fits])
     rmse = np.array([f.rmse_m for f in fits])
     n_in = np.array([int(inl.sum()) for _, _, inl, _, _ in found], dtype=np.int64)
-    quality = np.zeros(n, dtype=np.uint8)
-    quality[arc < 0.5] |= PARTIAL_ARC
-    quality[rmse > 0.5 * cfg.max_rmse_m] |= HIGH_RMSE
-    quality[n_in < 2 * cfg.min_points] |= FEW_POINTS
+    quality = quality_flags(arc, rmse, n_in, cfg.max_rmse_m, cfg.min_points)
     quality[np.array([prior for *_, prior in found])] |= RADIUS_PRIOR
     xyz = pts.xyz_m[flat]
     body = None

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .observations import split_by_time_gaps
-from .stems import StemFits, fit_circle_geometric
+from ..geometry.circles import fit_circle_geometric
+from ..geometry.clusters import split_by_time_gaps
+from .stems import StemFits
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
