@@ -258,7 +258,7 @@ def print_table(rows: list[dict]) -> None:
 def bench_big(n_points: int, cfg: Config) -> None:
     """Stream a tiled LAZ of about n_points through run_frontend and time it (throughput, not accuracy)."""
     from forestslam.io.crs import EPSG_3067_WKT
-    from forestslam.io.las import write_points
+    from forestslam.io.las_write import write_points
 
     survey = simulate_survey(load_scene("dense_spruce"), 1, duration_s=200.0)
     tiles = int(np.ceil(n_points / len(survey.gps_time_s)))

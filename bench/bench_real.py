@@ -39,7 +39,7 @@ import numpy as np
 from bench_correct import control_stems, print_row, reference_without, stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
 from forestslam.config import load_config
 from forestslam.pipeline import correct
-from forestslam.io.las import read_points
+from forestslam.io.las_read import read_points
 from forestslam.simulate.real import ResimulationParams, resimulate, save_resimulated
 
 CLOUDS = {

@@ -436,7 +436,7 @@ def _control_suffix(args) -> str:
 def run_case(args, spec: dict, out: Path, *, floor: bool) -> dict:
     """Survey, floor, correction, read-back and accuracy of one survey under ``out``."""
     from forestslam import load_config
-    from forestslam.io.las import read_las_info
+    from forestslam.io.las_header import read_las_info
     from forestslam.io.trajectory import read_trajectory
 
     survey_dir, corrected_dir = out / "survey", out / ("corrected" + _control_suffix(args))

@@ -188,7 +188,7 @@ def stems(
     from .config import load_config
     from .frontend.run import detect_stems
     from .io.geojson import epsg_from_wkt, write_point_geojson
-    from .io.las import read_las_info
+    from .io.las_header import read_las_info
     from .io.stems_table import write_stem_table
     from .frontend.stems import QUALITY_FLAGS
 

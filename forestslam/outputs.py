@@ -22,7 +22,7 @@ OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "stems.csv", "stems
 def _inputs_record(survey_path: Path, trajectory_path: Path) -> dict:
     """What ``forestslam report`` needs to find the inputs again: paths (as given and absolute), extent, CRS."""
     from .io.geojson import epsg_from_wkt
-    from .io.las import read_las_info
+    from .io.las_header import read_las_info
 
     info = read_las_info(survey_path)
     return {"survey": str(survey_path), "trajectory": str(trajectory_path),

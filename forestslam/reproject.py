@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from .io.las import PointBlock, rewrite_xyz
+from .io.las_read import PointBlock
+from .io.las_write import rewrite_xyz
 from .io.timebase import count_outside
 from .geometry.pose import CorrectionField, Points3, Times, Trajectory
 

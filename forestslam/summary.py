@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 from .config import Config
-from .io.las import iter_point_chunks, read_las_info, require_gps_time
+from .io.las_header import read_las_info, require_gps_time
+from .io.las_read import iter_point_chunks
 from .io.timebase import check_time_overlap, count_outside
 from .io.trajectory import read_trajectory, trajectory_summary
 

@@ -3,10 +3,10 @@
 :func:`validate_inputs` runs, in order and in seconds,
 
 1. the LAS/LAZ header: readable, points announced, ``gps_time`` stored, bounds finite and storable,
-   a LAZ file complete to its chunk table (:func:`forestslam.io.las.check_survey_header`);
+   a LAZ file complete to its chunk table (:func:`forestslam.io.las_header.check_survey_header`);
 2. the trajectory, row by row: columns present, numbers finite, times strictly increasing, angles in
    range (:func:`forestslam.io.trajectory.read_trajectory`);
-3. one look at the points (:func:`forestslam.io.las.scan_points`): whole for clouds up to 5 M points,
+3. one look at the points (:func:`forestslam.io.survey_scan.scan_points`): whole for clouds up to 5 M points,
    else in windows spread over the file: every time finite, the time span, points outside the
    trajectory's span;
 4. the two time spans overlap (:func:`forestslam.io.timebase.check_time_overlap`, which names GPS
@@ -30,7 +30,8 @@ import numpy as np
 
 from .config import Config
 from .errors import InputFormatError
-from .io.las import LasInfo, PointScan, check_survey_header, read_las_info, scan_points
+from .io.las_header import LasInfo, check_survey_header, read_las_info
+from .io.survey_scan import PointScan, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary
 from .geometry.pose import Trajectory

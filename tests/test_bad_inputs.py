@@ -30,8 +30,10 @@ import pytest
 
 from forestslam.cli import main
 from forestslam.errors import InputFormatError, OutputError, TimeBaseError
-from forestslam.io import las
-from forestslam.io.las import read_las_info, read_points, rewrite_xyz, write_points
+from forestslam.io import las_write, survey_scan
+from forestslam.io.las_header import read_las_info
+from forestslam.io.las_read import read_points
+from forestslam.io.las_write import rewrite_xyz, write_points
 from forestslam.io.timebase import ADJUSTED_STANDARD_OFFSET_S, SECONDS_PER_WEEK
 from forestslam.io.trajectory import write_trajectory
 from forestslam.outputs import OUTPUT_FILES
@@ -478,9 +480,9 @@ def test_points_outside_a_short_trajectory_are_counted(surveys, tmp_path):
 
 
 def test_large_clouds_are_sampled_in_windows(surveys):
-    scan = las.scan_points(surveys.laz, full_scan_max_points=1_000)
+    scan = survey_scan.scan_points(surveys.laz, full_scan_max_points=1_000)
     t = read_points(surveys.laz).gps_time_s
-    assert not scan.exact and scan.points_read == las.SCAN_WINDOWS * las.SCAN_WINDOW_POINTS
+    assert not scan.exact and scan.points_read == survey_scan.SCAN_WINDOWS * survey_scan.SCAN_WINDOW_POINTS
     assert scan.time_span_s[1] == t.max()  # the last window ends at the last point
     assert scan.time_span_s[0] == t.min()
 
@@ -524,7 +526,7 @@ class _DiskFillsUp(io.FileIO):
 
 def _fill_disk_after(monkeypatch, room_bytes: int) -> None:
     _DiskFillsUp.room = room_bytes
-    monkeypatch.setattr(las, "_open_output_file", lambda tmp: io.BufferedWriter(_DiskFillsUp(tmp, "w")))
+    monkeypatch.setattr(las_write, "_open_output_file", lambda tmp: io.BufferedWriter(_DiskFillsUp(tmp, "w")))
 
 
 @pytest.mark.parametrize("suffix", [".laz", ".las"])
@@ -558,7 +560,7 @@ def test_interrupt_while_writing_points_leaves_no_file(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         writer.write_points(points)
 
-    monkeypatch.setattr(las, "_write_record", interrupt_on_second_chunk)
+    monkeypatch.setattr(las_write, "_write_record", interrupt_on_second_chunk)
     xyz = ORIGIN_M + np.random.default_rng(0).uniform(0, 50, (30_000, 3))
     with pytest.raises(KeyboardInterrupt):
         write_points(tmp_path / "cloud.laz", xyz, gps_time_s=np.linspace(T0_S, T0_S + 10, len(xyz)),
@@ -568,7 +570,7 @@ def test_interrupt_while_writing_points_leaves_no_file(tmp_path, monkeypatch):
 
 def test_correct_interrupted_mid_write_exits_130_and_leaves_no_file(surveys, tmp_path, monkeypatch, capsys):
     calls = []
-    original = las._write_record
+    original = las_write._write_record
 
     def interrupt_after_first_chunk(writer, points, path):
         calls.append(path.name)
@@ -576,7 +578,7 @@ def test_correct_interrupted_mid_write_exits_130_and_leaves_no_file(surveys, tmp
             raise KeyboardInterrupt
         original(writer, points, path)
 
-    monkeypatch.setattr(las, "_write_record", interrupt_after_first_chunk)
+    monkeypatch.setattr(las_write, "_write_record", interrupt_after_first_chunk)
     before = sha(surveys.laz), sha(surveys.csv)
     out = tmp_path / "out"
     code, err = run_cli(["correct", str(surveys.laz), "--trajectory", str(surveys.csv), "--out", str(out),
@@ -591,7 +593,7 @@ def test_correct_interrupted_mid_write_exits_130_and_leaves_no_file(surveys, tmp
 def test_correct_terminated_mid_write_exits_143_and_leaves_no_file(surveys, tmp_path, monkeypatch, capsys):
     """SIGTERM (a scheduler's time limit, `kill`) unwinds like Ctrl-C instead of leaving .partial files."""
     calls = []
-    original = las._write_record
+    original = las_write._write_record
 
     def terminate_after_first_chunk(writer, points, path):
         calls.append(path.name)
@@ -599,7 +601,7 @@ def test_correct_terminated_mid_write_exits_143_and_leaves_no_file(surveys, tmp_
             os.kill(os.getpid(), signal.SIGTERM)
         original(writer, points, path)
 
-    monkeypatch.setattr(las, "_write_record", terminate_after_first_chunk)
+    monkeypatch.setattr(las_write, "_write_record", terminate_after_first_chunk)
     before_handler = signal.getsignal(signal.SIGTERM)
     before = sha(surveys.laz), sha(surveys.csv)
     out = tmp_path / "out"

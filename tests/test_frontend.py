@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from forestslam.frontend import run_frontend
-from forestslam.io import las
+from forestslam.io import las_read
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_clouds" / "boreal_sample" / "survey.laz"
 
@@ -29,16 +29,16 @@ def _assert_same(a, b, where="front-end") -> None:
 @pytest.mark.slow
 def test_passes_decompress_only_what_they_use_and_find_the_same(monkeypatch):
     asked = []
-    real = las.iter_point_chunks
+    real = las_read.iter_point_chunks
 
     def spy(*args, **kwargs):
         asked.append(kwargs.get("gps_time", True))
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(las, "iter_point_chunks", spy)
+    monkeypatch.setattr(las_read, "iter_point_chunks", spy)
     selected = run_frontend(SAMPLE)
     assert asked == [False, True]  # DTM from x, y, z; the slices with their times
-    monkeypatch.setattr(las, "_selection_for", lambda *_: laspy.DecompressionSelection.all())
+    monkeypatch.setattr(las_read, "_selection_for", lambda *_: laspy.DecompressionSelection.all())
     everything = run_frontend(SAMPLE)
 
     assert len(selected.stems) > 10 and selected.observations is not None and len(selected.observations) > 10

@@ -14,15 +14,10 @@ import numpy as np
 import pytest
 
 from forestslam.errors import InputFormatError, OutputError
-from forestslam.io import las
-from forestslam.io.las import (
-    CoordinateRangeError,
-    iter_point_chunks,
-    read_las_info,
-    read_points,
-    rewrite_xyz,
-    write_points,
-)
+from forestslam.io import las_header, las_read, las_write
+from forestslam.io.las_header import read_las_info
+from forestslam.io.las_read import PointBlock, iter_point_chunks, read_points
+from forestslam.io.las_write import CoordinateRangeError, rewrite_xyz, write_points
 
 WKT = (
     'PROJCS["ETRS89 / TM35FIN(E,N)",GEOGCS["ETRS89",DATUM["European_Terrestrial_Reference_System_1989",'
@@ -136,7 +131,7 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _identity(block: las.PointBlock) -> np.ndarray:
+def _identity(block: PointBlock) -> np.ndarray:
     return block.xyz_m
 
 
@@ -211,7 +206,8 @@ def test_parallel_and_serial_laz_are_identical(tmp_path, monkeypatch):
     xyz = ORIGIN_M + rng.uniform(0, 100, (120_000, 3))
     kwargs = dict(gps_time_s=np.arange(len(xyz)) * 1e-5, chunk_points=50_000)
     write_points(tmp_path / "parallel.laz", xyz, **kwargs)
-    monkeypatch.setattr(las, "_laz_backends", lambda: (laspy.LazBackend.Lazrs,))
+    for module in (las_header, las_write):  # the reader's and the writer's backends
+        monkeypatch.setattr(module, "_laz_backends", lambda: (laspy.LazBackend.Lazrs,))
     write_points(tmp_path / "serial.laz", xyz, **kwargs)
     serial_read = read_points(tmp_path / "parallel.laz", origin_m=ORIGIN_M)
     monkeypatch.undo()
@@ -250,7 +246,7 @@ def test_default_origin_is_round_and_near_the_data(tmp_path):
     info = read_las_info(src)
     np.testing.assert_array_equal(info.default_origin(), [385_100.0, 6_791_200.0, 100.0])
     np.testing.assert_allclose(read_points(src).xyz_m, xyz - info.default_origin(), rtol=0, atol=0.0005)
-    assert doctest.testmod(las).failed == 0
+    assert doctest.testmod(las_header).failed == 0 and doctest.testmod(las_read).failed == 0
 
 
 @pytest.mark.parametrize("scale, expected_x, expected_y", [
@@ -327,7 +323,7 @@ def _record_selections(monkeypatch) -> list:
 def test_selected_read_gives_the_xyz_and_gps_time_of_a_full_read(tmp_path, monkeypatch, backend):
     src = _random_source(tmp_path / "pf6.laz", 6, "1.4", "adjusted_standard", n=25_013)
     full = _full_read(src)
-    monkeypatch.setattr(las, "_laz_backends", lambda: (backend,))
+    monkeypatch.setattr(las_header, "_laz_backends", lambda: (backend,))
     seen = _record_selections(monkeypatch)
 
     blocks = list(iter_point_chunks(src, 10_000, origin_m=ORIGIN_M))
@@ -352,7 +348,7 @@ def test_each_requested_field_is_decompressed(tmp_path, monkeypatch, backend, pf
     """Every dimension, asked for alone, equals the full read: the layer table misses none."""
     src = _random_source(tmp_path / f"pf{pf}.laz", pf, "1.4", "adjusted_standard", n=4_000)
     full = _full_read(src)
-    monkeypatch.setattr(las, "_laz_backends", lambda: (backend,))
+    monkeypatch.setattr(las_header, "_laz_backends", lambda: (backend,))
     for name in full.point_format.dimension_names:
         block = read_points(src, origin_m=ORIGIN_M, fields=(name,), gps_time=False)
         assert _same_bytes(block.fields[name], full[name]), name

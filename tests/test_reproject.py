@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from forestslam.errors import OutputError
-from forestslam.io.las import read_las_info, read_points, write_points
+from forestslam.io.las_header import read_las_info
+from forestslam.io.las_read import read_points
+from forestslam.io.las_write import write_points
 from forestslam.geometry.pose import Trajectory, reproject_points
 from forestslam.reproject import reproject_cloud
 

@@ -127,7 +127,8 @@ def test_ray_casting_does_not_depend_on_chunking(survey):
 
 
 def test_saved_survey_reads_back(survey, tmp_path):
-    from forestslam.io.las import read_las_info, read_points
+    from forestslam.io.las_header import read_las_info
+    from forestslam.io.las_read import read_points
     from forestslam.io.stems_table import read_reference_stems
     from forestslam.io.trajectory import read_trajectory
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from forestslam.pipeline import correct
-from forestslam.io.las import read_las_info, read_points
+from forestslam.io.las_header import read_las_info
+from forestslam.io.las_read import read_points
 from forestslam.io.stems_table import read_reference_stems
 from forestslam.io.timebase import classify_time_values
 from forestslam.io.trajectory import read_trajectory

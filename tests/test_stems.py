@@ -168,7 +168,7 @@ def test_config_rejects_bad_stem_keys(values, message):
 
 def _write_cloud(path: Path, xyz_local: np.ndarray, origin: np.ndarray, times=None) -> None:
     from forestslam.io.crs import EPSG_3067_WKT
-    from forestslam.io.las import write_points
+    from forestslam.io.las_write import write_points
 
     write_points(path, xyz_local + origin, gps_time_s=times, point_format_id=6 if times is not None else 0,
                  version="1.4" if times is not None else "1.2", crs_wkt=EPSG_3067_WKT)
@@ -216,7 +216,7 @@ def test_api_detect_stems_streams_in_chunks(tmp_path, synthetic_plot):
     cfg = config_from_dict({"io": {"chunk_points": 10_000}})
     found = detect_stems(cloud, cfg, progress=lambda stage, done, total: calls.append((stage, done, total)))
     assert len(found) == len(truth) and np.all(np.isnan(found.t_start_s))
-    from forestslam.io.las import read_las_info
+    from forestslam.io.las_header import read_las_info
 
     np.testing.assert_allclose(found.origin_m, read_las_info(cloud).default_origin())
     assert {c[0] for c in calls} == {"ground", "slices"} and calls[-1][1] == calls[-1][2]

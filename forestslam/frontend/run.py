@@ -112,7 +112,8 @@ def run_frontend(las_path: str | os.PathLike, config: Config | None = None, traj
     -------
     FrontEnd
     """
-    from ..io.las import iter_point_chunks, read_las_info
+    from ..io.las_header import read_las_info
+    from ..io.las_read import iter_point_chunks
 
     cfg = config if config is not None else Config()
     info = read_las_info(las_path)

@@ -62,7 +62,7 @@ def read_reference(path: str | Path, *, origin_m, extent_min_xy_m, extent_max_xy
 def check_report_inputs(survey_path: str | Path, reference: str | Path | None = None,
                         truth_trajectory: str | Path | None = None, params: ReportParams | None = None) -> None:
     """Check a reference and a truth trajectory before a long correction, so bad rows fail fast."""
-    from ..io.las import read_las_info
+    from ..io.las_header import read_las_info
     from ..io.trajectory import read_trajectory
 
     params = params or ReportParams()

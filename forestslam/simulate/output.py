@@ -9,7 +9,7 @@ import numpy as np
 
 from ..io.crs import EPSG_3067_WKT
 from ..io.jsonio import write_json
-from ..io.las import write_points
+from ..io.las_write import write_points
 from ..io.stems_table import write_stem_table
 from ..io.timebase import adjusted_standard_to_week_seconds
 from ..io.trajectory import write_trajectory

@@ -541,7 +541,7 @@ def save_resimulated(outdir: str | Path, survey: ResimulatedSurvey) -> dict[str,
     """
     from ..io.crs import EPSG_3067_WKT
     from ..io.jsonio import write_json
-    from ..io.las import write_points
+    from ..io.las_write import write_points
     from ..io.stems_table import write_stem_table
     from ..io.trajectory import write_trajectory
 
