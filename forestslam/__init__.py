@@ -5,6 +5,10 @@ The public API, one function per job:
 >>> import forestslam
 >>> stems = forestslam.detect_stems("survey.laz")                                # doctest: +SKIP
 >>> result = forestslam.correct("survey.laz", "trajectory.csv", "out/")         # doctest: +SKIP
+>>> print("\n".join(result.summary().lines("survey.laz", "out/")))              # doctest: +SKIP
+>>> checked = forestslam.correct("survey.laz", "trajectory.csv", "out2/",
+...                              reference="reference_stems.csv")                # doctest: +SKIP
+>>> checked.accuracy.summary_lines()                                             # doctest: +SKIP
 >>> forestslam.load_config("configs/default.toml").graph.gnss_rate_hz            # doctest: +SKIP
 >>> forestslam.accuracy_report("out/", reference="reference_stems.csv").to_dict()  # doctest: +SKIP
 """
@@ -12,11 +16,11 @@ The public API, one function per job:
 __version__ = "0.1.0"
 
 from .config import Config, load_config
-from .pipeline import CorrectionResult, correct
+from .api import correct, detect_stems
+from .pipeline import CorrectionResult, CorrectionSummary
 from .errors import ForestSlamError
-from .frontend import detect_stems
 from .geometry.pose import Trajectory
 from .report import AccuracyReport, accuracy_report
 
-__all__ = ["AccuracyReport", "Config", "CorrectionResult", "ForestSlamError", "Trajectory", "accuracy_report", "correct",
+__all__ = ["AccuracyReport", "Config", "CorrectionResult", "CorrectionSummary", "ForestSlamError", "Trajectory", "accuracy_report", "correct",
            "detect_stems", "load_config"]

@@ -396,18 +396,15 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
 
 
 def run_job(job: BatchJob, out_dir: str, config: Config, overwrite: bool = False) -> BatchRow:
-    """Correct one job into ``out_dir/NAME`` (runs on a worker); every error becomes the row's status."""
-    from .pipeline import correct
-    from .outputs import OUTPUT_FILES
+    """Correct one job into ``out_dir/NAME`` (runs on a worker); every error becomes the row's status.
+    The job's folder is whole or absent (:func:`forestslam.correct`): a failed job leaves no folder, or
+    the earlier run's as it was."""
+    from .api import correct
 
     t0 = time.perf_counter()
     sub = Path(out_dir) / job.name
     try:
-        sub.mkdir(parents=True, exist_ok=True)
-        if overwrite:
-            for name in OUTPUT_FILES:
-                (sub / name).unlink(missing_ok=True)
-        result = correct(job.survey, job.trajectory, sub, config, control_path=job.control)
+        result = correct(job.survey, job.trajectory, sub, config, control_path=job.control, overwrite=overwrite)
         s = result.summary()
         return BatchRow(job.name, STATUS_OK, 0, time.perf_counter() - t0, stems=s.stems,
                         landmarks=s.landmarks, observations_used=s.observations_used,

@@ -17,6 +17,7 @@ from typing import Optional
 import typer
 
 from .errors import ForestSlamError, OutputError
+from .io.output_folder import check_output_target, whole_or_absent
 
 app = typer.Typer(
     name="forestslam",
@@ -37,22 +38,6 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log detai
     _state["verbose"] = verbose
     logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-
-
-def prepare_output_dir(path: Path, overwrite: bool, inputs: tuple[Path, ...] = ()) -> Path:
-    """Create the output folder; refuse a non-empty one without --overwrite, or one holding an input."""
-    for p in inputs:
-        if p.resolve().parent == path.resolve() and overwrite:
-            raise OutputError(f"output folder {path} holds the input {p.name}; choose another --out")
-    if path.exists() and not path.is_dir():
-        raise OutputError(f"output {path} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        raise OutputError(f"output folder {path} is not empty; pass --overwrite to replace its files")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(f"cannot create output folder {path}: {exc.strerror}") from None
-    return path
 
 
 def _progress_bar(desc: str, total: float, unit: str):
@@ -89,7 +74,7 @@ def simulate(
                    "preset TOML path; default: the scene's own scanner. Recorded in scene.json (scanner.preset)."),
     seed: int = typer.Option(1, help="Random seed; the same scene and seed give the same survey."),
     duration: Optional[float] = typer.Option(None, help="Survey length in seconds (the plot grows to fit)."),
-    overwrite: bool = typer.Option(False, help="Replace files in a non-empty output folder."),
+    overwrite: bool = typer.Option(False, help="Replace a non-empty output folder as a whole."),
 ):
     """Simulate an MLS forest survey with known truth.
 
@@ -107,7 +92,7 @@ def simulate(
         scene_cfg = with_scanner(scene_cfg, scanner)
     if duration is not None:
         scene_for_duration(scene_cfg, duration)  # a duration the scene cannot fit fails before any folder exists
-    prepare_output_dir(outdir, overwrite)
+    check_output_target(outdir, overwrite=overwrite)  # refused now, not after minutes of scanning
     bar = None
 
     def progress(done: float, total: float) -> None:
@@ -119,7 +104,8 @@ def simulate(
     survey = simulate_survey(scene_cfg, seed, duration_s=duration, progress=progress)
     if bar is not None:
         bar.close()
-    save_survey(outdir, survey)
+    with whole_or_absent(outdir, overwrite=overwrite) as staging:
+        save_survey(staging, survey)
     s = survey.summary
     typer.echo(f"{scene_cfg.name} (seed {seed}, scanner {scene_cfg.scanner.preset or 'of the scene'}): "
                f"{s['points']:,} points, {s['duration_s']:.0f} s, {s['poses']:,} poses, {s['stems']} stems "
@@ -146,7 +132,7 @@ def summary(
     trajectory: Path = typer.Option(..., "--trajectory", "-t", help="Trajectory CSV or TUM file."),
     out: Optional[Path] = typer.Option(None, help="Folder for summary.json (created)."),
     config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
-    overwrite: bool = typer.Option(True, help="Replace an existing summary.json."),
+    overwrite: bool = typer.Option(False, help="Replace an existing summary.json."),
 ):
     """Check a survey and its trajectory and print what they hold.
 
@@ -162,8 +148,16 @@ def summary(
     if out is not None:
         from .io.jsonio import write_json
 
-        prepare_output_dir(out, overwrite=overwrite, inputs=(survey, trajectory))
-        write_json(out / "summary.json", {k: v for k, v in result.items() if k != "text"})
+        target = out / "summary.json"
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"output {out} exists and is not a folder")
+        if target.exists() and not overwrite:
+            raise OutputError(f"{target} exists; pass --overwrite to replace it")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"cannot create output folder {out}: {exc.strerror}") from None
+        write_json(target, {k: v for k, v in result.items() if k != "text"})
         typer.echo(f"summary written to {out / 'summary.json'}")
 
 
@@ -185,32 +179,20 @@ def stems(
     """
     import numpy as np
 
+    from . import api
     from .config import load_config
-    from .frontend.run import detect_stems
-    from .io.geojson import epsg_from_wkt, write_point_geojson
-    from .io.las_header import read_las_info
-    from .io.stems_table import write_stem_table
     from .frontend.quality import QUALITY_FLAGS
+    from .io.geojson import epsg_from_wkt
+    from .io.las_header import read_las_info
 
     cfg = load_config(config)
-    info = read_las_info(cloud)
-    for target in (out, geojson):
-        if target is not None and target.exists() and not overwrite:
-            raise OutputError(f"{target} exists; pass --overwrite to replace it")
     progress = StagedProgress({"ground": "ground (pass 1/2)", "slices": "slices (pass 2/2)"})
     try:
-        found = detect_stems(cloud, cfg, progress=progress)
+        found = api.detect_stems(cloud, cfg, out=out, geojson=geojson, progress=progress, overwrite=overwrite)
     finally:
         progress.close()
-    columns = found.columns()
-    write_stem_table(out, columns, origin_m=found.origin_m, protect=(cloud,))
-    if geojson is not None:
-        epsg = epsg_from_wkt(info.crs_wkt)
-        props = {k: v for k, v in columns.items() if k not in ("x", "y", "z")}
-        write_point_geojson(geojson, found.x_m + found.origin_m[0], found.y_m + found.origin_m[1], props,
-                            z_m=found.z_m + found.origin_m[2], epsg=epsg, protect=(cloud, out))
-        if epsg is None:
-            typer.echo(f"  note: {cloud.name} names no EPSG code; {geojson.name} carries no CRS")
+    if geojson is not None and epsg_from_wkt(read_las_info(cloud).crs_wkt) is None:
+        typer.echo(f"  note: {cloud.name} names no EPSG code; {geojson.name} carries no CRS")
     if len(found):
         d_cm = 100 * found.dbh_m
         typer.echo(f"{cloud.name}: {len(found)} stems, DBH {d_cm.min():.1f}-{d_cm.max():.1f} cm "
@@ -231,7 +213,7 @@ def correct(
     trajectory: Path = typer.Option(..., "--trajectory", "-t", help="GNSS-IMU trajectory (CSV or TUM)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; must be empty unless --overwrite)."),
     config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
-    overwrite: bool = typer.Option(False, help="Replace files in a non-empty output folder."),
+    overwrite: bool = typer.Option(False, help="Replace a non-empty output folder as a whole."),
     reference: Optional[Path] = typer.Option(None, "--reference", help="Reference stems (CSV id,x,y,dbh[,z]) to "
                                              "measure the stem map against; adds report.html and the accuracy "
                                              "section of report.json."),
@@ -256,33 +238,21 @@ def correct(
     Example: forestslam correct survey.laz --trajectory trajectory.csv --out corrected/ --reference reference_stems.csv
     Example: forestslam correct survey.laz -t trajectory.csv -o corrected/ --control control_stems.csv
     """
+    from . import api
     from .config import load_config
-    from .pipeline import correct as run_correction
 
     cfg = load_config(config)
-    created = not out.exists()
-    prepare_output_dir(out, overwrite, inputs=tuple(p for p in (survey, trajectory, control) if p is not None))
     progress = StagedProgress({"ground": "ground (pass 1/3)", "slices": "slices (pass 2/3)",
                                "optimize": "pose graph (rounds)", "reproject": "reproject (pass 3/3)"})
     try:
-        if reference is not None or truth_trajectory is not None:
-            from .report import check_report_inputs
-
-            check_report_inputs(survey, reference=reference, truth_trajectory=truth_trajectory)
-        result = run_correction(survey, trajectory, out, cfg, progress=progress, control_path=control)
-    except BaseException:
-        # A run that fails leaves no trace: the folder it created goes too, if nothing is in it.
-        if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
-        raise
+        result = api.correct(survey, trajectory, out, cfg, progress=progress, control_path=control, reference=reference,
+                             truth_trajectory=truth_trajectory, overwrite=overwrite)
     finally:
         progress.close()
     for line in result.summary().lines(survey.name, out):
         typer.echo(line)
-    if reference is not None or truth_trajectory is not None:
-        from .report import accuracy_report
-
-        for line in accuracy_report(out, reference=reference, truth_trajectory=truth_trajectory).summary_lines():
+    if result.accuracy is not None:
+        for line in result.accuracy.summary_lines():
             typer.echo(line)
 
 

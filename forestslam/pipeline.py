@@ -94,6 +94,7 @@ class CorrectionResult:
     reprojection: dict = field(default_factory=dict)
     input_checks: dict = field(default_factory=dict)
     control: dict = field(default_factory=dict)  # ties and residuals at the control stems (empty without)
+    accuracy: object | None = None  # the AccuracyReport, when forestslam.correct was given a reference or truth
 
     def summary(self) -> CorrectionSummary:
         be = self.backend
@@ -137,7 +138,7 @@ class CorrectionResult:
             },
             "reprojection": self.reprojection,
             "timings_s": self.timings_s,
-            "outputs": self.outputs,
+            "outputs": sorted(self.outputs),  # file names in the output folder
             "config": config_to_dict(self.config),
         }
 

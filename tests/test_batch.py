@@ -111,18 +111,28 @@ def test_job_errors_become_rows(tmp_path, monkeypatch):
         monkeypatch.setattr("forestslam.pipeline.correct", fake)
         row = run_job(job, str(tmp_path / "out"), Config())
         assert (row.status, row.exit_code, row.error) == (status, code, message)
-        assert row.time_s >= 0 and (tmp_path / "out" / "j").is_dir()
+        assert row.time_s >= 0 and not (tmp_path / "out" / "j").exists()  # a failed job leaves no folder
 
 
-def test_overwrite_removes_the_outputs_of_an_earlier_run(tmp_path, monkeypatch):
+def test_overwrite_replaces_an_earlier_run_as_a_whole_and_a_failed_job_leaves_it_as_it_was(tmp_path, monkeypatch):
     sub = tmp_path / "out" / "j"
     touch(*(sub / name for name in OUTPUT_FILES), sub / "notes.txt")
+    job = BatchJob("j", tmp_path / "a.laz", tmp_path / "t.csv")
 
     def fail(*args, **kwargs):
         raise NothingToCorrectError("no stems")
     monkeypatch.setattr("forestslam.pipeline.correct", fail)
-    run_job(BatchJob("j", tmp_path / "a.laz", tmp_path / "t.csv"), str(tmp_path / "out"), Config(), overwrite=True)
-    assert [p.name for p in sub.iterdir()] == ["notes.txt"]   # a failed job leaves no stale results
+    run_job(job, str(tmp_path / "out"), Config(), overwrite=True)
+    assert sorted(p.name for p in sub.iterdir()) == sorted([*OUTPUT_FILES, "notes.txt"])
+
+    def succeed(survey, trajectory, out_dir, *args, **kwargs):
+        (Path(out_dir) / "report.json").write_text("{}")
+        raise KeyboardInterrupt  # interrupted after a first file: the earlier run stays whole
+    monkeypatch.setattr("forestslam.pipeline.correct", succeed)
+    with pytest.raises(KeyboardInterrupt):
+        run_job(job, str(tmp_path / "out"), Config(), overwrite=True)
+    assert sorted(p.name for p in sub.iterdir()) == sorted([*OUTPUT_FILES, "notes.txt"])
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["j"]  # no staging folder left
 
 
 def test_output_folders_are_checked_before_the_cluster_starts(tmp_path):

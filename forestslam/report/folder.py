@@ -180,6 +180,6 @@ def write_report_files(folder: Path, *, html: str, report: dict, stem_tables: Ma
     write_text(folder / "report.html", html, protect=protect)
     written["report.html"] = str(folder / "report.html")
     written["report.json"] = str(folder / "report.json")
-    report = {**report, "accuracy": {**report["accuracy"], "outputs": written}}
+    report = {**report, "accuracy": {**report["accuracy"], "outputs": sorted(written)}}  # names in the folder
     write_json(folder / "report.json", report)
     return written

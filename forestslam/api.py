@@ -1,0 +1,101 @@
+"""The public API's whole jobs: each call does what one command does, output folder included."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from .config import Config
+from .frontend.stems import StemFits
+from .pipeline import CorrectionResult, Progress
+
+
+def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str | Path | None = None,
+            config: Config | None = None, progress: Progress | None = None,
+            control_path: str | Path | None = None, *, reference: str | Path | None = None,
+            truth_trajectory: str | Path | None = None, overwrite: bool = False) -> CorrectionResult:
+    """Correct a survey's trajectory with its stems; write the corrected cloud, tables and report.
+
+    Parameters
+    ----------
+    survey_path : LAS/LAZ cloud georeferenced with ``trajectory_path``.
+    trajectory_path : trajectory CSV or TUM file (the GNSS-IMU solution).
+    out_dir : output folder, created: ``corrected.laz``, ``trajectory_corrected.csv``, ``stems.csv``,
+        ``stems_input.csv``, ``report_data.npz``, ``report.json``, ``config.toml`` (and, with a
+        reference or truth, the accuracy report). It appears complete or not at all; None computes
+        without writing.
+    config : configuration; defaults when None.
+    progress : optional ``progress(stage, done, total)``.
+    control_path : optional control stems, surveyed independently (CSV ``id,x,y,dbh[,z][,sigma_xy]``,
+        world metres at 1.3 m, same CRS as the cloud): where they can be tied to stems of the corrected
+        cloud one to one, they hold the stand's absolute position instead of the GNSS alone.
+    reference : optional reference stems (CSV ``id,x,y,dbh[,z]``) to measure the stem map against.
+    truth_trajectory : optional true trajectory (same format and time base) to measure trajectory errors.
+    overwrite : replace a non-empty ``out_dir`` as a whole (refused otherwise).
+
+    Returns
+    -------
+    CorrectionResult
+        With ``accuracy`` (an :class:`~forestslam.report.AccuracyReport`) when a reference or truth was given.
+    """
+    from .io.output_folder import check_output_target, whole_or_absent
+    from .pipeline import correct as run_correction
+    from .report import accuracy_report, check_report_inputs
+
+    measured = reference is not None or truth_trajectory is not None
+    if measured and out_dir is None:
+        raise ValueError("a reference or truth trajectory is measured from an output folder: give out_dir")
+    inputs = tuple(Path(p) for p in (survey_path, trajectory_path, control_path, reference, truth_trajectory)
+                   if p is not None)
+    if out_dir is not None:
+        check_output_target(out_dir, overwrite=overwrite, inputs=inputs)
+    if measured:
+        check_report_inputs(survey_path, reference=reference, truth_trajectory=truth_trajectory)
+    if out_dir is None:
+        return run_correction(survey_path, trajectory_path, None, config, progress, control_path)
+    final = Path(out_dir)
+    with whole_or_absent(final, overwrite=overwrite, inputs=inputs) as staging:
+        result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path)
+        accuracy = (accuracy_report(staging, reference=reference, truth_trajectory=truth_trajectory)
+                    if measured else None)
+    outputs = {name: str(final / name) for name in result.outputs}
+    if accuracy is not None:
+        accuracy = dataclasses.replace(accuracy, outputs={name: str(final / name) for name in accuracy.outputs})
+    return dataclasses.replace(result, outputs=outputs, accuracy=accuracy)
+
+
+def detect_stems(las_path: str | Path, config: Config | None = None, out: str | Path | None = None,
+                 geojson: str | Path | None = None, progress: Progress | None = None,
+                 overwrite: bool = False) -> StemFits:
+    """Find the stems in a cloud and measure their DBH at 1.3 m above ground; with ``out``, write the
+    stem table (CSV), and with ``geojson`` also the stems as GeoJSON points in the cloud's CRS.
+
+    Existing files are refused unless ``overwrite``; the cloud itself never is an output.
+    """
+    from .errors import OutputError
+    from .frontend.run import detect_stems as find_stems
+    from .io.geojson import epsg_from_wkt, write_point_geojson
+    from .io.las_header import read_las_info
+    from .io.stems_table import write_stem_table
+
+    targets = [Path(p) for p in (out, geojson) if p is not None]
+    for target in targets:
+        if target.resolve() == Path(las_path).resolve():
+            raise OutputError(f"{target} is the input cloud; choose another output")
+        if target.exists() and not overwrite:
+            raise OutputError(f"{target} exists; pass --overwrite (overwrite=True) to replace it")
+    info = read_las_info(las_path) if targets else None
+    found = find_stems(las_path, config, progress=progress)
+    if out is not None:
+        write_stem_table(out, found.columns(), origin_m=found.origin_m, protect=(las_path,))
+    if geojson is not None:
+        assert info is not None
+        columns = found.columns()
+        props = {k: v for k, v in columns.items() if k not in ("x", "y", "z")}
+        write_point_geojson(geojson, found.x_m + found.origin_m[0], found.y_m + found.origin_m[1], props,
+                            z_m=found.z_m + found.origin_m[2], epsg=epsg_from_wkt(info.crs_wkt),
+                            protect=tuple(p for p in (las_path, out) if p is not None))
+    return found
+
+
+__all__ = ["correct", "detect_stems"]
