@@ -19,7 +19,7 @@ Everything is measured against the simulator's truth. "In the stand": samples wh
 position lies inside the plot (stems in view). "Open sky": samples whose reported horizontal 1-sigma
 (√((σx²+σy²)/2), as `correct` computes it) is <= 5 cm. "Open sky holds both ends": the survey has
 open-sky samples before its first and after its last in-stand sample. Stems: detected stems matched
-one-to-one (linear_sum_assignment, 0.5 m gate) to the reference stems of DBH >= 10 cm, at 1.3 m.
+one-to-one (``forestslam.report.metrics.match_stems``, the report's own matching, 0.5 m gate) to the reference stems of DBH >= 10 cm, at 1.3 m.
 
 Target columns (target in brackets; ``pass`` lists the failed ones, or "ok"):
 - rel_stem_err_m: mean distance of the matched corrected stems from their reference after a 2-D rigid
@@ -67,9 +67,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
+from forestslam.report.metrics import match_stems
 from forestslam.config import load_config
 from forestslam.pipeline import correct
 from forestslam.geometry.pose import reproject_points
@@ -94,15 +94,6 @@ TARGETS = {
 
 # --- stems -------------------------------------------------------------------------------------
 
-def match(det_xy, ref_xy, gate=0.5):
-    if len(det_xy) == 0:
-        return np.empty(0, int), np.empty(0, int)
-    d = cdist(det_xy, ref_xy)
-    r, c = linear_sum_assignment(np.where(d < gate, d, 1e6))
-    ok = d[r, c] < gate
-    return r[ok], c[ok]
-
-
 def rigid_fit_2d(src_xy: np.ndarray, dst_xy: np.ndarray) -> tuple[float, np.ndarray]:
     """Rotation angle (rad) and translation (2,) of the least-squares rigid map src -> dst, no scale
     (Kabsch in 2-D: the angle has a closed form, no reflection can arise)."""
@@ -118,7 +109,8 @@ def stem_error(stems_xy, ref_xy, ref_dbh, relative=False, rigid=False):
     ``relative``: after removing the mean offset; ``rigid``: after the 2-D rigid fit of the matched
     stems onto the reference (the common shift and turn removed)."""
     big = ref_dbh >= 0.10
-    r, c = match(stems_xy, ref_xy[big])
+    m = match_stems(stems_xy, ref_xy[big], gate_m=0.5)
+    r, c = m.detected, m.reference
     det, ref = stems_xy[r], ref_xy[big][c]
     if rigid and len(r) >= 2:
         angle, shift = rigid_fit_2d(det, ref)

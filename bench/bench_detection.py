@@ -14,7 +14,7 @@ Definitions:
 * eligible reference tree: DBH ≥ 10 cm, ≥ 20 truth-labelled stem hits 1.0–1.6 m above the stem base,
   and ≥ 30 % of the circle covered by them (``arc_fraction`` around the true centre at 1.3 m, the
   detector's gap rule ``stems.arc_bin_deg``);
-* matching: one-to-one (``bench_correct.match``) between detections and ALL reference trees within
+* matching: one-to-one (``forestslam.report.metrics.match_stems``, the report's own) between detections and ALL reference trees within
   0.25 m; completeness = matched eligible / eligible; correctness = matched detections / detections;
 * centre and DBH RMSE over the matched eligible trees; "from column": detections flagged FROM_COLUMN,
   and their centre and DBH error where matched;
@@ -31,7 +31,6 @@ Truth labels are read here only, never by the pipeline.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pickle
 import subprocess
 import sys
@@ -41,7 +40,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from bench_correct import SCANNERS, match, scene_with_scanner  # bench/ is on sys.path when this runs
+from bench_correct import SCANNERS, scene_with_scanner  # bench/ is on sys.path when this runs
+from forestslam.report.metrics import match_stems
 from forestslam.config import Config
 from forestslam.frontend import run_frontend_points
 from forestslam.frontend.ground import extract_slice
@@ -98,7 +98,8 @@ def prepare(name: str, seed: int, scanner: str, duration_s: float | None, cfg: C
 def score(stems, data: dict) -> dict:
     ref_xy, ref_dbh = data["ref_xy"], data["ref_dbh"]
     elig = (ref_dbh >= MIN_DBH_M) & (data["hits"] >= MIN_HITS) & (data["arc"] >= MIN_ARC)
-    r, c = match(stems.xy_m, ref_xy, gate=GATE_M)
+    m = match_stems(stems.xy_m, ref_xy, gate_m=GATE_M)
+    r, c = m.detected, m.reference
     me = elig[c]
     rms = lambda a: float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")  # noqa: E731
     col = (stems.quality & FROM_COLUMN) > 0

@@ -37,9 +37,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
 
+from forestslam.report.metrics import match_stems
 from forestslam.config import Config
 from forestslam.frontend import run_frontend, run_frontend_points
 from forestslam.frontend.ground import DtmAccumulator
@@ -99,21 +98,11 @@ def eligible_stems(survey, xyz_true, bin_deg: float) -> tuple[np.ndarray, np.nda
     return (ref["dbh"] >= 0.10) & (arc >= 0.30), arc
 
 
-def match(det_xy: np.ndarray, ref_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One-to-one detection ↔ reference pairs within MATCH_M (rows into det, rows into ref)."""
-    if len(det_xy) == 0:
-        return np.empty(0, int), np.empty(0, int)
-    cost = cdist(det_xy, ref_xy)
-    cost[cost > MATCH_M] = 1e6
-    r, c = linear_sum_assignment(cost)
-    ok = cost[r, c] <= MATCH_M
-    return r[ok], c[ok]
-
-
 def stem_scores(det_xy, det_dbh, survey, elig) -> dict:
     ref = survey.reference
     ref_xy = np.column_stack([ref["x"], ref["y"]])
-    r, c = match(det_xy, ref_xy)
+    m = match_stems(det_xy, ref_xy, gate_m=MATCH_M)
+    r, c = m.detected, m.reference
     me = elig[c]
     d_pos = np.hypot(*(det_xy[r[me]] - ref_xy[c[me]]).T)
     d_dbh = det_dbh[r[me]] - ref["dbh"][c[me]]

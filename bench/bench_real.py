@@ -13,7 +13,7 @@ folder and `forestslam.correct` runs on them. One row per cloud and seed:
   points (the clouds ship no tree list; see `reference_stems`);
 - stem_err_before_m / after_m: mean horizontal distance of the stems detected in the erroneous cloud
   (before) and after the correction, each matched one-to-one to the reference within 0.5 m
-  (scipy's linear_sum_assignment, as bench_correct.py); matched_before / matched_after: how many;
+  (the report's own match_stems, through bench_correct.stem_error); matched_before / matched_after: how many;
 - stem_err_rel_after_m: the same after removing the mean offset of the matched stems (how sharp the
   corrected stand is, whatever its absolute position);
 - traj_rmse_before_m / after_m: horizontal trajectory RMSE over the samples where the platform is on a
