@@ -30,7 +30,7 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-_state = {"verbose": False, "terminated": False}
+_state: dict = {"verbose": False, "terminated": False, "interrupted": False, "finished": None}
 
 
 @app.callback()
@@ -106,6 +106,7 @@ def simulate(
         bar.close()
     with whole_or_absent(outdir, overwrite=overwrite) as staging:
         save_survey(staging, survey)
+    _state["finished"] = outdir
     s = survey.summary
     typer.echo(f"{scene_cfg.name} (seed {seed}, scanner {scene_cfg.scanner.preset or 'of the scene'}): "
                f"{s['points']:,} points, {s['duration_s']:.0f} s, {s['poses']:,} poses, {s['stems']} stems "
@@ -249,6 +250,7 @@ def correct(
                              truth_trajectory=truth_trajectory, overwrite=overwrite)
     finally:
         progress.close()
+    _state["finished"] = out
     for line in result.summary().lines(survey.name, out):
         typer.echo(line)
     if result.accuracy is not None:
@@ -361,25 +363,44 @@ def _raise_on_sigterm(signum, frame) -> None:
     raise KeyboardInterrupt  # unwinds like Ctrl-C: every partial file is removed on the way out
 
 
+def _raise_on_sigint(signum, frame) -> None:
+    # Remembered, because a library may wrap the KeyboardInterrupt into an error of its own on the way
+    # out (lazrs: "IoError: Failed to call write"; numba: "SystemError: CPUDispatcher ... returned a
+    # result with an exception set"): whatever arrives then is the interrupt, not a failure.
+    _state["interrupted"] = True
+    raise KeyboardInterrupt
+
+
+def _verbose_first(argv: list[str]) -> list[str]:
+    """--verbose / -v is an option of the app; accept it after the subcommand too (not after "--")."""
+    end = argv.index("--") if "--" in argv else len(argv)
+    flags = [a for a in argv[:end] if a in ("--verbose", "-v")]
+    return flags + [a for a in argv[:end] if a not in ("--verbose", "-v")] + argv[end:]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, map errors to exit codes and one-line messages."""
     # A scheduler's time limit or `kill` sends SIGTERM, whose default ends the process at once and
-    # leaves hidden .partial files behind.
-    _state["terminated"] = False
+    # leaves hidden staging folders and .partial files behind.
+    _state["terminated"] = _state["interrupted"] = False
+    _state["finished"] = None
+    argv = _verbose_first(list(sys.argv[1:] if argv is None else argv))
     previous = signal.signal(signal.SIGTERM, _raise_on_sigterm)
+    previous_int = signal.signal(signal.SIGINT, _raise_on_sigint)
     try:
         try:
             code = _run(argv)
         except KeyboardInterrupt:  # arrived while an error was being reported
             code = 130
-        if code == 130:
-            if _state["terminated"]:
-                typer.echo(f"terminated: {_INTERRUPTED}", err=True)
-                return 143
-            typer.echo(f"interrupted: {_INTERRUPTED}", err=True)
+        if code == 130 or _state["terminated"] or _state["interrupted"]:
+            what = (_INTERRUPTED if _state["finished"] is None else
+                    f"{_state['finished']} had been written completely before it")
+            typer.echo(f"{'terminated' if _state['terminated'] else 'interrupted'}: {what}", err=True)
+            return 143 if _state["terminated"] else 130
         return code
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
 
 
 def _run(argv: list[str] | None) -> int:
@@ -389,6 +410,8 @@ def _run(argv: list[str] | None) -> int:
         # typer turns KeyboardInterrupt into Exit(130) and, non-standalone, returns it
         return code if isinstance(code, int) else 0
     except ForestSlamError as exc:
+        if _state["interrupted"] or _state["terminated"]:
+            return 130
         if _state["verbose"]:
             logging.exception("error")
         typer.echo(f"error: {exc}", err=True)
@@ -400,7 +423,7 @@ def _run(argv: list[str] | None) -> int:
         return int(code or 0)
     except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into a message
         # Usage errors of click (or the click that typer vendors): they know how to show themselves.
-        if type(exc).__name__ == "Abort":
+        if type(exc).__name__ == "Abort" or _state["interrupted"] or _state["terminated"]:
             return 130
         if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
             exc.show()
