@@ -16,23 +16,12 @@ from forestslam.config import Config
 from forestslam.pipeline import correct
 from forestslam.errors import InputFormatError, NothingToCorrectError, OutputError, TimeBaseError
 from forestslam.outputs import OUTPUT_FILES
-from forestslam.simulate import load_scene, save_survey, simulate_survey
 
 
-def tiny_scene():
-    """The sample scene cut to its smallest: a ~60 s survey of a few trees seen on both lanes."""
-    s = load_scene("sample")
-    return dataclasses.replace(
-        s, name="tiny", plot=dataclasses.replace(s.plot, size_x_m=10.0, size_y_m=14.0),
-        platform=dataclasses.replace(s.platform, road_length_m=2.0, rate_hz=50.0),
-        scanner=dataclasses.replace(s.scanner, max_range_m=15.0, angular_step_deg=1.0))
-
-
-def make_campaign(root: Path) -> Path:
+def make_campaign(root: Path, saved_survey) -> Path:
     """Two tiny surveys, a truncated LAZ and a job with a broken config, listed in a CSV manifest."""
     for seed in (1, 2):
-        (root / f"s{seed}").mkdir()
-        save_survey(root / f"s{seed}", simulate_survey(tiny_scene(), seed=seed))
+        shutil.copytree(saved_survey("batch", seed), root / f"s{seed}")
     (root / "broken").mkdir()
     laz = (root / "s1" / "survey.laz").read_bytes()
     (root / "broken" / "survey.laz").write_bytes(laz[: len(laz) * 6 // 10])
@@ -49,8 +38,8 @@ def make_campaign(root: Path) -> Path:
 
 # One test for the whole campaign: under pytest-xdist a shared fixture would run once per worker process.
 @pytest.mark.slow
-def test_campaign_on_a_local_cluster(tmp_path):
-    manifest = make_campaign(tmp_path)
+def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
+    manifest = make_campaign(tmp_path, saved_survey)
     calls = []
     summary = run_batch(read_manifest(manifest), tmp_path / "out", Config(),
                         progress=lambda row, done, total: calls.append((row.name, done, total)))

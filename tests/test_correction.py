@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -13,23 +12,14 @@ from forestslam.errors import NothingToCorrectError
 from forestslam.io.las import read_las_info, read_points
 from forestslam.outputs import OUTPUT_FILES
 from forestslam.geometry.pose import reproject_points
-from forestslam.simulate import load_scene, save_survey, simulate_survey, stem_passes
+from forestslam.simulate import stem_passes
 from forestslam.simulate.forest import stem_surface_residual_m
 
 
-def small_scene():
-    s = load_scene("sample")
-    return dataclasses.replace(s, name="small", plot=dataclasses.replace(s.plot, size_x_m=24.0, size_y_m=22.0),
-                               platform=dataclasses.replace(s.platform, road_length_m=6.0))
-
-
 @pytest.fixture(scope="module")
-def corrected(tmp_path_factory):
-    root = tmp_path_factory.mktemp("correct")
-    survey = simulate_survey(small_scene(), seed=5)
-    save_survey(root, survey)
-    out = root / "out"
-    out.mkdir()
+def corrected(simulated, saved_survey, tmp_path_factory):
+    survey, root = simulated("small", 5), saved_survey("small", 5)
+    out = tmp_path_factory.mktemp("correct_out")
     result = correct(root / "survey.laz", root / "trajectory.csv", out)
     return survey, result, root, out
 
@@ -87,14 +77,10 @@ def test_correction_reduces_trajectory_error_in_the_stand(corrected):
     assert step.max() < 0.01   # smooth at 200 Hz
 
 
-def test_survey_without_revisits_is_refused(tmp_path):
-    s = small_scene()
-    one_lane = dataclasses.replace(s, platform=dataclasses.replace(s.platform, lane_count=1),
-                                   plot=dataclasses.replace(s.plot, size_y_m=8.0))
-    survey = simulate_survey(one_lane, seed=2)
-    save_survey(tmp_path, survey)
+def test_survey_without_revisits_is_refused(saved_survey):
+    root = saved_survey("small_one_lane", 2)
     with pytest.raises(NothingToCorrectError, match="two passes"):
-        correct(tmp_path / "survey.laz", tmp_path / "trajectory.csv", None)
+        correct(root / "survey.laz", root / "trajectory.csv", None)
 
 
 def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_reported_sigma():

@@ -141,16 +141,13 @@ def test_config_rejects_bad_observation_keys(values, message):
 
 
 @pytest.mark.slow
-def test_simulated_drifted_survey_every_pass_of_every_tree_is_observed():
+def test_simulated_drifted_survey_every_pass_of_every_tree_is_observed(simulated):
     """A small drifted survey: trees seen on 2+ passes have an observation on each (truth via stem_passes)."""
     from forestslam.config import Config
     from forestslam.frontend import run_frontend_points
-    from forestslam.simulate import load_scene, simulate_survey, stem_passes
+    from forestslam.simulate import stem_passes
 
-    s = load_scene("sample")
-    scene = dataclasses.replace(s, plot=dataclasses.replace(s.plot, size_x_m=22.0, size_y_m=18.0),
-                                platform=dataclasses.replace(s.platform, road_length_m=6.0))
-    survey = simulate_survey(scene, seed=11)
+    survey = simulated("observations", 11)
     fe = run_frontend_points(survey.xyz_m, survey.gps_time_s, Config(), trajectory=survey.navigation,
                              origin_m=survey.origin_m)
     obs = fe.observations

@@ -20,26 +20,15 @@ from forestslam.errors import ConfigError, ForestSlamError, InputFormatError
 from forestslam.io.stems_table import check_stems_in_extent, read_reference_stems
 from forestslam.report import ReportParams, match_stems, stem_accuracy
 from forestslam.report.figures import RenderUnavailable, slice_3d_png
-from forestslam.simulate import load_scene, save_survey, simulate_survey
 
 GATE_M, LIMIT_M = 0.5, 0.10
 
 
-def tiny_scene():
-    """The sample scene cut down: a 20 m x 18 m plot, two lanes, 1° beams, 50 Hz poses (~15 s to correct)."""
-    s = load_scene("sample")
-    return dataclasses.replace(
-        s, name="tiny_report", plot=dataclasses.replace(s.plot, size_x_m=20.0, size_y_m=18.0),
-        platform=dataclasses.replace(s.platform, road_length_m=4.0, rate_hz=50.0),
-        scanner=dataclasses.replace(s.scanner, angular_step_deg=1.0))
-
-
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(saved_survey, tmp_path_factory):
     """One survey corrected through the CLI with a reference and a truth: (survey folder, output folder, stdout)."""
-    root = tmp_path_factory.mktemp("report")
-    save_survey(root, simulate_survey(tiny_scene(), seed=7))
-    out = root / "out"
+    root = saved_survey("report", 7)
+    out = tmp_path_factory.mktemp("report") / "out"
     code = main(["correct", str(root / "survey.laz"), "--trajectory", str(root / "trajectory.csv"), "--out", str(out),
                  "--reference", str(root / "reference_stems.csv"),
                  "--truth-trajectory", str(root / "truth_trajectory.csv")])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
@@ -15,27 +13,22 @@ from forestslam.simulate.scanner import GROUND, STEM, build_ray_scene, cast_beam
 from forestslam.simulate.survey import simulation_bounds_m
 
 
-def tiny_scene():
+@pytest.fixture(scope="module")
+def tiny_scene(shrunk_sample):
     """The shipped sample scene shrunk to a 22 × 18 m plot: seconds to simulate, physics unchanged."""
-    s = load_scene("sample")
-    return dataclasses.replace(
-        s, name="tiny",
-        plot=dataclasses.replace(s.plot, size_x_m=22.0, size_y_m=18.0),
-        scanner=dataclasses.replace(s.scanner, angular_step_deg=0.75, max_range_m=25.0),
-        platform=dataclasses.replace(s.platform, road_length_m=6.0),
-    )
+    return shrunk_sample("tiny")
 
 
 @pytest.fixture(scope="module")
-def survey():
-    return simulate_survey(tiny_scene(), seed=11)
+def survey(simulated):
+    return simulated("tiny", 11)
 
 
-def test_same_seed_same_survey_other_seed_other(survey):
-    again = simulate_survey(tiny_scene(), seed=11)
+def test_same_seed_same_survey_other_seed_other(survey, tiny_scene):
+    again = simulate_survey(tiny_scene, seed=11)
     np.testing.assert_array_equal(again.xyz_m, survey.xyz_m)
     np.testing.assert_array_equal(again.gps_time_s, survey.gps_time_s)
-    other = simulate_survey(tiny_scene(), seed=12)
+    other = simulate_survey(tiny_scene, seed=12)
     assert other.xyz_m.shape != survey.xyz_m.shape or not np.allclose(other.xyz_m, survey.xyz_m)
 
 
