@@ -38,12 +38,13 @@ LAYER = {
     "io": IO,
     "frontend": METHOD, "backend": METHOD,
     "pipeline": PRODUCTS, "reproject": PRODUCTS, "outputs": PRODUCTS, "validation": PRODUCTS, "summary": PRODUCTS,
-    "report": TOP, "cli": TOP, "batch": TOP, ROOT: TOP,
+    "report": TOP, "api": TOP, "cli": TOP, "batch": TOP, ROOT: TOP,
 }
 SIMULATE = "simulate"
 CORE = {part for part, layer in LAYER.items() if layer < TOP}
-NEVER_IN_CORE = {"report", "cli", "batch", SIMULATE, ROOT}
-SIMULATE_MAY_IMPORT = {"errors", "config", "geometry", "io", SIMULATE}
+NEVER_IN_CORE = {"report", "api", "cli", "batch", SIMULATE, ROOT}
+# A real cloud surveyed again (simulate/real.py) finds its ground and stems with the front-end.
+SIMULATE_MAY_IMPORT = {"errors", "config", "geometry", "io", "frontend", SIMULATE}
 # The front-end's data types the back-end may import (found so on issue 15's layout): classes only.
 BACKEND_MAY_TAKE = {"StemFits", "Observations"}
 
@@ -271,7 +272,7 @@ SYNTHETIC = {
     "cli.py": "from .simulate import survey\nfrom . import report, batch\n",
     "batch.py": "",
     "simulate/__init__.py": "",
-    "simulate/survey.py": "from ..io.las import *\n\ndef real():\n    from ..frontend.stems import StemFits\n",
+    "simulate/survey.py": "from ..io.las import *\n\ndef real():\n    from ..backend.graph import optimize\n",
     "summary.py": "import forestslam.simulate.survey as s\nimport forestslam\n",   # core -> simulate, root
 }
 
