@@ -30,6 +30,9 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+EXIT_CODES = ("Exit codes: 0 success; 1 internal error (a bug: run again with --verbose and report it); 2 bad "
+              "input, configuration or output location; 3 nothing to correct (no stem seen on two passes); 4 some "
+              "surveys of a batch failed; 130 interrupted (Ctrl-C); 143 terminated (SIGTERM).")
 _state: dict = {"verbose": False, "terminated": False, "interrupted": False, "finished": None}
 
 
@@ -65,7 +68,7 @@ class StagedProgress:
         self.bars = {}
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def simulate(
     outdir: Path = typer.Argument(..., help="Folder to write the survey into."),
     scene: str = typer.Option("sparse_pine", help="Scene name from configs/scenes/ or a scene TOML path."),
@@ -118,7 +121,7 @@ def simulate(
     typer.echo(f"  generated in {s['generation_time_s']:.1f} s -> {outdir}")
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def scenes():
     """List the shipped simulator scenes."""
     from .simulate import load_scene, scene_names
@@ -127,7 +130,7 @@ def scenes():
         typer.echo(f"{name:14s} {load_scene(name).description}")
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def summary(
     survey: Path = typer.Argument(..., help="LAS/LAZ survey file."),
     trajectory: Path = typer.Option(..., "--trajectory", "-t", help="Trajectory CSV or TUM file."),
@@ -162,7 +165,7 @@ def summary(
         typer.echo(f"summary written to {out / 'summary.json'}")
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def stems(
     cloud: Path = typer.Argument(..., help="LAS/LAZ point cloud."),
     out: Path = typer.Option(..., "--out", "-o", help="Stem table to write (CSV: id,x,y,z,dbh,...)."),
@@ -208,7 +211,7 @@ def stems(
     typer.echo(f"  stem table written to {out}" + (f", GeoJSON to {geojson}" if geojson else ""))
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def correct(
     survey: Path = typer.Argument(..., help="LAS/LAZ survey georeferenced with the trajectory."),
     trajectory: Path = typer.Option(..., "--trajectory", "-t", help="GNSS-IMU trajectory (CSV or TUM)."),
@@ -269,7 +272,7 @@ def _metres(text: str, option: str) -> tuple[float, ...]:
                           f"got {text!r}") from None
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def report(
     folder: Path = typer.Argument(..., help="Output folder of `forestslam correct`."),
     reference: Optional[Path] = typer.Option(None, "--reference", help="Reference stems (CSV id,x,y,dbh[,z], world "
@@ -308,7 +311,7 @@ def report(
         typer.echo(line)
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def batch(
     manifest: Path = typer.Argument(..., help="CSV manifest (header name,survey,trajectory[,config][,reference][,control]; "
                                               "paths relative to it) or a folder of survey folders."),
@@ -328,8 +331,7 @@ def batch(
     subfolder holding one *.laz/*.las and its trajectory.csv (or its only other *.csv/*.txt). The table at
     the end gives per survey its status, stems, landmarks, observations used, correction and time.
 
-    Exit codes: 0 when no survey failed (one with nothing to correct is reported, not failed), 4 when some
-    failed, 2 for a bad manifest, output folder or scheduler address.
+    A survey with nothing to correct is reported, not failed: the batch exits 0 unless some survey failed (4).
 
     Example: forestslam batch campaign/manifest.csv --out campaign/corrected --workers 2
     """

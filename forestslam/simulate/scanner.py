@@ -10,6 +10,7 @@ results do not depend on threading or chunking.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numba as nb
@@ -301,6 +302,13 @@ def _nearest_hit(ox, oy, oz, dx, dy, dz, t_min, t_max, seed, beam, salt, grid, t
     if best_t > t_max:
         return np.inf, NONE, -1, 0.0
     return best_t, best_kind, best_obj, best_cos
+
+
+# numba tries TBB first and warns when the installed TBB is older than it needs (a NumbaWarning in the
+# middle of `simulate`); OpenMP and numba's own work queue run the ray caster as well. A priority the user
+# set in NUMBA_THREADING_LAYER_PRIORITY is kept.
+if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+    nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
 @nb.njit(parallel=True, cache=True)

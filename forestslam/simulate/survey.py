@@ -7,6 +7,7 @@ p_err = T_nav(t) · T_true(t)⁻¹ · p_true, so a stem seen on two passes appea
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -69,8 +70,9 @@ def scene_for_duration(scene: Scene, duration_s: float) -> Scene:
     ta, tb = (path_duration_s(with_length(x), plan_path(with_length(x))) for x in (a, b))
     lx = a + (duration_s - ta) * (b - a) / (tb - ta)
     if lx < 5.0:
-        raise ConfigError(f"a survey of {duration_s:.0f} s is too short for scene {scene.name!r}: "
-                          f"give --duration of at least {ta - (a - 5.0) * (tb - ta) / (b - a):.0f} s")
+        shortest = ta - (a - 5.0) * (tb - ta) / (b - a)
+        raise ConfigError(f"a survey of {duration_s:g} s is too short for scene {scene.name!r}: "
+                          f"give --duration of at least {math.ceil(shortest)} s")  # rounded up: that one is enough
     return with_length(float(lx))
 
 
