@@ -73,6 +73,7 @@ def detect_stems(las_path: str | Path, config: Config | None = None, out: str | 
     Existing files are refused unless ``overwrite``; the cloud itself never is an output.
     """
     from .errors import OutputError
+    from .frontend.quality import quality_names
     from .frontend.run import detect_stems as find_stems
     from .io.geojson import epsg_from_wkt, write_point_geojson
     from .io.las_header import read_las_info
@@ -92,6 +93,7 @@ def detect_stems(las_path: str | Path, config: Config | None = None, out: str | 
         assert info is not None
         columns = found.columns()
         props = {k: v for k, v in columns.items() if k not in ("x", "y", "z")}
+        props["quality_flags"] = quality_names(columns["quality"])
         write_point_geojson(geojson, found.x_m + found.origin_m[0], found.y_m + found.origin_m[1], props,
                             z_m=found.z_m + found.origin_m[2], epsg=epsg_from_wkt(info.crs_wkt),
                             protect=tuple(p for p in (las_path, out) if p is not None))

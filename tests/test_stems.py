@@ -197,6 +197,10 @@ def test_cli_stems_writes_table_and_geojson(tmp_path, synthetic_plot):
     assert len(doc["features"]) == len(truth)
     x, y, z = doc["features"][0]["geometry"]["coordinates"]
     assert 385_000 - 10 < x < 385_000 + 10 and 6_790_000 - 10 < y < 6_790_000 + 10 and z == pytest.approx(101.3, abs=0.02)
+    # The quality bit mask also by name.
+    for feature in doc["features"]:
+        bits, names = feature["properties"]["quality"], feature["properties"]["quality_flags"]
+        assert names == ",".join(n for b, n in QUALITY_FLAGS.items() if bits & b)
     # An existing output is not replaced without --overwrite.
     assert main(["stems", str(cloud), "--out", str(out)]) == 2
     assert main(["stems", str(cloud), "--out", str(out), "--overwrite"]) == 0

@@ -20,6 +20,7 @@ __all__ = [
     "RADIUS_PRIOR",
     "passes_disagree",
     "quality_flags",
+    "quality_names",
 ]
 
 PARTIAL_ARC = 1        # under half of the circle seen
@@ -30,6 +31,19 @@ RADIUS_PRIOR = 16      # observations: arc too short to fit a radius; it comes f
 FROM_COLUMN = 32       # stems: fitted on the 1.0–4.0 m column (leaning, tapering), not on the breast-height slice
 QUALITY_FLAGS = {PARTIAL_ARC: "partial_arc", HIGH_RMSE: "high_rmse", PASSES_DISAGREE: "passes_disagree",
                  FEW_POINTS: "few_points", RADIUS_PRIOR: "radius_prior", FROM_COLUMN: "from_column"}
+
+
+
+def quality_names(quality) -> NDArray[np.str_]:
+    """(n,) the flags of each ``quality`` bit mask by name, comma-separated ("" when none): what the
+    GeoJSON carries beside the number.
+
+    >>> quality_names(np.array([0, PARTIAL_ARC | FEW_POINTS])).tolist()
+    ['', 'partial_arc,few_points']
+    """
+    q = np.asarray(quality, dtype=np.int64)
+    return np.array([",".join(name for bit, name in QUALITY_FLAGS.items() if v & bit) for v in q.tolist()], dtype=str)
+
 
 _DISAGREE_M = 0.05       # passes whose centres lie farther apart than this (and 3 RMSE) disagree
 

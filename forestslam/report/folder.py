@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputFormatError
 from ..frontend.passes import ReportData
+from ..frontend.quality import quality_names
 from ..geometry.pose import Trajectory
 from ..io.atomic import write_text
 from ..io.geojson import write_point_geojson
@@ -173,6 +174,8 @@ def write_report_files(folder: Path, *, html: str, report: dict, stem_tables: Ma
     if geojson is not None:
         c = geojson["columns"]
         props = {k: v if k in ("id", "ref_id") else _typed(v) for k, v in c.items() if k not in ("x", "y", "z")}
+        if "quality" in c:
+            props["quality_flags"] = quality_names(_typed(c["quality"]))
         z = c["z"] + origin_m[2] if "z" in c else None
         written[geojson["name"]] = str(write_point_geojson(folder / geojson["name"], c["x"] + origin_m[0],
                                                            c["y"] + origin_m[1], props, z_m=z, epsg=geojson["epsg"],
