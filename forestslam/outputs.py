@@ -15,8 +15,8 @@ from .io.stems_table import write_stem_table
 from .io.trajectory import write_trajectory
 from .reproject import reproject_cloud
 
-OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "stems.csv", "stems_input.csv", "report_data.npz",
-                "report.json", "config.toml")
+OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "trajectory_corrected.tum", "stems.csv", "stems_input.csv",
+                "report_data.npz", "report.json", "config.toml")
 
 
 def _inputs_record(survey_path: Path, trajectory_path: Path) -> dict:
@@ -60,6 +60,8 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     offset = result.config.io.time_offset_s
     out_traj = Trajectory(c.time_s - offset, c.xyz_m, c.quat_xyzw, c.origin_m)
     write_trajectory(paths["trajectory_corrected.csv"], out_traj, include_sigmas=False, protect=inputs)
+    # The same poses as TUM, for trajectory tools: evo_ape tum truth.tum trajectory_corrected.tum
+    write_trajectory(paths["trajectory_corrected.tum"], out_traj, fmt="tum", protect=inputs)
     write_stem_table(paths["stems.csv"], result.stems.columns(), origin_m=result.stems.origin_m, protect=inputs)
     fe = result.frontend
     write_stem_table(paths["stems_input.csv"], fe.stems.columns(), origin_m=fe.stems.origin_m, protect=inputs)

@@ -7,12 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from forestslam.pipeline import correct
 from forestslam.errors import NothingToCorrectError
+from forestslam.geometry.pose import reproject_points
 from forestslam.io.las_header import read_las_info
 from forestslam.io.las_read import read_points
+from forestslam.io.trajectory import read_trajectory
 from forestslam.outputs import OUTPUT_FILES
-from forestslam.geometry.pose import reproject_points
+from forestslam.pipeline import correct
 from forestslam.simulate import stem_passes
 from forestslam.simulate.forest import stem_surface_residual_m
 
@@ -32,6 +33,12 @@ def test_outputs_are_complete(corrected):
     assert report["rounds"] and report["rounds"][-1]["association"]["landmarks"] > 0
     assert (out / "stems.csv").read_text().splitlines()[0].startswith("id,x,y,z,dbh")
     assert (out / "trajectory_corrected.csv").read_text().splitlines()[0] == "time,x,y,z,roll,pitch,yaw"
+    # The TUM copy holds the same poses (evo_ape tum truth.tum trajectory_corrected.tum).
+    csv = read_trajectory(out / "trajectory_corrected.csv")
+    tum = read_trajectory(out / "trajectory_corrected.tum", origin_m=csv.origin_m)
+    np.testing.assert_allclose(tum.time_s, csv.time_s, atol=1e-6)
+    np.testing.assert_allclose(tum.xyz_m, csv.xyz_m, atol=1e-6)
+    assert np.degrees((tum.rotations.inv() * csv.rotations).magnitude()).max() < 1e-5
 
 
 def test_corrected_cloud_differs_only_in_xyz(corrected):
