@@ -34,6 +34,9 @@ def param(default: Any, unit: str, help: str, min: float | None = None, max: flo
 class IOConfig:
     chunk_points: int = param(2_000_000, "points", "points per chunk when streaming LAS/LAZ", 10_000, 100_000_000)
     time_offset_s: float = param(0.0, "s", "added to trajectory times before matching them to point gps_time")
+    max_point_range_m: float = param(100.0, "m", "points lying a median farther than this from the scanner at their "
+                                     "times are refused (another CRS, an offset or another survey); a few percent "
+                                     "beyond it are warned about", 1.0, 100_000.0)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,6 @@ from .frontend.stems import StemFits
 from .geometry.pose import Trajectory
 
 if TYPE_CHECKING:
-    from .frontend.observations import Observations
     from .io.stems_table import StemTable
 
 logger = logging.getLogger(__name__)
@@ -175,7 +174,11 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     clock.lap("validate")
     # 1-3. Front-end: DTM, slices, stems, one observation per pass and band over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory, progress=progress)
-    obs = _observations_to_correct(fe, checked.info, trajectory, Path(trajectory_path))
+    fe, left_out = _observations_to_correct(fe, checked.info, trajectory, Path(trajectory_path))
+    if left_out is not None:
+        checked = dataclasses.replace(checked, notes=(*checked.notes, left_out))
+    obs = fe.observations
+    assert obs is not None
     clock.lap("frontend")
     # 4-5. Back-end: associate, optimise, re-associate (control stems tied in the last round).
     tie = None
@@ -236,8 +239,10 @@ def _check_room_for_outputs(out_dir: Path, survey: Path, trajectory: Path) -> No
     check_output_folder(out_dir, needed_bytes=needed)
 
 
-def _observations_to_correct(fe: FrontEnd, info, trajectory: Trajectory, trajectory_path: Path) -> "Observations":
-    """The front-end's observations, refused when there are none or their times miss the trajectory."""
+def _observations_to_correct(fe: FrontEnd, info, trajectory: Trajectory, trajectory_path: Path
+                             ) -> tuple[FrontEnd, str | None]:
+    """The front-end with only the observations the trajectory spans (those outside it stay where they
+    are, like their points), and a note counting the others; refused when none is left."""
     from .io.timebase import check_time_overlap
 
     obs = fe.observations
@@ -246,7 +251,17 @@ def _observations_to_correct(fe: FrontEnd, info, trajectory: Trajectory, traject
     check_time_overlap((float(obs.t_start_s.min()), float(obs.t_end_s.max())), trajectory.span_s,
                        cloud_time_type=info.gps_time_type, cloud_name=info.path.name,
                        trajectory_name=trajectory_path.name)
-    return obs
+    t0, t1 = trajectory.span_s
+    inside = (obs.t_start_s >= t0) & (obs.t_end_s <= t1)
+    if inside.all():
+        return fe, None
+    if not inside.any():
+        raise NothingToCorrectError(f"none of the {len(obs)} stem observations of {info.path.name} lies within the "
+                                    f"trajectory span {t0:.3f}-{t1:.3f} s: nothing to correct")
+    note = (f"{info.path.name}: {int((~inside).sum())} of {len(obs)} stem observations lie (partly) outside the "
+            f"trajectory span {t0:.3f}-{t1:.3f} s and were left out; the overlapping part is corrected")
+    logger.warning("%s", note)
+    return dataclasses.replace(fe, observations=obs.subset(inside)), note
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ __all__ = ["CheckedInputs", "validate_inputs"]
 
 logger = logging.getLogger(__name__)
 
-MAX_POINT_DISTANCE_M = 1000.0  # MLS points lie within a few hundred metres of the scanner at their time
+FAR_SHARE_WARNING = 0.02  # a larger share of the points beyond io.max_point_range_m is worth a warning
 GAP_WARNING_S = 1.0  # trajectory gaps longer than this are worth a warning
 LOW_RATE_WARNING_HZ = 10.0  # slower trajectories cannot follow a walking or driving scanner
 _TIME_LABEL = {"week_seconds": "GPS week seconds", "adjusted_standard": "adjusted standard GPS time",
@@ -142,7 +142,7 @@ def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
                                  cloud_name=survey_path.name, trajectory_name=trajectory_path.name + shifted,
                                  applied_offset_s=offset)
     # 5. The points lie near the trajectory: one coordinate system.
-    _check_same_place(scan, trajectory, survey_path.name, trajectory_path.name)
+    far_share = _check_same_place(scan, trajectory, survey_path.name, trajectory_path.name, cfg.io.max_point_range_m)
 
     n_outside = scan.n_outside_span if scan.exact else round(
         scan.n_outside_span / max(scan.points_read, 1) * info.point_count)
@@ -150,6 +150,10 @@ def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
     _note_cloud(notes, info, scan, survey_path.name)
     _note_trajectory(notes, trajectory, trajectory_path.name, offset)
     _note_outside(notes, overlap, n_outside, scan.exact, info.point_count, survey_path.name)
+    if far_share > FAR_SHARE_WARNING:
+        _warn(notes, f"{survey_path.name}: {100 * far_share:.0f} % of the points looked at lie more than "
+                     f"{cfg.io.max_point_range_m:g} m from the scanner at their times (io.max_point_range_m); "
+                     "outliers, or parts of the cloud georeferenced with another trajectory")
     return CheckedInputs(info, trajectory, scan, overlap, int(n_outside), scan.exact, tuple(notes),
                          survey_path, trajectory_path)
 
@@ -167,26 +171,30 @@ def _check_point_times(scan: PointScan) -> None:
         )
 
 
-def _check_same_place(scan: PointScan, trajectory: Trajectory, cloud_name: str, trajectory_name: str) -> None:
-    """InputFormatError when the points lie far from the scanner at their times (another CRS or survey)."""
+def _check_same_place(scan: PointScan, trajectory: Trajectory, cloud_name: str, trajectory_name: str,
+                      max_range_m: float) -> float:
+    """InputFormatError when the points lie a median farther than ``max_range_m`` from the scanner at their
+    times (another CRS, an offset, another survey); else the share of the sampled points beyond it."""
     t0, t1 = trajectory.span_s
     t = scan.sample_gps_time_s
     inside = (t >= t0) & (t <= t1)
     if not inside.any():
-        return
+        return 0.0
     xyz_traj, _ = trajectory.interpolate(t[inside])
-    distance = np.hypot(*(scan.sample_xyz_m[inside, :2] - xyz_traj[:, :2]).T)
+    distance = np.linalg.norm(scan.sample_xyz_m[inside] - xyz_traj, axis=1)
     median_m = float(np.median(distance))
-    if median_m > MAX_POINT_DISTANCE_M:
+    if median_m > max_range_m:
         world = trajectory.xyz_m[:, :2] + trajectory.origin_m[:2]
         raise InputFormatError(
             f"the points of {cloud_name} lie a median {median_m:,.0f} m from the {trajectory_name} positions at "
-            f"the same times (a scanner reaches a few hundred metres): the trajectory (x {world[:, 0].min():.1f}"
+            f"the same times, beyond what a forest scanner sees (io.max_point_range_m = {max_range_m:g} m): the "
+            f"trajectory (x {world[:, 0].min():.1f}"
             f"…{world[:, 0].max():.1f}, y {world[:, 1].min():.1f}…{world[:, 1].max():.1f}) and the cloud (x "
             f"{scan.xyz_min_m[0]:.1f}…{scan.xyz_max_m[0]:.1f}, y {scan.xyz_min_m[1]:.1f}…{scan.xyz_max_m[1]:.1f}) "
-            f"are in different coordinate systems or from different surveys; export the trajectory in the "
-            f"cloud's coordinate system"
+            f"are in different coordinate systems, shifted by an offset, or from different surveys; export the "
+            f"trajectory in the cloud's coordinate system (check the CRS and any false easting or offset)"
         )
+    return float(np.mean(distance > max_range_m))
 
 
 # --- notes ---------------------------------------------------------------------------------------------

@@ -313,6 +313,19 @@ def _trajectory_in_degrees(tmp: Path, s: Surveys) -> Inputs:
     return _good(tmp, s, trajectory=path)
 
 
+def _trajectory_500_m_off(tmp: Path, s: Surveys) -> Inputs:
+    # The right times and CRS, but every position 500 m east (a false easting or offset applied twice).
+    lines = s.csv_lines()
+    out = lines[:1]
+    for line in lines[1:]:
+        f = line.split(",")
+        f[1] = f"{float(f[1]) + 500.0:.6f}"
+        out.append(",".join(f))
+    path = tmp / "shifted.csv"
+    path.write_text("\n".join(out) + "\n")
+    return _good(tmp, s, trajectory=path)
+
+
 def _tum_with_bad_quaternion(tmp: Path, s: Surveys) -> Inputs:
     path = tmp / "traj.tum"
     path.write_text("# timestamp tx ty tz qx qy qz qw\n"
@@ -401,6 +414,8 @@ CASES = [
          validated=True),
     Case("trajectory in degrees", _trajectory_in_degrees, 2,
          ("survey.laz", "degrees.csv", "different coordinate systems"), validated=True),
+    Case("trajectory 500 m off the cloud", _trajectory_500_m_off, 2,
+         ("survey.laz", "shifted.csv", "lie a median 50", "io.max_point_range_m = 100 m", "offset"), validated=True),
     # configuration
     Case("config unknown key", _config("[io]\nchunk_point = 20000\n"), 2,
          ("cfg.toml", "unknown key io.chunk_point", "did you mean chunk_points")),

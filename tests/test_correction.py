@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+import forestslam
 from forestslam.errors import NothingToCorrectError
 from forestslam.geometry.pose import reproject_points
 from forestslam.io.las_header import read_las_info
@@ -213,3 +214,25 @@ def test_work_beside_is_stopped_when_the_caller_fails_first():
     # Nothing of it is left running (the context kills and reaps it).
     import multiprocessing as mp
     assert not [p for p in mp.active_children() if p.is_alive()]
+
+
+@pytest.mark.slow
+def test_a_trajectory_covering_part_of_the_cloud_corrects_that_part_and_says_so(saved_survey, tmp_path):
+    root = saved_survey("small", 5)
+    lines = (root / "trajectory.csv").read_text().splitlines()
+    header, rows = lines[0], lines[1:]
+    cut = tmp_path / "first_two_thirds.csv"
+    cut.write_text("\n".join([header, *rows[: 2 * len(rows) // 3]]) + "\n")
+    out = tmp_path / "out"
+    result = forestslam.correct(root / "survey.laz", cut, out)
+    notes = json.loads((out / "report.json").read_text())["input_checks"]["notes"]
+    assert any("were left out; the overlapping part is corrected" in n for n in notes), notes
+    assert any("lie outside the trajectory span" in n for n in notes), notes
+    t1 = result.input_trajectory.span_s[1]
+    obs = result.frontend.observations
+    assert len(obs) > 0 and obs.t_end_s.max() <= t1
+    a, b = read_points(root / "survey.laz"), read_points(out / "corrected.laz", origin_m=read_las_info(
+        root / "survey.laz").default_origin())
+    after = a.gps_time_s > t1 + 1e-6
+    assert after.any() and a.xyz_m.shape == b.xyz_m.shape
+    np.testing.assert_allclose(b.xyz_m[after], a.xyz_m[after], atol=1e-3)  # outside the span: left where they are

@@ -7,7 +7,6 @@ import doctest
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 import forestslam.frontend.observations as observations_module
 from forestslam.config import ObservationConfig, StemConfig, config_from_dict
@@ -61,10 +60,11 @@ def test_two_passes_offset_by_30cm_give_two_observations_with_their_own_centres(
         assert np.all(np.abs(obs.gps_time_s[rows] - t0 - 0.15) <= 0.15)  # no point of the other pass
         assert obs.inlier[rows].mean() > 0.98
     assert obs.z_m == pytest.approx([3.25, 3.25])
-    assert obs.xyz_body_m is None
 
 
-def test_csr_layout_and_body_frame_are_exact():
+def test_csr_layout_subsets_and_the_back_ends_body_frame_are_exact():
+    from forestslam.backend.rounds import attach_observations, nearest_sample
+
     rng = np.random.default_rng(2)
     traj = straight_trajectory()
     parts = [pass_points(np.array([1.0, 5.0]), 0.15, 180, 360, 120.0, rng),
@@ -78,17 +78,24 @@ def test_csr_layout_and_body_frame_are_exact():
     np.testing.assert_array_equal(obs.observation_of_point, np.repeat(np.arange(3), obs.n_points))
     assert set(obs.point_index.tolist()) <= set(sl.index.tolist())
     np.testing.assert_allclose(obs.origin_m, points_origin)
-    for k in range(len(obs)):
-        rows = obs.rows(k)
-        x_wb, R_wb = traj.interpolate(np.array([obs.t_mid_s[k]]))
-        p_traj_frame = obs.xyz_m[rows] + points_origin - traj.origin_m
-        expected = (p_traj_frame - x_wb) @ R_wb.as_matrix()[0]  # R^T (p - x) for row vectors
-        np.testing.assert_allclose(obs.xyz_body_m[rows], expected, atol=1e-9)
-        # and back: R p_body + x is the point again
-        back = Rotation.from_quat(R_wb.as_quat()).apply(np.array(obs.xyz_body_m[rows])) + x_wb  # scipy wants writable
-        np.testing.assert_allclose(back, p_traj_frame, atol=1e-9)
     with pytest.raises(ValueError, match="read-only"):
         obs.xyz_m[0, 0] = 1.0
+    # A subset keeps each observation with exactly its points.
+    keep = np.array([True, False, True])
+    sub = obs.subset(keep)
+    assert len(sub) == 2 and sub.id.tolist() == [0, 1]
+    for new, old in enumerate(np.flatnonzero(keep)):
+        np.testing.assert_array_equal(sub.xyz_m[sub.rows(new)], obs.xyz_m[obs.rows(old)])
+        assert sub.t_mid_s[new] == obs.t_mid_s[old] and sub.candidate_id[new] == obs.candidate_id[old]
+    # The back-end holds each observation's inliers in the body frame of its nearest pose: p_body = Rᵀ (p − x).
+    same = build_observations(sl, trajectory=traj, origin_m=traj.origin_m)
+    att = attach_observations(same, traj)
+    np.testing.assert_array_equal(att.node, nearest_sample(traj, same.t_mid_s))
+    for k in range(len(same)):
+        rows = same.rows(k)
+        p = same.xyz_m[rows][same.inlier[rows]]
+        x, R = traj.xyz_m[att.node[k]], traj.rotations[att.node[k]].as_matrix()
+        np.testing.assert_allclose(att.points_body_m[att.offsets[k]:att.offsets[k + 1]], (p - x) @ R, atol=1e-9)
 
 
 def test_a_sliver_of_a_pass_borrows_the_radius_of_the_better_pass():
@@ -172,4 +179,3 @@ def test_simulated_drifted_survey_every_pass_of_every_tree_is_observed(simulated
             seen.append(hit)
     assert len(seen) >= 10
     assert np.mean(seen) > 0.9
-    assert obs.xyz_body_m is not None and np.all(np.isfinite(obs.xyz_body_m))

@@ -8,7 +8,7 @@ candidate is split where its points pause in time (passes), and every pass gets 
 The back-end associates observations across passes from their centres, radii, arcs and times.
 
 Layout: :class:`Observations` holds flat per-observation arrays and, in CSR form, the points of every
-observation (``offsets[k]:offsets[k + 1]`` into the flat point arrays), in local and body frames.
+observation (``offsets[k]:offsets[k + 1]`` into the flat point arrays), in local coordinates.
 """
 
 from __future__ import annotations
@@ -68,8 +68,6 @@ class Observations:
     gps_time_s : (N,) point times.
     inlier : (N,) bool, within the inlier threshold of the observation's circle.
     point_index : (N,) int64 index of the point in the source cloud.
-    xyz_body_m : (N, 3) the points in the body frame of the pose at the observation's ``t_mid_s``,
-        ``p_body = R_wb(t_mid)ᵀ (p − x_wb(t_mid))``; None without a trajectory.
     origin_m : (3,) local origin of ``xyz_m`` and the centres, world metres.
     bands_m : (b, 2) the bands' lower and upper heights above ground, metres.
     """
@@ -94,7 +92,6 @@ class Observations:
     gps_time_s: NDArray[np.float64]
     inlier: NDArray[np.bool_]
     point_index: NDArray[np.int64]
-    xyz_body_m: Points3 | None = None
     origin_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     bands_m: NDArray[np.float64] = field(default_factory=lambda: np.array([[3.0, 3.5]]))
 
@@ -105,7 +102,7 @@ class Observations:
                   "centre_xy_m": (n, 2), "z_m": (n,), "radius_m": (n,), "arc_fraction": (n,), "rmse_m": (n,),
                   "n_points": (n,), "n_inliers": (n,), "tilt_xy": (n, 2), "quality": (n,), "band": (n,), "offsets": (n + 1,),
                   "xyz_m": (m, 3), "gps_time_s": (m,), "inlier": (m,), "point_index": (m,),
-                  "xyz_body_m": (m, 3), "origin_m": (3,)}
+                  "origin_m": (3,)}
         for name in self.__dataclass_fields__:
             value = getattr(self, name)
             if value is None:
@@ -131,13 +128,27 @@ class Observations:
         return np.repeat(np.arange(len(self)), np.diff(self.offsets))
 
     @staticmethod
-    def empty(origin_m=None, with_body: bool = False, bands_m=((3.0, 3.5),)) -> "Observations":
-        f, i = np.empty(0), np.empty(0, np.int64)
-        return Observations(i, i, f, f, f, np.empty((0, 2)), f, f, f, f, i, i, np.empty((0, 2)),
-                            np.empty(0, np.uint8), i, np.zeros(1, np.int64), np.empty((0, 3)), f,
-                            np.empty(0, bool), i, np.empty((0, 3)) if with_body else None,
-                            np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64),
-                            np.asarray(bands_m, dtype=np.float64))
+    def empty(origin_m=None, bands_m=((3.0, 3.5),)) -> "Observations":
+        f, i, xy = np.empty(0), np.empty(0, np.int64), np.empty((0, 2))
+        return Observations(
+            id=i, candidate_id=i, t_start_s=f, t_end_s=f, t_mid_s=f, centre_xy_m=xy, z_m=f, radius_m=f,
+            arc_fraction=f, rmse_m=f, n_points=i, n_inliers=i, tilt_xy=xy, quality=np.empty(0, np.uint8), band=i,
+            offsets=np.zeros(1, np.int64), xyz_m=np.empty((0, 3)), gps_time_s=f, inlier=np.empty(0, bool),
+            point_index=i, origin_m=np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64),
+            bands_m=np.asarray(bands_m, dtype=np.float64))
+
+    def subset(self, keep: NDArray[np.bool_]) -> "Observations":
+        """The observations where ``keep`` (n,) is True, with their points; ids renumbered, candidates kept."""
+        rows = np.flatnonzero(keep)
+        point_rows = np.concatenate([np.arange(self.offsets[k], self.offsets[k + 1]) for k in rows]).astype(np.int64) \
+            if len(rows) else np.empty(0, np.int64)
+        per_obs = ("candidate_id", "t_start_s", "t_end_s", "t_mid_s", "centre_xy_m", "z_m", "radius_m",
+                   "arc_fraction", "rmse_m", "n_points", "n_inliers", "tilt_xy", "quality", "band")
+        per_point = ("xyz_m", "gps_time_s", "inlier", "point_index")
+        offsets = np.concatenate([[0], np.cumsum(np.diff(self.offsets)[rows])]).astype(np.int64)
+        return Observations(id=np.arange(len(rows), dtype=np.int64), offsets=offsets, origin_m=self.origin_m,
+                            bands_m=self.bands_m, **{name: getattr(self, name)[rows] for name in per_obs},
+                            **{name: getattr(self, name)[point_rows] for name in per_point})
 
     @staticmethod
     def concatenate(parts: "list[Observations]") -> "Observations":
@@ -150,12 +161,10 @@ class Observations:
                    "n_points", "n_inliers", "tilt_xy", "quality", "band", "xyz_m", "gps_time_s", "inlier",
                    "point_index")
         cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in per_obs}
-        body = (np.concatenate([p.xyz_body_m for p in parts]) if all(p.xyz_body_m is not None for p in parts)
-                else None)
         offsets = np.concatenate([[0]] + [p.offsets[1:] + m for p, m in zip(parts, m_before)])
         return Observations(id=np.arange(n_before[-1], dtype=np.int64),
                             candidate_id=np.concatenate([p.candidate_id + c for p, c in zip(parts, cand_before)]),
-                            offsets=offsets.astype(np.int64), xyz_body_m=body, origin_m=first.origin_m,
+                            offsets=offsets.astype(np.int64), origin_m=first.origin_m,
                             bands_m=first.bands_m, **cat)
 
     def per_band(self, used: NDArray[np.bool_] | None = None) -> list[dict]:
@@ -181,8 +190,8 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
     column : points of the stem column (e.g. 1.0–4.0 m above ground) with gps_time.
     cfg : observation parameters; defaults when None.
     stem_cfg : stem parameters (normals, DBSCAN core count, RANSAC, inside test); defaults when None.
-    trajectory : when given, each observation's points are also expressed in the body frame of the
-        pose at its middle time; its ``origin_m`` may differ from the points' (both are honoured).
+    trajectory : when given, the scanner's position tells which side of a short arc the stem lies on;
+        its ``origin_m`` may differ from the points' (both are honoured).
     origin_m : (3,) local origin of the column points, world metres; default: the trajectory's origin
         (or zeros without one).
     bands_m : (lower, upper) heights above ground of the bands (:attr:`SliceConfig.correction_bands_m`);
@@ -207,7 +216,7 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
     if column.gps_time_s is None:
         raise ValueError("observations need gps_time for every point: the cloud has none")
     if len(column) < cfg.min_points:
-        return Observations.empty(origin, trajectory is not None, bands)
+        return Observations.empty(origin, bands)
     # Normals once over the whole column: a band's edge keeps its neighbours above and below.
     surface = (stem_surface_mask(column.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
                if surface_mask is None else np.asarray(surface_mask, dtype=bool))
@@ -229,7 +238,7 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
     """The observations of one band (``height_m`` tall), centres at ``middle_m`` above ground."""
     min_extent = cfg.min_height_fraction * height_m
     if len(band) < cfg.min_points:
-        return Observations.empty(origin, trajectory is not None)
+        return Observations.empty(origin)
     # 1. Stem surface, 2. generous candidates, 3. passes of each candidate (and the stems within a pass).
     pts = band.subset(surface)
     labels = cluster_xy(pts.xyz_m[:, :2], cfg.cluster_eps_m, stem_cfg.cluster_min_samples)
@@ -295,7 +304,7 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
                  "inlier threshold %.1f mm)", middle_m, len(found), len(passes), len({c for c, _ in passes}),
                  len(found) - n_free, 1000 * threshold)
     if not found:
-        return Observations.empty(origin, trajectory is not None)
+        return Observations.empty(origin)
     return _assemble(found, pts, cfg, trajectory, origin, middle_m)
 
 
@@ -413,16 +422,10 @@ def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Traje
     quality = quality_flags(arc, rmse, n_in, cfg.max_rmse_m, cfg.min_points)
     quality[np.array([prior for *_, prior in found])] |= RADIUS_PRIOR
     xyz = pts.xyz_m[flat]
-    body = None
-    if trajectory is not None:
-        xyz_wb, rot_wb = trajectory.interpolate(t_mid)  # InputFormatError names times outside the span
-        owner = np.repeat(np.arange(n), sizes)
-        shift = origin - trajectory.origin_m  # points' local frame → the trajectory's local frame
-        body = rot_wb[owner].apply(xyz + shift - xyz_wb[owner], inverse=True)
     return Observations(
         id=np.arange(n, dtype=np.int64), candidate_id=np.array([c for c, _, _, _, _ in found], dtype=np.int64),
         t_start_s=t_start, t_end_s=t_end, t_mid_s=t_mid, centre_xy_m=np.array([f.centre_xy_m for f in fits]),
         z_m=ground + middle_m, radius_m=np.array([f.radius_m for f in fits]), arc_fraction=arc, rmse_m=rmse,
         n_points=sizes, n_inliers=n_in, tilt_xy=np.array([f.tilt_xy for f in fits]), quality=quality,
         band=np.zeros(n, np.int64), offsets=offsets, xyz_m=xyz, gps_time_s=times, inlier=inlier, point_index=pts.index[flat],
-        xyz_body_m=body, origin_m=origin)
+        origin_m=origin)
