@@ -133,14 +133,17 @@ def scenes():
 @app.command(epilog=EXIT_CODES)
 def summary(
     survey: Path = typer.Argument(..., help="LAS/LAZ survey file."),
-    trajectory: Path = typer.Option(..., "--trajectory", "-t", help="Trajectory CSV or TUM file."),
+    trajectory: Optional[Path] = typer.Option(None, "--trajectory", "-t", help="Trajectory CSV or TUM file; "
+                                              "without it the cloud alone is described and checked."),
     out: Optional[Path] = typer.Option(None, help="Folder for summary.json (created)."),
     config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
     overwrite: bool = typer.Option(False, help="Replace an existing summary.json."),
 ):
-    """Check a survey and its trajectory and print what they hold.
+    """Check a survey (and its trajectory) as `correct` would before its long stages; print what they hold.
 
     Example: forestslam summary survey.laz --trajectory trajectory.csv --out reports/demo
+
+    Example: forestslam summary survey.laz
     """
     from .config import load_config
     from .summary import survey_summary

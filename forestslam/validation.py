@@ -36,7 +36,7 @@ from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, 
 from .io.trajectory import read_trajectory, trajectory_summary
 from .geometry.pose import Trajectory
 
-__all__ = ["CheckedInputs", "validate_inputs"]
+__all__ = ["CheckedCloud", "CheckedInputs", "validate_cloud", "validate_inputs"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +45,42 @@ GAP_WARNING_S = 1.0  # trajectory gaps longer than this are worth a warning
 LOW_RATE_WARNING_HZ = 10.0  # slower trajectories cannot follow a walking or driving scanner
 _TIME_LABEL = {"week_seconds": "GPS week seconds", "adjusted_standard": "adjusted standard GPS time",
                "standard": "standard GPS time", "unknown": "an unrecognised time base"}
+
+
+@dataclass(frozen=True)
+class CheckedCloud:
+    """A survey cloud read and checked on its own (no trajectory): header facts, one look at the points,
+    plain-words notes."""
+
+    info: LasInfo
+    scan: PointScan
+    notes: tuple[str, ...]
+    survey_path: Path
+
+    def to_dict(self) -> dict[str, Any]:
+        info, scan = self.info, self.scan
+        return {"survey": {
+            "path": str(self.survey_path), "points": info.point_count, "version": info.version,
+            "point_format": info.point_format_id, "gps_time_type": info.gps_time_type,
+            "mins_m": info.mins.tolist(), "maxs_m": info.maxs.tolist(),
+            "time_span_s": list(scan.time_span_s) if scan.time_span_s else None,
+            "times_read": "all" if scan.exact else "sampled", "points_read": scan.points_read,
+            "has_crs": info.crs_wkt is not None},
+            "notes": list(self.notes)}
+
+
+def validate_cloud(survey_path: str | Path, config: Config | None = None) -> CheckedCloud:
+    """The checks of :func:`validate_inputs` that need no trajectory: the header, then one look at the
+    points (times finite, their span, bounds against the header's)."""
+    cfg = config if config is not None else Config()
+    survey_path = Path(survey_path)
+    info = read_las_info(survey_path)
+    check_survey_header(info)
+    scan = scan_points(survey_path, chunk_points=cfg.io.chunk_points)
+    _check_point_times(scan)
+    notes: list[str] = []
+    _note_cloud(notes, info, scan, survey_path.name)
+    return CheckedCloud(info, scan, tuple(notes), survey_path)
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,7 @@ def test_summary_with_offset_config_succeeds(tiny_survey, tmp_path, capsys):
                  "--config", str(cfg), "--out", str(out)])
     assert code == 0, capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["overlap"]["points_outside"] == 0
+    assert summary["survey"]["points_outside_trajectory"] == 0 and summary["overlap"]["cloud_fraction_covered"] == 1
     assert "100.0 %" in capsys.readouterr().out
 
 
@@ -135,3 +135,22 @@ def test_simulate_too_short_a_duration_is_a_clear_error_before_any_folder(tmp_pa
     err = capsys.readouterr().err
     assert "too short" in err and "--duration of at least" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_summary_describes_a_cloud_alone_with_the_same_checks_as_correct(tiny_survey, tmp_path, capsys):
+    import json
+
+    out = tmp_path / "cloud_only"
+    assert main(["summary", str(tiny_survey / "survey.laz"), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "survey.laz:" in text and "points, LAS 1.4" in text and "no trajectory given" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["survey"]["points"] > 0 and "trajectory" not in summary
+    # An existing summary.json is kept unless --overwrite (as every other command does).
+    assert main(["summary", str(tiny_survey / "survey.laz"), "--out", str(out)]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert main(["summary", str(tiny_survey / "survey.laz"), "--out", str(out), "--overwrite"]) == 0
+    # A broken cloud fails summary as it fails correct: the header check is the same one.
+    broken = tmp_path / "broken.laz"
+    broken.write_bytes((tiny_survey / "survey.laz").read_bytes()[:5000])
+    assert main(["summary", str(broken)]) == 2
