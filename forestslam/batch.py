@@ -24,9 +24,12 @@ import csv
 import dataclasses
 import hashlib
 import io
+import json
 import logging
 import os
 import re
+import signal
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -41,6 +44,8 @@ logger = logging.getLogger(__name__)
 STATUS_OK = "ok"
 STATUS_FAILED = "failed"
 STATUS_NOTHING = "nothing-to-correct"
+STATUS_INTERRUPTED = "interrupted"  # the batch was stopped before this survey finished
+COMPLETE_MARKER = "batch_row.json"  # in a survey's folder: it finished, and what its row said (--resume)
 
 #: What the CLI returns when every job ran but at least one failed (0: none failed).
 EXIT_SOME_FAILED = 4
@@ -107,7 +112,8 @@ class BatchSummary:
     out_dir: str
 
     def counts(self) -> dict[str, int]:
-        return {s: sum(r.status == s for r in self.rows) for s in (STATUS_OK, STATUS_FAILED, STATUS_NOTHING)}
+        return {s: sum(r.status == s for r in self.rows)
+                for s in (STATUS_OK, STATUS_FAILED, STATUS_NOTHING, STATUS_INTERRUPTED)}
 
     @property
     def exit_code(self) -> int:
@@ -135,8 +141,9 @@ class BatchSummary:
             cells = [c.rjust(w) if i in numeric else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))]
             text.append("  ".join(cells + [line[-1]]).rstrip())
         c = self.counts()
+        stopped = f", {c[STATUS_INTERRUPTED]} interrupted" if c[STATUS_INTERRUPTED] else ""
         text.append(f"{_plural(len(self.rows), 'survey')}: {c[STATUS_OK]} ok, {c[STATUS_FAILED]} failed, "
-                    f"{c[STATUS_NOTHING]} nothing to correct; {self.wall_time_s:.1f} s on {self.scheduler}")
+                    f"{c[STATUS_NOTHING]} nothing to correct{stopped}; {self.wall_time_s:.1f} s on {self.scheduler}")
         return "\n".join(text)
 
 
@@ -298,7 +305,7 @@ def _check_jobs(jobs: Iterable[BatchJob], where: list[str] | None = None) -> lis
 
 def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | None = None, *,
               scheduler: str | None = None, workers: int | None = None, threads_per_worker: int = 1,
-              overwrite: bool = False, progress: BatchProgress | None = None) -> BatchSummary:
+              overwrite: bool = False, resume: bool = False, progress: BatchProgress | None = None) -> BatchSummary:
     """Correct every job on a Dask cluster; write ``out_dir/NAME/`` per job and the batch summary.
 
     Parameters
@@ -311,14 +318,17 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
         Its workers must import this forestslam and see the same paths (absolute, on shared storage).
     workers : processes of the local cluster (default 1); ignored with ``scheduler``.
     threads_per_worker : corrections run side by side in one worker process (default 1).
-    overwrite : accept non-empty job subfolders and an earlier summary; the correction outputs of a
-        previous run in a subfolder are removed before its job runs, so a failure leaves none behind.
+    overwrite : accept non-empty job subfolders and an earlier summary; a job's folder is replaced as a
+        whole when the job succeeds (a failed job leaves the earlier run's folder as it was).
+    resume : skip the jobs an earlier run of this batch finished (their folder holds ``batch_row.json``,
+        whose row is reported again); run the others, replacing what an unfinished job left.
     progress : ``progress(row, done, total)``, called as each job finishes.
 
     Returns
     -------
     BatchSummary, rows in job order. A job's error becomes a "failed" row (or "nothing-to-correct");
-    only problems of the batch itself raise.
+    only problems of the batch itself raise. Interrupted (Ctrl-C, SIGTERM), the summary is written with
+    the jobs not finished as "interrupted", and the KeyboardInterrupt goes on.
 
     Raises
     ------
@@ -331,8 +341,6 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
     The local cluster spawns worker processes, which import the caller's main module again: a script
     that calls this must do so under ``if __name__ == "__main__":``.
     """
-    from distributed import as_completed
-
     jobs = tuple(dataclasses.replace(j, survey=Path(j.survey).resolve(), trajectory=Path(j.trajectory).resolve())
                  for j in jobs)
     if not jobs:
@@ -341,7 +349,8 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
     if problems:
         raise InputFormatError(f"{len(problems)} problem(s) with the jobs:\n  " + "\n  ".join(problems))
     out = Path(out_dir).resolve()
-    _check_out_dir(out, jobs, overwrite)
+    done_before = _finished_earlier(out, jobs) if resume else {}
+    _check_out_dir(out, jobs, overwrite or resume, skip=set(done_before))
     cfg = config if config is not None else Config()
     t0 = time.perf_counter()
     rows: dict[str, BatchRow] = {}
@@ -354,20 +363,52 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
         if progress is not None:
             progress(row, len(rows), total)
 
+    for name, row in done_before.items():
+        finished(row)
     # 1. Each job's configuration, loaded here so a bad TOML fails its job at once.
     job_cfg: dict[str, Config] = {}
     for job in jobs:
+        if job.name in done_before:
+            continue
         try:
             job_cfg[job.name] = load_config(job.config_path) if job.config_path else cfg
         except ForestSlamError as exc:
             finished(_failure_row(job, out, exc, None))
-    # 2. The cluster: an existing scheduler, or a local one for this batch; then the output folders.
+    # 2. The cluster: an existing scheduler, or a local one for this batch (none when every job is done).
+    interrupted, where = False, "no cluster (every survey had finished)"
+    if job_cfg:
+        interrupted, where = _run_on_cluster(jobs, job_cfg, out, overwrite or resume, scheduler, workers,
+                                             threads_per_worker, finished)
+    if interrupted:
+        # What finished stays (each folder is whole), also a job that ended while the cluster closed; the
+        # summary says which, and --resume goes on from there.
+        late = _finished_earlier(out, tuple(j for j in jobs if j.name not in rows))
+        for job in jobs:
+            rows.setdefault(job.name, late.get(job.name) or BatchRow(
+                job.name, STATUS_INTERRUPTED, 130, None, error="the batch was interrupted before this survey finished"))
+        _write_summary_quietly(BatchSummary(tuple(rows[j.name] for j in jobs), time.perf_counter() - t0, where,
+                                            str(out)), out)
+        raise KeyboardInterrupt
+    summary = BatchSummary(tuple(rows[j.name] for j in jobs), time.perf_counter() - t0, where, str(out))
+    # 5. The summary, each file complete or absent.
+    out.mkdir(parents=True, exist_ok=True)
+    write_batch_summary(summary, out)
+    return summary
+
+
+def _run_on_cluster(jobs: tuple[BatchJob, ...], job_cfg: dict[str, Config], out: Path, overwrite: bool,
+                    scheduler: str | None, workers: int | None, threads_per_worker: int,
+                    finished: Callable[[BatchRow], None]) -> tuple[bool, str]:
+    """Steps 3-4 of :func:`run_batch`: every job with a config as a task, rows as they finish.
+    Returns (interrupted, where the jobs ran)."""
+    from distributed import as_completed
+
     with _dask_logs_at_warning():
         cluster, client, where = _connect(scheduler, workers, threads_per_worker)
         futures = []
         job_of: dict[str, BatchJob] = {}
+        interrupted = False
         try:
-            _make_out_dirs(out, jobs)
             # 3. One task per job; a unique key, as a shared scheduler may hold another batch's job of that name.
             for job in jobs:
                 if job.name in job_cfg:
@@ -383,16 +424,41 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
                 except Exception as exc:  # noqa: BLE001 - whatever happened on the cluster fails one job only
                     row = _failure_row(job_of[fut.key], out, exc, None, prefix="on the cluster: ")
                 finished(row)
+        except KeyboardInterrupt:
+            # Cancelled jobs' workers are stopped with the cluster: their complaints are no news.
+            logging.getLogger("distributed").setLevel(logging.CRITICAL)
+            interrupted = True
         finally:
             for fut in futures:
                 fut.cancel()
             client.close()
             if cluster is not None:
                 cluster.close()
-    summary = BatchSummary(tuple(rows[j.name] for j in jobs), time.perf_counter() - t0, where, str(out))
-    # 5. The summary, each file complete or absent.
-    write_batch_summary(summary, out)
-    return summary
+    return interrupted, where
+
+
+def _write_summary_quietly(summary: BatchSummary, out: Path) -> None:
+    """The summary of an interrupted batch: written if it can be, never an error of its own."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_batch_summary(summary, out)
+    except (OSError, ForestSlamError, KeyboardInterrupt):  # a second Ctrl-C, a full disk: the interrupt wins
+        logger.warning("the summary of the interrupted batch could not be written to %s", out)
+
+
+def _finished_earlier(out: Path, jobs: tuple[BatchJob, ...]) -> dict[str, BatchRow]:
+    """The jobs whose folder holds a readable completion marker, with the row it recorded."""
+    done = {}
+    for job in jobs:
+        marker = out / job.name / COMPLETE_MARKER
+        try:
+            recorded = json.loads(marker.read_text(encoding="utf-8"))
+            row = BatchRow(**{f.name: recorded[f.name] for f in dataclasses.fields(BatchRow) if f.name in recorded})
+        except (OSError, ValueError, TypeError):  # absent, or written by something else: run the job again
+            continue
+        if row.status == STATUS_OK and row.name == job.name:
+            done[job.name] = row
+    return done
 
 
 def run_job(job: BatchJob, out_dir: str, config: Config, overwrite: bool = False) -> BatchRow:
@@ -400,16 +466,20 @@ def run_job(job: BatchJob, out_dir: str, config: Config, overwrite: bool = False
     The job's folder is whole or absent (:func:`forestslam.correct`): a failed job leaves no folder, or
     the earlier run's as it was."""
     from .api import correct
+    from .io.jsonio import write_json
 
     t0 = time.perf_counter()
     sub = Path(out_dir) / job.name
     try:
-        result = correct(job.survey, job.trajectory, sub, config, control_path=job.control, overwrite=overwrite)
+        result = correct(job.survey, job.trajectory, sub, config, control_path=job.control, reference=job.reference,
+                         overwrite=overwrite)
         s = result.summary()
-        return BatchRow(job.name, STATUS_OK, 0, time.perf_counter() - t0, stems=s.stems,
-                        landmarks=s.landmarks, observations_used=s.observations_used,
-                        correction_mean_m=s.correction_mean_m, correction_max_m=s.correction_max_m, out_dir=str(sub),
-                        trajectory_sha256=trajectory_digest(result.corrected_trajectory))
+        row = BatchRow(job.name, STATUS_OK, 0, time.perf_counter() - t0, stems=s.stems,
+                       landmarks=s.landmarks, observations_used=s.observations_used,
+                       correction_mean_m=s.correction_mean_m, correction_max_m=s.correction_max_m, out_dir=str(sub),
+                       trajectory_sha256=trajectory_digest(result.corrected_trajectory))
+        write_json(sub / COMPLETE_MARKER, row.to_dict())  # the folder is whole: mark it finished for --resume
+        return row
     except Exception as exc:  # noqa: BLE001 - one survey's failure, of any kind, must not stop the batch
         logger.debug("job %s failed", job.name, exc_info=True)
         return _failure_row(job, Path(out_dir), exc, time.perf_counter() - t0)
@@ -435,12 +505,15 @@ def _failure_row(job: BatchJob, out: Path, exc: BaseException, time_s: float | N
     return BatchRow(job.name, status, code, time_s, error=message, out_dir=str(out / job.name))
 
 
-def _check_out_dir(out: Path, jobs: tuple[BatchJob, ...], overwrite: bool) -> None:
-    """Refuse earlier results in ``out`` unless ``overwrite``, and output folders that hold an input."""
+def _check_out_dir(out: Path, jobs: tuple[BatchJob, ...], overwrite: bool, skip: set[str] = frozenset()) -> None:
+    """Refuse earlier results in ``out`` unless ``overwrite``, and output folders that hold an input;
+    the jobs in ``skip`` (finished earlier, resumed) are left alone."""
     if out.exists() and not out.is_dir():
         raise OutputError(f"output {out} exists and is not a folder")
     busy = [n for n in SUMMARY_FILES if (out / n).exists()]
     for job in jobs:
+        if job.name in skip:
+            continue
         sub = out / job.name
         if sub.exists() and not sub.is_dir():
             raise OutputError(f"{sub} exists and is not a folder; remove it or rename job {job.name!r}")
@@ -452,16 +525,8 @@ def _check_out_dir(out: Path, jobs: tuple[BatchJob, ...], overwrite: bool) -> No
                                   "choose another output folder")
     if busy and not overwrite:
         shown = ", ".join(busy[:5]) + (f" and {len(busy) - 5} more" if len(busy) > 5 else "")
-        raise OutputError(f"{out} already holds results ({shown}); pass overwrite (--overwrite) to replace them "
-                          "or choose another output folder")
-
-
-def _make_out_dirs(out: Path, jobs: tuple[BatchJob, ...]) -> None:
-    try:
-        for job in jobs:
-            (out / job.name).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(f"cannot create output folders in {out}: {exc.strerror}") from None
+        raise OutputError(f"{out} already holds results ({shown}); pass --resume to go on where an earlier run "
+                          "stopped, --overwrite (overwrite=True) to replace them, or choose another output folder")
 
 
 @contextlib.contextmanager
@@ -510,14 +575,25 @@ def _connect(scheduler: str | None, workers: int | None, threads_per_worker: int
     cores = str(max(1, (os.cpu_count() or 1) // (n_workers * threads_per_worker)))
     threads_env = {k: cores for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     saved = {k: os.environ.get(k) for k in threads_env}
+    # Ctrl-C in a terminal reaches the whole process group: the workers inherit "ignore SIGINT" (kept
+    # across exec), so only this process handles it, cancels the jobs and writes the summary, instead of
+    # every worker printing its own traceback.
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    sigint = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
     try:
         with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in threads_env.items()}):
+            # Workers' Dask logs only with --verbose: a job's own errors come back in its row, and a stopped
+            # batch would otherwise print every worker's complaint about its closed connections.
             cluster = LocalCluster(n_workers=n_workers, threads_per_worker=threads_per_worker, processes=True,
-                                   dashboard_address=None)
+                                   dashboard_address=None,
+                                   silence_logs=(logging.WARNING if logger.isEnabledFor(logging.DEBUG)
+                                                 else logging.CRITICAL))
     except Exception as exc:  # noqa: BLE001 - ports, forks, limits: all mean "no cluster"
         raise ClusterError(f"cannot start a local Dask cluster of {n_workers} workers: "
                            f"{type(exc).__name__}: {exc}") from None
     finally:
+        if sigint is not None:
+            signal.signal(signal.SIGINT, sigint)
         # The nanny sets these in this process too, before spawning; give the caller its own back.
         for k, v in saved.items():
             if v is None:

@@ -109,7 +109,7 @@ def simulate(
         bar.close()
     with whole_or_absent(outdir, overwrite=overwrite) as staging:
         save_survey(staging, survey)
-    _state["finished"] = outdir
+    _state["finished"] = f"{outdir} had been written completely before it"
     s = survey.summary
     typer.echo(f"{scene_cfg.name} (seed {seed}, scanner {scene_cfg.scanner.preset or 'of the scene'}): "
                f"{s['points']:,} points, {s['duration_s']:.0f} s, {s['poses']:,} poses, {s['stems']} stems "
@@ -256,7 +256,7 @@ def correct(
                              truth_trajectory=truth_trajectory, overwrite=overwrite)
     finally:
         progress.close()
-    _state["finished"] = out
+    _state["finished"] = f"{out} had been written completely before it"
     for line in result.summary().lines(survey.name, out):
         typer.echo(line)
     if result.accuracy is not None:
@@ -327,6 +327,8 @@ def batch(
     workers: Optional[int] = typer.Option(None, min=1, help="Worker processes of the local cluster (default 1: one "
                                                             "survey at a time, with all the cores)."),
     overwrite: bool = typer.Option(False, help="Replace the results of an earlier batch in --out."),
+    resume: bool = typer.Option(False, help="Go on where an earlier run of this batch stopped: surveys it finished "
+                                            "(OUT/NAME/batch_row.json) are skipped and reported again."),
 ):
     """Correct many surveys as tasks on Dask; a failing survey does not stop the others.
 
@@ -335,8 +337,11 @@ def batch(
     the end gives per survey its status, stems, landmarks, observations used, correction and time.
 
     A survey with nothing to correct is reported, not failed: the batch exits 0 unless some survey failed (4).
+    Interrupted, it writes the summary of what finished (the rest "interrupted"); --resume goes on from there.
 
     Example: forestslam batch campaign/manifest.csv --out campaign/corrected --workers 2
+
+    Example: forestslam batch campaign/manifest.csv --out campaign/corrected --resume
     """
     from .batch import read_manifest, run_batch
     from .config import load_config
@@ -350,8 +355,14 @@ def batch(
         took = f" in {row.time_s:.1f} s" if row.time_s is not None else ""
         typer.echo(f"  [{done}/{total}] {row.name}: {row.status}{took}")
 
-    summary = run_batch(jobs, out, cfg, scheduler=scheduler, workers=workers, overwrite=overwrite,
-                        progress=progress)
+    try:
+        summary = run_batch(jobs, out, cfg, scheduler=scheduler, workers=workers, overwrite=overwrite, resume=resume,
+                            progress=progress)
+    except KeyboardInterrupt:
+        if (out / "batch_summary.csv").is_file():
+            _state["finished"] = (f"the surveys listed 'ok' in {out / 'batch_summary.csv'} are complete, the others "
+                                  "left no folder; run again with --resume to correct the rest")
+        raise
     typer.echo(summary.to_text())
     typer.echo(f"summary written to {out / 'batch_summary.csv'} and {out / 'batch_summary.json'}")
     failed = [r.name for r in summary.rows if r.status == "failed"]
@@ -398,8 +409,7 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:  # arrived while an error was being reported
             code = 130
         if code == 130 or _state["terminated"] or _state["interrupted"]:
-            what = (_INTERRUPTED if _state["finished"] is None else
-                    f"{_state['finished']} had been written completely before it")
+            what = _INTERRUPTED if _state["finished"] is None else _state["finished"]
             typer.echo(f"{'terminated' if _state['terminated'] else 'interrupted'}: {what}", err=True)
             return 143 if _state["terminated"] else 130
         return code

@@ -10,12 +10,24 @@ from pathlib import Path
 
 import pytest
 
-from forestslam.batch import (STATUS_FAILED, STATUS_NOTHING, STATUS_OK, BatchJob, BatchRow, BatchSummary,
-                              ClusterError, read_manifest, run_batch, run_job, trajectory_digest)
+from forestslam.batch import (
+    COMPLETE_MARKER,
+    STATUS_FAILED,
+    STATUS_NOTHING,
+    STATUS_OK,
+    BatchJob,
+    BatchRow,
+    BatchSummary,
+    ClusterError,
+    read_manifest,
+    run_batch,
+    run_job,
+    trajectory_digest,
+)
 from forestslam.config import Config
-from forestslam.pipeline import correct
 from forestslam.errors import InputFormatError, NothingToCorrectError, OutputError, TimeBaseError
 from forestslam.outputs import OUTPUT_FILES
+from forestslam.pipeline import correct
 
 
 def make_campaign(root: Path, saved_survey) -> Path:
@@ -54,7 +66,8 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
     assert "broken/survey.laz is truncated" in broken.error and "\n" not in broken.error
     assert "no_such_key" in summary.rows[3].error
     for name in ("s1", "s2"):
-        assert sorted(p.name for p in (tmp_path / "out" / name).iterdir()) == sorted(OUTPUT_FILES)
+        assert sorted(p.name for p in (tmp_path / "out" / name).iterdir()) == sorted([*OUTPUT_FILES, COMPLETE_MARKER])
+    assert not (tmp_path / "out" / "broken").exists()  # a failed survey leaves no folder
     assert summary.exit_code == 4
     assert [done for _, done, _ in calls] == [1, 2, 3, 4] and {total for _, _, total in calls} == {4}
     assert sorted(name for name, _, _ in calls) == ["badcfg", "broken", "s1", "s2"]
@@ -72,7 +85,7 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
     assert [(t["name"], t["status"], t["stems"]) for t in table] == [
         (r.name, r.status, "" if r.stems is None else str(r.stems)) for r in summary.rows]
     saved = json.loads((tmp_path / "out" / "batch_summary.json").read_text())
-    assert saved["counts"] == {"ok": 2, "failed": 2, "nothing-to-correct": 0}
+    assert saved["counts"] == {"ok": 2, "failed": 2, "nothing-to-correct": 0, "interrupted": 0}
     assert saved["jobs"][0]["trajectory_sha256"] == row.trajectory_sha256
     lines = summary.to_text().splitlines()
     assert len(lines) == 6 and lines[-1].startswith("4 surveys: 2 ok, 2 failed")
@@ -87,6 +100,33 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
     # 4. A second batch into the same folder is refused before any cluster starts.
     with pytest.raises(OutputError, match=r"already holds results \(batch_summary.csv, .*s1/"):
         run_batch(read_manifest(manifest), tmp_path / "out")
+
+    # 5. --resume skips what finished (its row reported again, its folder untouched) and runs the rest.
+    stamp = (tmp_path / "out" / "s1" / "corrected.laz").stat().st_mtime_ns
+    again = run_batch(read_manifest(manifest), tmp_path / "out", Config(), resume=True)
+    assert again.rows[0] == summary.rows[0] and again.rows[2] == summary.rows[2]
+    assert (tmp_path / "out" / "s1" / "corrected.laz").stat().st_mtime_ns == stamp
+    assert [r.status for r in again.rows] == [STATUS_OK, STATUS_FAILED, STATUS_OK, STATUS_FAILED]
+
+    # 6. Interrupted after its first survey: that one is whole, the rest "interrupted", the summary written;
+    #    --resume then corrects only the rest.
+    def stop_after_first(row, done, total):
+        if row.status == STATUS_OK:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        run_batch(read_manifest(manifest), tmp_path / "out2", Config(), progress=stop_after_first)
+    stopped = json.loads((tmp_path / "out2" / "batch_summary.json").read_text())
+    statuses = {j["name"]: j["status"] for j in stopped["jobs"]}
+    assert stopped["counts"]["ok"] >= 1  # a job may also end while the cluster closes: it is reported ok
+    for name, status in statuses.items():
+        if status == STATUS_OK:
+            assert sorted(p.name for p in (tmp_path / "out2" / name).iterdir()) == sorted([*OUTPUT_FILES,
+                                                                                            COMPLETE_MARKER])
+        else:
+            assert not (tmp_path / "out2" / name).exists(), name
+    assert not [p for p in (tmp_path / "out2").iterdir() if p.name.startswith(".")]  # no staging left
+    resumed = run_batch(read_manifest(manifest), tmp_path / "out2", Config(), resume=True)
+    assert [r.status for r in resumed.rows] == [STATUS_OK, STATUS_FAILED, STATUS_OK, STATUS_FAILED]
 
 
 def test_job_errors_become_rows(tmp_path, monkeypatch):
@@ -131,7 +171,7 @@ def test_output_folders_are_checked_before_the_cluster_starts(tmp_path):
     busy = BatchJob("b", tmp_path / "b/survey.laz", tmp_path / "b/trajectory.csv")
     with pytest.raises(OutputError, match=r"out/a holds the input survey.laz of job 'a'"):
         run_batch([inside], tmp_path / "out", overwrite=True)
-    with pytest.raises(OutputError, match=r"already holds results \(b/\); pass overwrite"):
+    with pytest.raises(OutputError, match=r"already holds results \(b/\); pass --resume"):
         run_batch([busy], tmp_path / "out")
     with pytest.raises(InputFormatError, match=r"job 2 \(B\): name 'B' repeats job 1 \(b\)"):
         run_batch([busy, dataclasses.replace(busy, name="B")], tmp_path / "out2")
@@ -149,7 +189,8 @@ def test_summary_table_is_aligned():
     assert lines[2].split()[:9] == ["b", "failed", "(2)", "-", "-", "-", "-", "-", "-"]
     assert lines[2].endswith("survey.laz is truncated")
     assert lines[0].index("time s") + len("time s") == lines[1].index("12.3") + len("12.3")
-    assert summary.exit_code == 4 and summary.to_dict()["counts"] == {"ok": 1, "failed": 1, "nothing-to-correct": 0}
+    assert summary.exit_code == 4 and summary.to_dict()["counts"] == {"ok": 1, "failed": 1, "nothing-to-correct": 0,
+                                                                             "interrupted": 0}
 
 
 # Manifests: checked up front, every message naming its row.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -78,3 +79,19 @@ def test_the_api_refuses_a_non_empty_folder_unless_overwrite(tmp_path, monkeypat
     with pytest.raises(OutputError, match="is not empty"):
         forestslam.correct(tmp_path / "survey.laz", tmp_path / "trajectory.csv", out)
     assert ran == [] and _names(out) == ["mine.txt"]
+
+
+def test_a_staging_folder_of_a_killed_run_is_removed_by_the_next_run(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)  # a process that has ended
+    abandoned = tmp_path / f".out.forestslam-staging-{pid}"
+    abandoned.mkdir()
+    (abandoned / "corrected.laz").write_text("half")
+    alive = tmp_path / f".out.forestslam-staging-{os.getpid()}x"  # not a pid: left alone
+    alive.mkdir()
+    with whole_or_absent(tmp_path / "out", overwrite=False) as staging:
+        (staging / "report.json").write_text("{}")
+    assert _names(tmp_path) == sorted([alive.name, "out"])

@@ -60,6 +60,7 @@ def whole_or_absent(path: str | Path, *, overwrite: bool, inputs: tuple[str | Pa
     """
     path = check_output_target(path, overwrite=overwrite, inputs=inputs)
     home = _existing_ancestor(path)
+    _remove_abandoned(home, path.name)
     try:
         staging = Path(home / f".{path.name}{STAGING_TAG}{os.getpid()}")
         if staging.exists():  # left by a run of this same process id that was killed outright
@@ -74,6 +75,19 @@ def whole_or_absent(path: str | Path, *, overwrite: bool, inputs: tuple[str | Pa
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+def _remove_abandoned(home: Path, name: str) -> None:
+    """Staging folders of this output left by runs killed outright (SIGKILL, a worker stopped with its
+    cluster) on this machine: their process is gone, so they can never be finished."""
+    for old in home.glob(f".{name}{STAGING_TAG}*"):
+        try:
+            pid = int(old.name.rsplit("-", 1)[1])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(old, ignore_errors=True)
+        except (ValueError, PermissionError, OSError):  # not ours to judge: another user's, or no pid
+            continue
 
 
 def _put_in_place(staging: Path, path: Path) -> None:
