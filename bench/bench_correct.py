@@ -69,10 +69,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from forestslam.report.metrics import match_stems
 from forestslam.config import load_config
-from forestslam.pipeline import correct
 from forestslam.geometry.pose import reproject_points
+from forestslam.pipeline import correct
+from forestslam.report.metrics import match_stems
 from forestslam.simulate import load_scene, save_survey, simulate_survey, stem_passes
 from forestslam.simulate.forest import stem_surface_residual_m
 

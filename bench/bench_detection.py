@@ -40,16 +40,17 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from bench_correct import SCANNERS, scene_with_scanner  # bench/ is on sys.path when this runs
-from forestslam.report.metrics import match_stems
 from forestslam.config import Config
 from forestslam.frontend import run_frontend_points
 from forestslam.frontend.ground import extract_slice
-from forestslam.simulate import load_scene, simulate_survey
-from forestslam.simulate.scanner import STEM
 from forestslam.frontend.quality import FROM_COLUMN
 from forestslam.frontend.stems import fit_stems
 from forestslam.geometry.circles import arc_fraction
+from forestslam.report.metrics import match_stems
+from forestslam.simulate import load_scene, simulate_survey
+from forestslam.simulate.scanner import STEM
+
+from bench_correct import SCANNERS, scene_with_scanner  # bench/ is on sys.path when this runs
 
 GATE_M = 0.25
 MIN_DBH_M, MIN_HITS, MIN_ARC = 0.10, 20, 0.30

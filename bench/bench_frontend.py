@@ -38,13 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from forestslam.report.metrics import match_stems
 from forestslam.config import Config
 from forestslam.frontend import run_frontend, run_frontend_points
 from forestslam.frontend.ground import DtmAccumulator
+from forestslam.geometry.circles import arc_fraction
+from forestslam.report.metrics import match_stems
 from forestslam.simulate import load_scene, simulate_survey, stem_passes
 from forestslam.simulate.scanner import STEM
-from forestslam.geometry.circles import arc_fraction
 
 MATCH_M = 0.5
 

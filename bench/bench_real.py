@@ -36,11 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_correct import control_stems, print_row, reference_without, stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
 from forestslam.config import load_config
-from forestslam.pipeline import correct
 from forestslam.io.las_read import read_points
+from forestslam.pipeline import correct
 from forestslam.simulate.real import ResimulationParams, resimulate, save_resimulated
+
+# The short-scene matching (bench/ is on sys.path when this runs).
+from bench_correct import control_stems, print_row, reference_without, stem_error
 
 CLOUDS = {
     "treeiso_lpine1": "treeiso_lpine1/LPine1_demo.laz",

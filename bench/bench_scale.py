@@ -459,8 +459,9 @@ def run_case(args, spec: dict, out: Path, *, floor: bool) -> dict:
     corrected_dir.mkdir(parents=True)
     control = None
     if args.control:
-        from bench_correct import pick_control, write_control
         from forestslam.io.stems_table import read_reference_stems
+
+        from bench_correct import pick_control, write_control
 
         ref = read_reference_stems(survey_dir / "reference_stems.csv", origin_m=np.zeros(3))
         rows = pick_control(ref.xy_m, ref.dbh_m, args.control)

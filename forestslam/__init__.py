@@ -15,11 +15,11 @@ The public API, one function per job:
 
 __version__ = "0.1.0"
 
-from .config import Config, load_config
 from .api import correct, detect_stems
-from .pipeline import CorrectionResult, CorrectionSummary
+from .config import Config, load_config
 from .errors import ForestSlamError
 from .geometry.pose import Trajectory
+from .pipeline import CorrectionResult, CorrectionSummary
 from .report import AccuracyReport, accuracy_report
 
 __all__ = ["AccuracyReport", "Config", "CorrectionResult", "CorrectionSummary", "ForestSlamError", "Trajectory", "accuracy_report", "correct",

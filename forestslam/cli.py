@@ -84,7 +84,6 @@ def simulate(
     Example: forestslam simulate out/dense --scene dense_spruce --seed 3 --duration 300 --scanner tilted_profiler
     """
     from .simulate import load_scene, save_survey, simulate_survey, with_scanner
-
     from .simulate.survey import scene_for_duration
 
     scene_cfg = load_scene(scene)

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from .geometry.pose import CorrectionField, Points3, Times, Trajectory
 from .io.las_read import PointBlock
 from .io.las_write import rewrite_xyz
 from .io.timebase import count_outside
-from .geometry.pose import CorrectionField, Points3, Times, Trajectory
 
 
 def reproject_block(xyz_m: Points3, gps_time_s: Times, correction: CorrectionField) -> tuple[Points3, int]:

@@ -30,11 +30,11 @@ import numpy as np
 
 from .config import Config
 from .errors import InputFormatError
+from .geometry.pose import Trajectory
 from .io.las_header import LasInfo, check_survey_header, read_las_info
 from .io.survey_scan import PointScan, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary
-from .geometry.pose import Trajectory
 
 __all__ = ["CheckedInputs", "validate_inputs"]
 

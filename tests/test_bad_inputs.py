@@ -30,6 +30,7 @@ import pytest
 
 from forestslam.cli import main
 from forestslam.errors import InputFormatError, OutputError, TimeBaseError
+from forestslam.geometry.pose import Trajectory
 from forestslam.io import las_write, survey_scan
 from forestslam.io.las_header import read_las_info
 from forestslam.io.las_read import read_points
@@ -37,7 +38,6 @@ from forestslam.io.las_write import rewrite_xyz, write_points
 from forestslam.io.timebase import ADJUSTED_STANDARD_OFFSET_S, SECONDS_PER_WEEK
 from forestslam.io.trajectory import write_trajectory
 from forestslam.outputs import OUTPUT_FILES
-from forestslam.geometry.pose import Trajectory
 from forestslam.validation import validate_inputs
 
 # --- surveys and builders ------------------------------------------------------------------------------

@@ -10,12 +10,23 @@ from pathlib import Path
 
 import pytest
 
-from forestslam.batch import (STATUS_FAILED, STATUS_NOTHING, STATUS_OK, BatchJob, BatchRow, BatchSummary,
-                              ClusterError, read_manifest, run_batch, run_job, trajectory_digest)
+from forestslam.batch import (
+    STATUS_FAILED,
+    STATUS_NOTHING,
+    STATUS_OK,
+    BatchJob,
+    BatchRow,
+    BatchSummary,
+    ClusterError,
+    read_manifest,
+    run_batch,
+    run_job,
+    trajectory_digest,
+)
 from forestslam.config import Config
-from forestslam.pipeline import correct
 from forestslam.errors import InputFormatError, NothingToCorrectError, OutputError, TimeBaseError
 from forestslam.outputs import OUTPUT_FILES
+from forestslam.pipeline import correct
 from forestslam.simulate import load_scene, save_survey, simulate_survey
 
 

@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from forestslam.pipeline import correct
 from forestslam.errors import NothingToCorrectError
+from forestslam.geometry.pose import reproject_points
 from forestslam.io.las_header import read_las_info
 from forestslam.io.las_read import read_points
 from forestslam.outputs import OUTPUT_FILES
-from forestslam.geometry.pose import reproject_points
+from forestslam.pipeline import correct
 from forestslam.simulate import load_scene, save_survey, simulate_survey, stem_passes
 from forestslam.simulate.forest import stem_surface_residual_m
 

@@ -10,8 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from forestslam.errors import InputFormatError, OutputError
-from forestslam.io.trajectory import read_trajectory, trajectory_summary, write_trajectory
 from forestslam.geometry.pose import Trajectory
+from forestslam.io.trajectory import read_trajectory, trajectory_summary, write_trajectory
 
 WORLD_ORIGIN_M = np.array([385_000.0, 6_790_000.0, 100.0])
 

@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from forestslam.errors import InputFormatError
-from forestslam.io.trajectory import REQUIRED_COLUMNS, read_trajectory
 from forestslam.geometry.pose import Trajectory
+from forestslam.io.trajectory import REQUIRED_COLUMNS, read_trajectory
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 ORIGIN_M = np.array([385_000.0, 6_790_000.0, 100.0])

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from forestslam.errors import OutputError
+from forestslam.geometry.pose import Trajectory, reproject_points
 from forestslam.io.las_header import read_las_info
 from forestslam.io.las_read import read_points
 from forestslam.io.las_write import write_points
-from forestslam.geometry.pose import Trajectory, reproject_points
 from forestslam.reproject import reproject_cloud
 
 ORIGIN_M = np.array([385_000.0, 6_790_000.0, 0.0])

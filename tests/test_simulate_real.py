@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forestslam.pipeline import correct
+from forestslam.geometry.pose import reproject_points
 from forestslam.io.las_header import read_las_info
 from forestslam.io.las_read import read_points
 from forestslam.io.stems_table import read_reference_stems
 from forestslam.io.timebase import classify_time_values
 from forestslam.io.trajectory import read_trajectory
-from forestslam.geometry.pose import reproject_points
+from forestslam.pipeline import correct
 from forestslam.simulate import RESIMULATED_FILES, ResimulationParams, resimulate, save_resimulated
 
 REAL = Path("/work/shared/data/real")

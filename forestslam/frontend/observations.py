@@ -22,8 +22,17 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from ..config import ObservationConfig, StemConfig
-from ..geometry.circles import (HUBER_FACTOR, NOISE_GROUPS, CircleFit, arc_fraction, fit_circle, fit_circle_geometric,
-                                inside_circle, noise_threshold, radius_search_range)
+from ..geometry.circles import (
+    HUBER_FACTOR,
+    NOISE_GROUPS,
+    CircleFit,
+    arc_fraction,
+    fit_circle,
+    fit_circle_geometric,
+    inside_circle,
+    noise_threshold,
+    radius_search_range,
+)
 from ..geometry.clusters import cluster_xy, connected_parts, split_by_time_gaps
 from ..geometry.normals import stem_surface_mask
 from ..geometry.pose import Trajectory

@@ -26,9 +26,9 @@ from numpy.typing import NDArray
 from ..config import Config
 from ..errors import InputFormatError
 from ..geometry.normals import stem_surface_mask
+from ..geometry.pose import Trajectory
 from .ground import DtmAccumulator, DtmRefiner, GroundModel, SlicePoints, extract_slice
 from .observations import Observations, build_observations
-from ..geometry.pose import Trajectory
 from .stems import StemFits, fit_stems
 
 __all__ = ["FrontEnd", "detect_stems", "run_frontend", "run_frontend_points"]

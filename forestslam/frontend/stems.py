@@ -29,8 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import SliceConfig, StemConfig
-from ..geometry.circles import (NOISE_GROUPS, fit_circle, inside_circle, noise_threshold,
-                                radius_search_range)
+from ..geometry.circles import NOISE_GROUPS, fit_circle, inside_circle, noise_threshold, radius_search_range
 from ..geometry.clusters import cluster_xy
 from ..geometry.normals import stem_surface_mask
 from .column import stems_from_column

@@ -24,10 +24,29 @@ from numpy.typing import NDArray
 
 from ..errors import OutputError
 from .atomic import atomic_output, write_failure_message
-from .las_header import (_AXES, _INT32_MAX, _INT32_MIN, _ORIGIN_ROUNDING_M, GPS_TIME_TYPES, Points3, Times,
-                         _LazrsError, _laz_backends, _open_reader, _reason, _round_down)
-from .las_read import (PointBlock, _block, _check_chunk_points, _check_fields, _iter_records, _resolve_origin,
-                       _xyz_fields)
+from .las_header import (
+    _AXES,
+    _INT32_MAX,
+    _INT32_MIN,
+    _ORIGIN_ROUNDING_M,
+    GPS_TIME_TYPES,
+    Points3,
+    Times,
+    _laz_backends,
+    _LazrsError,
+    _open_reader,
+    _reason,
+    _round_down,
+)
+from .las_read import (
+    PointBlock,
+    _block,
+    _check_chunk_points,
+    _check_fields,
+    _iter_records,
+    _resolve_origin,
+    _xyz_fields,
+)
 
 __all__ = [
     "CoordinateRangeError",

@@ -16,8 +16,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputFormatError
-from .las_header import (_AXES, _READ_ERRORS, LasInfo, Points3, Times, _header_info, _laz_backends, _open_reader,
-                         _reason, _round_down, read_las_info, require_gps_time)
+from .las_header import (
+    _AXES,
+    _READ_ERRORS,
+    LasInfo,
+    Points3,
+    Times,
+    _header_info,
+    _laz_backends,
+    _open_reader,
+    _reason,
+    _round_down,
+    read_las_info,
+    require_gps_time,
+)
 from .las_read import _check_chunk_points, _decompression_selection, _read_chunk
 from .timebase import count_outside
 

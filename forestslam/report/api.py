@@ -14,12 +14,22 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.stems_table import StemTable, check_stems_in_extent, read_reference_stems
-from ..geometry.pose import Trajectory
-from .folder import RunFolder, read_run_folder, stem_columns_with_match, write_report_files
-from .metrics import (ReportParams, StemSetAccuracy, TrajectoryAccuracy, _clean, auto_arrow_scale, error_histograms,
-                      inside_stand, stem_accuracy, thin_index, trajectory_accuracy)
 from ..frontend.passes import CROP_HALF_M, pass_offset_summary
+from ..geometry.pose import Trajectory
+from ..io.stems_table import StemTable, check_stems_in_extent, read_reference_stems
+from .folder import RunFolder, read_run_folder, stem_columns_with_match, write_report_files
+from .metrics import (
+    ReportParams,
+    StemSetAccuracy,
+    TrajectoryAccuracy,
+    _clean,
+    auto_arrow_scale,
+    error_histograms,
+    inside_stand,
+    stem_accuracy,
+    thin_index,
+    trajectory_accuracy,
+)
 
 logger = logging.getLogger(__name__)
 

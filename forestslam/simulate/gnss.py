@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import CubicSpline
+from scipy.ndimage import gaussian_filter
 from scipy.signal import lfilter
 from scipy.special import expit
-from scipy.ndimage import gaussian_filter
 
 from ..geometry.pose import Trajectory, rotation_from_rpy_deg
 from .forest import Stand

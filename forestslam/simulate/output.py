@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry.pose import Trajectory
 from ..io.crs import EPSG_3067_WKT
 from ..io.jsonio import write_json
 from ..io.las_write import write_points
 from ..io.stems_table import write_stem_table
 from ..io.timebase import adjusted_standard_to_week_seconds
 from ..io.trajectory import write_trajectory
-from ..geometry.pose import Trajectory
 from .survey import SimulatedSurvey
 
 SURVEY_FILES = ("survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "scene.json")

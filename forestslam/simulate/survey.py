@@ -16,8 +16,13 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from ..errors import ConfigError
-from ..geometry.pose import (Trajectory, inverse_transform_points, reproject_points, rotation_from_rpy_deg,
-                    transform_points)
+from ..geometry.pose import (
+    Trajectory,
+    inverse_transform_points,
+    reproject_points,
+    rotation_from_rpy_deg,
+    transform_points,
+)
 from .forest import Stand, Terrain, make_stand, make_terrain, reference_stems
 from .gnss import navigation_solution
 from .platform import drive, path_duration_s, plan_path, road_x_m
