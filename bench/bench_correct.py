@@ -19,7 +19,8 @@ Everything is measured against the simulator's truth. "In the stand": samples wh
 position lies inside the plot (stems in view). "Open sky": samples whose reported horizontal 1-sigma
 (√((σx²+σy²)/2), as `correct` computes it) is <= 5 cm. "Open sky holds both ends": the survey has
 open-sky samples before its first and after its last in-stand sample. Stems: detected stems matched
-one-to-one (``forestslam.report.metrics.match_stems``, the report's own matching, 0.5 m gate) to the reference stems of DBH >= 10 cm, at 1.3 m.
+one-to-one (``forestslam.report.metrics.match_stems``, the report's own matching, 0.5 m gate) to the
+reference stems of DBH >= 10 cm, at 1.3 m.
 
 Target columns (target in brackets; ``pass`` lists the failed ones, or "ok"):
 - rel_stem_err_m: mean distance of the matched corrected stems from their reference after a 2-D rigid

@@ -14,8 +14,9 @@ Definitions:
 * eligible reference tree: DBH ≥ 10 cm, ≥ 20 truth-labelled stem hits 1.0–1.6 m above the stem base,
   and ≥ 30 % of the circle covered by them (``arc_fraction`` around the true centre at 1.3 m, the
   detector's gap rule ``stems.arc_bin_deg``);
-* matching: one-to-one (``forestslam.report.metrics.match_stems``, the report's own) between detections and ALL reference trees within
-  0.25 m; completeness = matched eligible / eligible; correctness = matched detections / detections;
+* matching: one-to-one (``forestslam.report.metrics.match_stems``, the report's own) between detections
+  and ALL reference trees within 0.25 m; completeness = matched eligible / eligible; correctness =
+  matched detections / detections;
 * centre and DBH RMSE over the matched eligible trees; "from column": detections flagged FROM_COLUMN,
   and their centre and DBH error where matched;
 * misses are split into: true DBH < 10.5 cm (at the detector's 10 cm limit: a circle measured a few
@@ -102,7 +103,9 @@ def score(stems, data: dict) -> dict:
     m = match_stems(stems.xy_m, ref_xy, gate_m=GATE_M)
     r, c = m.detected, m.reference
     me = elig[c]
-    rms = lambda a: float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")  # noqa: E731
+    def rms(a):
+        return float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")
+
     col = (stems.quality & FROM_COLUMN) > 0
     col_matched = col[r]
     missed = np.setdiff1d(np.flatnonzero(elig), c[me])
@@ -170,9 +173,13 @@ def main() -> None:
                     stems, seconds = run(data, cfg, with_column)
                     s = score(stems, data)
                     tot = totals[with_column]
-                    tot[0] += s["matched_eligible"]; tot[1] += s["eligible"]
-                    tot[2] += s["detected"] - s["false"]; tot[3] += s["detected"]
-                    tot[4] += s["missed_limit"]; tot[5] += s["missed_overlap"]; tot[6] += s["missed_other"]
+                    tot[0] += s["matched_eligible"]
+                    tot[1] += s["eligible"]
+                    tot[2] += s["detected"] - s["false"]
+                    tot[3] += s["detected"]
+                    tot[4] += s["missed_limit"]
+                    tot[5] += s["missed_overlap"]
+                    tot[6] += s["missed_other"]
                     lines.append(table_row(data, "with" if with_column else "without", s, seconds))
                     print(lines[-1], flush=True)
                     if args.verbose:

@@ -106,7 +106,9 @@ def stem_scores(det_xy, det_dbh, survey, elig) -> dict:
     me = elig[c]
     d_pos = np.hypot(*(det_xy[r[me]] - ref_xy[c[me]]).T)
     d_dbh = det_dbh[r[me]] - ref["dbh"][c[me]]
-    rms = lambda a: float(np.sqrt(np.mean(a ** 2))) if len(a) else float("nan")  # noqa: E731
+    def rms(a):
+        return float(np.sqrt(np.mean(a ** 2))) if len(a) else float("nan")
+
     return {"detected": len(det_xy), "eligible": int(elig.sum()),
             "completeness": float(me.sum() / max(elig.sum(), 1)), "correctness": len(r) / max(len(det_xy), 1),
             "centre_rmse_m": rms(d_pos), "dbh_rmse_m": rms(d_dbh),
@@ -154,7 +156,9 @@ def observation_scores(obs, survey, slice_middle_m: float) -> dict:
         by_tree.setdefault(tr, []).append(k)
     multi = [tr for tr, ks in by_tree.items() if len(ks) >= 2 and trees.dbh_m[tr] >= 0.10]
     multi_all = [tr for tr, ks in by_tree.items() if len(ks) >= 2]
-    frac = lambda trs: float(np.mean([covered[by_tree[tr]].all() for tr in trs])) if trs else float("nan")  # noqa: E731
+    def frac(trs):
+        return float(np.mean([covered[by_tree[tr]].all() for tr in trs])) if trs else float("nan")
+
     ce = np.asarray(centre_err)
     return {"observations": len(obs), "false_observations": false_obs, "trees_2plus": len(multi),
             "all_passes_observed": frac(multi), "all_passes_observed_any_dbh": frac(multi_all),

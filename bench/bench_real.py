@@ -60,7 +60,8 @@ def main() -> None:
     ap.add_argument("--config", default=None, help="correction config TOML (default: the built-in defaults)")
     ap.add_argument("--data", default="/work/shared/data/real", help="folder of the real clouds")
     ap.add_argument("--control", type=int, default=0, metavar="N",
-                    help="give N reference stems (DBH >= 15 cm, spread) to correct as control stems; errors on the others")
+                    help="give N reference stems (DBH >= 15 cm, spread) to correct as control stems; "
+                         "errors on the others")
     ap.add_argument("--control-noise", type=float, default=0.01, metavar="M", help="their survey noise, m per axis")
     args = ap.parse_args()
     cfg = load_config(args.config)

@@ -61,7 +61,7 @@ from pathlib import Path
 import numpy as np
 
 # The stem matching of the short-scene benchmark (this script's folder is on sys.path when it runs).
-from bench_correct import stem_error  # noqa: E402
+from bench_correct import stem_error
 
 GB = 1e9
 MIN_POINTS_10MIN = 20_000_000
@@ -355,7 +355,8 @@ def seconds_from_open_sky(nav) -> np.ndarray:
     if len(t_open) == 0:
         return np.full(len(t), np.inf)
     k = np.searchsorted(t_open, t)
-    return np.minimum(np.abs(t - t_open[np.clip(k - 1, 0, len(t_open) - 1)]), np.abs(t_open[np.clip(k, 0, len(t_open) - 1)] - t))
+    return np.minimum(np.abs(t - t_open[np.clip(k - 1, 0, len(t_open) - 1)]),
+                      np.abs(t_open[np.clip(k, 0, len(t_open) - 1)] - t))
 
 
 def accuracy(survey_dir: Path, corrected_dir: Path) -> dict:
@@ -605,7 +606,8 @@ def print_from_open_sky(acc: dict, short: dict | None, short_name: str) -> None:
         row = [label]
         for d in (mine, other) if short else (mine,):
             b = d.get(k)
-            row += [f"{b['poses']:,}", f"{b['rmse_before_m']:.3f}", f"{b['rmse_after_m']:.3f}"] if b else ["-", "-", "-"]
+            row += ([f"{b['poses']:,}", f"{b['rmse_before_m']:.3f}", f"{b['rmse_after_m']:.3f}"] if b
+                    else ["-", "-", "-"])
         rows.append(tuple(row))
     head = ["from open sky", "poses", "RMSE before m", "after m"]
     if short:

@@ -307,7 +307,8 @@ def report(
 
 @app.command()
 def batch(
-    manifest: Path = typer.Argument(..., help="CSV manifest (header name,survey,trajectory[,config][,reference][,control]; "
+    manifest: Path = typer.Argument(..., help="CSV manifest (header "
+                                              "name,survey,trajectory[,config][,reference][,control]; "
                                               "paths relative to it) or a folder of survey folders."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder: one subfolder per survey, plus "
                                                       "batch_summary.csv and batch_summary.json."),

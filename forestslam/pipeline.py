@@ -124,7 +124,8 @@ class CorrectionResult:
             "survey": {"points": fe.points, "dbh_slice_points": fe.dbh_slice_points,
                        "correction_slice_points": fe.correction_slice_points, "origin_m": fe.origin_m},
             "stems_detected": len(self.stems),
-            "observations": {"total": 0 if obs is None else len(obs), **(be.rounds[-1].association if be.rounds else {}),
+            "observations": {"total": 0 if obs is None else len(obs),
+                             **(be.rounds[-1].association if be.rounds else {}),
                              "per_band": [] if obs is None else obs.per_band(be.landmark_of_observation >= 0)},
             "rounds": [dataclasses.asdict(r) for r in be.rounds],
             "motion_model": dataclasses.asdict(be.motion),
@@ -310,7 +311,8 @@ def _beside(fn: Callable, *args):
         try:
             kind, payload = receive.recv()
         except EOFError:
-            raise RuntimeError(f"the stem refit process ended without a result (exit code {process.exitcode})") from None
+            raise RuntimeError(f"the stem refit process ended without a result "
+                               f"(exit code {process.exitcode})") from None
         process.join()
         if kind == "error":
             raise payload

@@ -374,8 +374,10 @@ def _single_pass(tmp: Path, s: Surveys) -> Inputs:
 CASES = [
     # input files
     Case("truncated LAZ", _truncated_laz, 2, ("survey_cut.laz", "truncated", "copy or export the file again")),
-    Case("LAS point format 0, no gps_time", _las_without_time(0), 2, ("no_time_pf0.las", "no gps_time", "point format 0")),
-    Case("LAS point format 2, no gps_time", _las_without_time(2), 2, ("no_time_pf2.las", "no gps_time", "point format 2")),
+    Case("LAS point format 0, no gps_time", _las_without_time(0), 2,
+         ("no_time_pf0.las", "no gps_time", "point format 0")),
+    Case("LAS point format 2, no gps_time", _las_without_time(2), 2,
+         ("no_time_pf2.las", "no gps_time", "point format 2")),
     Case("empty cloud", _empty_cloud, 2, ("empty.laz", "no points")),
     Case("NaN gps_time", _nan_gps_time, 2,
          ("nan_times.laz", "NaN or infinite gps_time", "point 1,234"), validated=True),

@@ -41,7 +41,8 @@ def tiny_survey(tmp_path_factory):
 
 def test_simulate_writes_every_file(tiny_survey):
     names = sorted(p.name for p in tiny_survey.iterdir())
-    assert names == sorted(["survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "scene.json"])
+    assert names == sorted(["survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv",
+                            "scene.json"])
 
 
 def test_summary_names_the_time_base_mismatch(tiny_survey, capsys):

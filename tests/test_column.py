@@ -37,8 +37,10 @@ def column(parts) -> SlicePoints:
 
 def test_band_layout_follows_the_config():
     assert SliceConfig().correction_bands_m == ((1.0, 4.0),)
-    assert SliceConfig(correction_band_m=0.5).correction_bands_m == tuple((1.0 + 0.5 * i, 1.5 + 0.5 * i) for i in range(6))
-    assert SliceConfig(correction_min_m=3.0, correction_max_m=3.5, correction_band_m=0.5).correction_bands_m == ((3.0, 3.5),)
+    assert SliceConfig(correction_band_m=0.5).correction_bands_m == tuple((1.0 + 0.5 * i, 1.5 + 0.5 * i)
+                                                                          for i in range(6))
+    assert (SliceConfig(correction_min_m=3.0, correction_max_m=3.5, correction_band_m=0.5).correction_bands_m
+            == ((3.0, 3.5),))
     # A remainder under half a band joins the top band; from half a band on it is a band of its own.
     assert SliceConfig(correction_max_m=4.2, correction_band_m=0.5).correction_bands_m[-1] == (3.5, 4.2)
     assert SliceConfig(correction_max_m=4.3, correction_band_m=0.5).correction_bands_m[-1] == (4.0, 4.3)

@@ -47,7 +47,8 @@ def test_outputs_are_complete(corrected):
 def test_corrected_cloud_differs_only_in_xyz(corrected):
     survey, result, root, out = corrected
     a, b = read_las_info(root / "survey.laz"), read_las_info(out / "corrected.laz")
-    assert (a.point_count, a.point_format_id, a.version, a.crs_wkt) == (b.point_count, b.point_format_id, b.version, b.crs_wkt)
+    assert ((a.point_count, a.point_format_id, a.version, a.crs_wkt)
+            == (b.point_count, b.point_format_id, b.version, b.crs_wkt))
     pa = read_points(root / "survey.laz", fields=("intensity", "truth_class"))
     pb = read_points(out / "corrected.laz", origin_m=a.default_origin(), fields=("intensity", "truth_class"))
     np.testing.assert_array_equal(pa.gps_time_s, pb.gps_time_s)
@@ -67,7 +68,9 @@ def test_double_stems_become_one_circle(corrected):
     tree_of = np.concatenate([np.full(len(i), t) for t, i in multi])
     p_cor = reproject_points(survey.xyz_m[idx] - shift, survey.gps_time_s[idx], result.input_trajectory,
                              result.corrected_trajectory) + shift
-    rms = lambda p: np.sqrt(np.mean(stem_surface_residual_m(survey.stand, tree_of, p) ** 2))
+    def rms(p):
+        return np.sqrt(np.mean(stem_surface_residual_m(survey.stand, tree_of, p) ** 2))
+
     before, after, truth = rms(survey.xyz_m[idx]), rms(p_cor), rms(survey.true_xyz_m(idx))
     assert after < 0.5 * before
     assert after < 0.06
@@ -215,7 +218,7 @@ def test_work_beside_is_stopped_when_the_caller_fails_first():
     from forestslam.pipeline import _beside
 
     with pytest.raises(KeyboardInterrupt):
-        with _beside(time.sleep, 30) as wait:
+        with _beside(time.sleep, 30):
             raise KeyboardInterrupt
     # Nothing of it is left running (the context kills and reaps it).
     import multiprocessing as mp

@@ -58,7 +58,9 @@ def test_csv_round_trip(tmp_path, include_sigmas, separator):
 
 
 def test_csv_header_lists_sigma_columns_only_when_asked(tmp_path):
-    first = lambda p: p.read_text().split("\n", 1)[0]  # noqa: E731
+    def first(p):
+        return p.read_text().split("\n", 1)[0]
+
     assert first(write_trajectory(tmp_path / "a.csv", _survey())) == \
         "time,x,y,z,roll,pitch,yaw,sx,sy,sz,sroll,spitch,syaw"
     assert first(write_trajectory(tmp_path / "b.csv", _survey(), include_sigmas=False)) == \
@@ -194,7 +196,8 @@ ERROR_CASES = [
     ("too few values", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,120,0,0\n", ["line 3", "6 values", "7 columns"]),
     ("too many values", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,120,0,0,0,9\n", ["line 3", "8 values"]),
     ("numbers but no header", "t.csv", ROW1 + ROW2, ["line 1", "no header", "time,x,y,z,roll,pitch,yaw"]),
-    ("TUM zero quaternion", "t.tum", "# tum\n1 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 0\n", ["line 3", "qx,qy,qz,qw", "zero norm"]),
+    ("TUM zero quaternion", "t.tum", "# tum\n1 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 0\n",
+     ["line 3", "qx,qy,qz,qw", "zero norm"]),
     ("TUM short row", "t.tum", "1 0 0 0 0 0 0 1\n2 1 0 0 0 0 1\n", ["line 2", "7 values", "TUM format has 8"]),
     ("TUM text", "t.tum", "1 0 0 0 0 0 0 1\n2 1 0 0 0 0 x 1\n", ["line 2", "column 'qz'"]),
     ("TUM times back", "t.txt", "2 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n", ["line 2", "column 'timestamp'"]),

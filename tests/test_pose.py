@@ -325,7 +325,8 @@ def test_a_correction_found_on_a_thinned_trajectory_carries_to_every_sample():
     source, target = _drifted_pair(t)
     source = Trajectory(source.time_s, source.xyz_m, source.quat_xyzw, sigma_xyz_m=sigma)
     thin = source.thinned(10.0)
-    assert len(thin) == 601 and thin.time_s[-1] == t[-1]  # every 20th sample and the last and thin.rate_hz == pytest.approx(10.0, rel=0.05)
+    assert len(thin) == 601 and thin.time_s[-1] == t[-1]  # every 20th sample and the last
+    assert thin.rate_hz == pytest.approx(10.0, rel=0.05)
     np.testing.assert_array_equal(thin.sigma_xyz_m, sigma[np.searchsorted(t, thin.time_s)])
     kept = np.searchsorted(t, thin.time_s)
     thin_target = Trajectory(thin.time_s, target.xyz_m[kept], target.quat_xyzw[kept])

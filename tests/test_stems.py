@@ -99,7 +99,8 @@ def test_arc_fraction_bridges_small_gaps_only():
 def synthetic_plot():
     """Three stems (full, 40 % and 30 % arcs, one leaning 6°) among a line, a wall, a blob and a thin sapling."""
     rng = np.random.default_rng(11)
-    truth = [(2.0, 3.0, 0.15, 1.0, (0.0, 0.0)), (-4.0, 1.0, 0.09, 0.45, (0.1, 0.02)), (5.0, -4.0, 0.20, 0.36, (0.0, 0.0))]
+    truth = [(2.0, 3.0, 0.15, 1.0, (0.0, 0.0)), (-4.0, 1.0, 0.09, 0.45, (0.1, 0.02)),
+             (5.0, -4.0, 0.20, 0.36, (0.0, 0.0))]
     parts = [stem_points(cx, cy, r, f, rng, lean=lean) for cx, cy, r, f, lean in truth]
     s = rng.uniform(0, 1.5, 400)
     parts.append(np.column_stack([-6 + s, -6 + 0.2 * s, rng.uniform(1.0, 1.6, 400)]))   # a rail / fallen log face
@@ -196,7 +197,8 @@ def test_cli_stems_writes_table_and_geojson(tmp_path, synthetic_plot):
     assert doc["crs"]["properties"]["name"] == "urn:ogc:def:crs:EPSG::3067"
     assert len(doc["features"]) == len(truth)
     x, y, z = doc["features"][0]["geometry"]["coordinates"]
-    assert 385_000 - 10 < x < 385_000 + 10 and 6_790_000 - 10 < y < 6_790_000 + 10 and z == pytest.approx(101.3, abs=0.02)
+    assert 385_000 - 10 < x < 385_000 + 10 and 6_790_000 - 10 < y < 6_790_000 + 10
+    assert z == pytest.approx(101.3, abs=0.02)
     # An existing output is not replaced without --overwrite.
     assert main(["stems", str(cloud), "--out", str(out)]) == 2
     assert main(["stems", str(cloud), "--out", str(out), "--overwrite"]) == 0

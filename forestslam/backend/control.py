@@ -154,8 +154,8 @@ def control_report(ties: dict, control: "StemTable | None", sigma: F64 | None, p
                           + (f"; before the tie the stand lay {100 * np.hypot(*off):.1f} cm off them" if off else "")
                           + (f"; now the corrected stems lie {100 * res['mean_m']:.1f} cm (mean) from them at 1.3 m"
                              if res.get("matched") else "")
-                          + (f"; {', '.join(suspect)} still more than 3 sigma off: check {'its' if len(suspect) == 1 else 'their'} survey"
-                             if suspect else ""))
+                          + (f"; {', '.join(suspect)} still more than 3 sigma off: check "
+                             f"{'its' if len(suspect) == 1 else 'their'} survey" if suspect else ""))
     elif out.get("ties_found"):
         out["summary"] = (f"control stems: only {out['ties_found']} of {n} could be tied ({why}), fewer than "
                           f"control.min_ties = {cfg.control.min_ties}: none applied, the GNSS alone holds the stand")

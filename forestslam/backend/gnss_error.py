@@ -69,7 +69,8 @@ def edge_densities(trajectory: Trajectory, motion: MotionModel, cfg: GraphConfig
     GNSS says, and the canopy as loose as it costs. Otherwise every edge takes :func:`motion_model`'s.
     """
     n = len(trajectory)
-    global_dens = np.array([np.radians(motion.roll_pitch_deg_per_sqrt_s)] * 2 + [np.radians(motion.heading_deg_per_sqrt_s)]
+    global_dens = np.array([np.radians(motion.roll_pitch_deg_per_sqrt_s)] * 2
+                           + [np.radians(motion.heading_deg_per_sqrt_s)]
                            + [motion.position_m_per_sqrt_s] * 2 + [motion.vertical_m_per_sqrt_s])
     local = (cfg.motion_from_local_sigma and motion.source != "configured"
              and trajectory.sigma_xyz_m is not None and trajectory.sigma_rpy_deg is not None)

@@ -88,8 +88,8 @@ def attach_observations(obs: Observations, trajectory: Trajectory) -> AttachedOb
     pts_body = inverse_transform_points(xyz_n[po], rot_n[po], pts) if len(pts) else np.empty((0, 3))
     counts = np.bincount(po, minlength=len(obs))
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return AttachedObservations(node, centre_body, offsets, pts_body, np.asarray(obs.radius_m), np.asarray(obs.t_start_s),
-                     np.asarray(obs.t_end_s))
+    return AttachedObservations(node, centre_body, offsets, pts_body, np.asarray(obs.radius_m),
+                                np.asarray(obs.t_start_s), np.asarray(obs.t_end_s))
 
 
 def world_centres(att: AttachedObservations, trajectory: Trajectory) -> F64:
@@ -179,8 +179,9 @@ def _solve_round(ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float
         assert ctx.att_thin is not None
         thin_now = current.thinned(ctx.rate_hz)  # the same samples as thin_chain
         thinned = optimize(ctx.thin_chain, _constraints(ctx.att_thin, landmark, world_centres(ctx.att_thin, thin_now)),
-                              cfg.graph, initial_poses=gtsam_poses(thin_now) if warm else None, kernel_m=kernel,
-                              coarse=coarse, placement_nodes=_stand_nodes(ctx.thin_chain, ctx.obs, landmark) if last else None)
+                           cfg.graph, initial_poses=gtsam_poses(thin_now) if warm else None, kernel_m=kernel,
+                           coarse=coarse,
+                           placement_nodes=_stand_nodes(ctx.thin_chain, ctx.obs, landmark) if last else None)
         current = CorrectionField.between(ctx.thin_chain, thinned.trajectory).apply_to_trajectory(trajectory)
         if not last:
             return _Solved(thinned, current, landmark, None)
@@ -188,8 +189,8 @@ def _solve_round(ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float
     if last and ctx.tie is not None and thinned is not None:
         priors, control, landmark = ctx.tie(current, thinned.landmarks, att, landmark)
     result = optimize(trajectory, _constraints(att, landmark, world_centres(att, current), priors), cfg.graph,
-                         initial_poses=gtsam_poses(current) if warm else None, kernel_m=kernel, coarse=coarse,
-                         placement_nodes=_stand_nodes(trajectory, ctx.obs, landmark) if last and thinned is None else None)
+                      initial_poses=gtsam_poses(current) if warm else None, kernel_m=kernel, coarse=coarse,
+                      placement_nodes=_stand_nodes(trajectory, ctx.obs, landmark) if last and thinned is None else None)
     current = result.trajectory
     if last and ctx.tie is not None and thinned is None:
         # No thinned chain: tie the solved stand, then solve every sample once more with the ties.

@@ -74,7 +74,8 @@ def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64
             lines.append(f"the correction exceeds 3x the trajectory's reported 1-sigma in {len(beyond)} stretch(es), "
                          f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there")
         else:
-            lines.append(f"the correction stays within 3x the trajectory's reported 1-sigma (p95 {np.percentile(ratio, 95):.1f}x)")
+            lines.append(f"the correction stays within 3x the trajectory's reported 1-sigma "
+                         f"(p95 {np.percentile(ratio, 95):.1f}x)")
         absolute = _absolute_reference(source.time_s, target.xyz_m[:, :2], sig, used_times_s)
         if control_ties:
             # Surveyed stems hold the block now, not only the GNSS around it.
@@ -119,8 +120,9 @@ def _absolute_reference(time_s: F64, xy_m: F64, sigma_h_m: F64, used_times_s: F6
            "open_sky_after_s": round(after, 1), "median_sigma_among_stems_m": round(canopy_sigma, 3)}
     if before + after > 0:
         best = float(np.median(sigma_h_m[open_sky]))
-        out["summary"] = (f"absolute position: held by {before:.0f} s of open-sky GNSS before the stems and {after:.0f} s "
-                          f"after (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm, median {100 * best:.1f} cm); "
+        out["summary"] = (f"absolute position: held by {before:.0f} s of open-sky GNSS before the stems and "
+                          f"{after:.0f} s after (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm, "
+                          f"median {100 * best:.1f} cm); "
                           "stems fix the passes to each other, so the stand's absolute error is about that GNSS's")
         if stand.any():
             reach = float(cKDTree(xy_m[open_sky]).query(xy_m[stand])[0].max())
@@ -129,8 +131,9 @@ def _absolute_reference(time_s: F64, xy_m: F64, sigma_h_m: F64, used_times_s: F6
                        far_end_move_per_0_1_deg_heading_m=round(per_tenth_deg, 3))
             if reach > FAR_FROM_OPEN_SKY_M:
                 out["orientation"] = (f"orientation: the stand reaches {reach:.0f} m from the nearest open-sky fix, "
-                                      f"where its position rests on the heading (0.1 deg = {100 * per_tenth_deg:.0f} cm "
-                                      "there): leave the stand into the open on its far side to hold both ends")
+                                      "where its position rests on the heading "
+                                      f"(0.1 deg = {100 * per_tenth_deg:.0f} cm there): leave the stand into the open "
+                                      "on its far side to hold both ends")
     else:
         out["summary"] = (f"absolute position: no open-sky GNSS (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm) "
                           f"before or after the stems: the stand rests on GNSS under canopy (median 1-sigma "

@@ -409,12 +409,12 @@ def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0
     support = np.zeros((ny_n, nx_n), dtype=np.int64)
     # A small ridge on the slopes keeps nearly collinear supports solvable (slope → 0 across the line).
     ridge = (0.05 * half_m) ** 2
-    for I in range(ny_n):
-        yc = node_y0 + (I + 0.5) * node_cell
+    for ni in range(ny_n):
+        yc = node_y0 + (ni + 0.5) * node_cell
         i_lo = max(int(np.floor((yc - half_m - cand_y0) / cand_cell)), 0)
         i_hi = min(int(np.floor((yc + half_m - cand_y0) / cand_cell)), ny_c - 1)
-        for J in range(nx_n):
-            xc = node_x0 + (J + 0.5) * node_cell
+        for nj in range(nx_n):
+            xc = node_x0 + (nj + 0.5) * node_cell
             j_lo = max(int(np.floor((xc - half_m - cand_x0) / cand_cell)), 0)
             j_hi = min(int(np.floor((xc + half_m - cand_x0) / cand_cell)), nx_c - 1)
             s0 = sx = sy = sz = sxx = sxy = syy = sxz = syz = 0.0
@@ -439,7 +439,7 @@ def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0
                     syy += w * dy * dy
                     sxz += w * dx * z
                     syz += w * dy * z
-            support[I, J] = n
+            support[ni, nj] = n
             if n < min_support:
                 continue
             mx, my, mz = sx / s0, sy / s0, sz / s0
@@ -451,7 +451,7 @@ def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0
             det = cxx * cyy - cxy * cxy
             b = (cyy * cxz - cxy * cyz) / det
             c = (cxx * cyz - cxy * cxz) / det
-            out[I, J] = mz - b * mx - c * my
+            out[ni, nj] = mz - b * mx - c * my
     return out, support
 
 

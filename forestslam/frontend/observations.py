@@ -112,7 +112,8 @@ class Observations:
         m = int(np.asarray(self.offsets)[-1]) if len(self.offsets) else 0
         shapes = {"candidate_id": (n,), "t_start_s": (n,), "t_end_s": (n,), "t_mid_s": (n,),
                   "centre_xy_m": (n, 2), "z_m": (n,), "radius_m": (n,), "arc_fraction": (n,), "rmse_m": (n,),
-                  "n_points": (n,), "n_inliers": (n,), "tilt_xy": (n, 2), "quality": (n,), "band": (n,), "offsets": (n + 1,),
+                  "n_points": (n,), "n_inliers": (n,), "tilt_xy": (n, 2), "quality": (n,), "band": (n,),
+                  "offsets": (n + 1,),
                   "xyz_m": (m, 3), "gps_time_s": (m,), "inlier": (m,), "point_index": (m,),
                   "xyz_body_m": (m, 3), "origin_m": (3,)}
         for name in self.__dataclass_fields__:
@@ -433,5 +434,5 @@ def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Traje
         t_start_s=t_start, t_end_s=t_end, t_mid_s=t_mid, centre_xy_m=np.array([f.centre_xy_m for f in fits]),
         z_m=ground + middle_m, radius_m=np.array([f.radius_m for f in fits]), arc_fraction=arc, rmse_m=rmse,
         n_points=sizes, n_inliers=n_in, tilt_xy=np.array([f.tilt_xy for f in fits]), quality=quality,
-        band=np.zeros(n, np.int64), offsets=offsets, xyz_m=xyz, gps_time_s=times, inlier=inlier, point_index=pts.index[flat],
-        xyz_body_m=body, origin_m=origin)
+        band=np.zeros(n, np.int64), offsets=offsets, xyz_m=xyz, gps_time_s=times, inlier=inlier,
+        point_index=pts.index[flat], xyz_body_m=body, origin_m=origin)

@@ -202,7 +202,9 @@ def report_data(slice_xyz_m: F64, slice_after_xyz_m: F64, slice_gps_time_s: F64,
         for j, (a, b) in enumerate(windows):
             pass_of[(times[near] >= a - 1e-6) & (times[near] <= b + 1e-6)] = j
         keep = near[pass_of >= 0]
-        rel = lambda p: np.column_stack([p[:, :2] - centre, p[:, 2]])
+        def rel(p):
+            return np.column_stack([p[:, :2] - centre, p[:, 2]])
+
         close = np.hypot(*(stems_before.xy_m - centre).reshape(-1, 2).T) < BEFORE_SEARCH_M
         before_circles = np.column_stack([stems_before.xy_m[close] - centre, stems_before.radius_m[close]])
         examples.append(ExampleStem(int(stems_after.id[s]), centre.copy(), float(stems_after.radius_m[s]),

@@ -140,7 +140,8 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
     -------
     StemFits
         Stems whose circle passes every test: diameter in [min, max], arc ≥ ``min_arc_fraction``,
-        points inside the circle ≤ ``max_inside_fraction`` of the inliers, RMSE ≤ ``max_rmse_m``, ≥ ``min_points`` inliers.
+        points inside the circle ≤ ``max_inside_fraction`` of the inliers, RMSE ≤ ``max_rmse_m``,
+        ≥ ``min_points`` inliers.
         Stems from the column follow those found in the breast-height slice (whose ids are as without it).
     """
     cfg = cfg if cfg is not None else StemConfig()

@@ -153,7 +153,9 @@ class Trajectory:
         """Every k-th sample (and the last), k such that the rate is at most ``rate_hz``; sigmas kept."""
         step = max(1, int(np.floor(self.rate_hz / rate_hz)))
         idx = np.unique(np.append(np.arange(0, len(self), step), len(self) - 1))
-        pick = lambda a: None if a is None else a[idx]
+        def pick(a):
+            return None if a is None else a[idx]
+
         return Trajectory(self.time_s[idx], self.xyz_m[idx], self.quat_xyzw[idx], self.origin_m,
                           pick(self.sigma_xyz_m), pick(self.sigma_rpy_deg))
 

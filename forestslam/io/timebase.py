@@ -304,8 +304,8 @@ def _week_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, 
     if _covered_fraction(cloud, (traj[0] + offset_s, traj[1] + offset_s)) > 0.0:
         return (f"{clause} {_set_offset(offset_s, applied_s)} if both were recorded in GPS week {week} (the "
                 f"{abs_side}'s week, with which they would overlap)")
-    return (f"{clause} {_OFFSET_HINT}; the {abs_side} lies in GPS week {week}, but even within that week the spans do not "
-            f"overlap, so check that both come from the same survey")
+    return (f"{clause} {_OFFSET_HINT}; the {abs_side} lies in GPS week {week}, but even within that week the "
+            f"spans do not overlap, so check that both come from the same survey")
 
 
 def _constant_offset_cause(cloud: tuple[float, float], traj: tuple[float, float], applied_s: float = 0.0) -> str:

@@ -152,7 +152,9 @@ class AccuracyReport:
 
         if self.after is not None:
             a, b = self.after.overall, self.before.overall if self.before is not None else None
-            arrow = lambda f: f"{f(b)} → {f(a)}" if b is not None else f(a)
+            def arrow(f):
+                return f"{f(b)} → {f(a)}" if b is not None else f(a)
+
             lines.append(f"  stems vs reference ({self.reference_counted} stems ≥ "
                          f"{100 * self.params.detection_limit_m:g} cm): completeness "
                          f"{arrow(lambda s: pct(s.completeness))}, correctness {arrow(lambda s: pct(s.correctness))}")

@@ -172,7 +172,9 @@ def error_histograms_png(histograms: dict, stats: dict, gate_m: float) -> bytes:
         if st is None or histograms[f"position_error_{name}"] is None:
             continue
         rmse, dbh_rmse, dbh_bias = (st["position_m"]["rmse"], st["dbh"]["rmse_m"], st["dbh"]["bias_m"])
-        cm = lambda v, fmt: format(100 * v, fmt) if v is not None else "n/a"
+        def cm(v, fmt):
+            return format(100 * v, fmt) if v is not None else "n/a"
+
         # hist() of the bin starts weighted by the counts: the stored counts, drawn as step outlines.
         ax_p.hist(pos_edges[:-1], bins=pos_edges, weights=histograms[f"position_error_{name}"], histtype="step",
                   lw=2, color=colour,
@@ -269,7 +271,9 @@ def trajectory_error_png(error: dict) -> bytes:
         for name, colour in (("before", BEFORE_COLOUR), ("after", AFTER_COLOUR)):
             v = np.asarray(series[f"{name}_{key}"], dtype=np.float64)
             rmse_all, rmse_in = error["all"][name][key]["rmse"], error["in_stand"][name][key]["rmse"]
-            fmt = lambda x: "n/a" if x is None else f"{x:.3f} {unit}"
+            def fmt(x):
+                return "n/a" if x is None else f"{x:.3f} {unit}"
+
             ax.plot(t, v, color=colour, lw=1.3, label=f"{name}: RMSE {fmt(rmse_all)} (in the stand {fmt(rmse_in)})")
         if key != "horizontal_m":
             ax.axhline(0, color="0.5", lw=0.7)

@@ -63,7 +63,9 @@ def _row(label: str, before: Any, after: Any, scale: float, fmt: str, unit: str,
 
 
 def _stem_rows(b: Mapping | None, a: Mapping) -> list[str]:
-    g = lambda d, *keys: None if d is None else _dig(d, keys)
+    def g(d, *keys):
+        return None if d is None else _dig(d, keys)
+
     rows = [
         ("detected stems", "detected", 1, "d", "", None),
         ("matched stems", "matched_detected", 1, "d", "", None),

@@ -104,7 +104,8 @@ class Trees:
     def bark_relief_m(self, tree: NDArray[np.int64], theta_rad: F64, s_m: F64) -> F64:
         """Radial bark relief at angle theta around the axis and axial distance s (arrays of one length)."""
         fq = self.bark_freq[tree]
-        arg = fq[..., 0] * np.asarray(theta_rad)[:, None] + fq[..., 1] * np.asarray(s_m)[:, None] + self.bark_phase[tree]
+        arg = (fq[..., 0] * np.asarray(theta_rad)[:, None] + fq[..., 1] * np.asarray(s_m)[:, None]
+               + self.bark_phase[tree])
         return np.sum(self.bark_amp_m[tree] * np.sin(arg), axis=1)
 
 

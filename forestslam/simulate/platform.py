@@ -147,8 +147,10 @@ def drive(scene: Scene, path: F64, terrain: Terrain, t0_s: float, rng: np.random
         pitch = pitch + moving_f * 0.8 * np.sin(2 * np.pi * f_step * t + ph[1])
         z = z + moving_f * 0.03 * np.sin(2 * np.pi * f_step * t + ph[2])
     else:
-        roll = roll + moving_f * (0.25 * np.sin(2 * np.pi * 2.3 * t + ph[0]) + 0.1 * np.sin(2 * np.pi * 5.1 * t + ph[1]))
-        pitch = pitch + moving_f * (0.2 * np.sin(2 * np.pi * 1.7 * t + ph[2]) + 0.1 * np.sin(2 * np.pi * 4.3 * t + ph[3]))
+        roll = roll + moving_f * (0.25 * np.sin(2 * np.pi * 2.3 * t + ph[0])
+                                  + 0.1 * np.sin(2 * np.pi * 5.1 * t + ph[1]))
+        pitch = pitch + moving_f * (0.2 * np.sin(2 * np.pi * 1.7 * t + ph[2])
+                                    + 0.1 * np.sin(2 * np.pi * 4.3 * t + ph[3]))
         z = z + moving_f * 0.01 * np.sin(2 * np.pi * 3.1 * t + ph[4])
     rpy = np.column_stack([roll, pitch, np.degrees(yaw)])
     return Trajectory.from_rpy(t0_s + t, np.column_stack([x, y, z]), rpy)

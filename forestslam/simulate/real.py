@@ -78,8 +78,10 @@ class ResimulationParams:
 
     lane_count: int = param(3, "1", "lanes across the cloud, back and forth (when lane_y_m is empty)", 1, 100)
     lane_spacing_m: float = param(0.0, "m", "distance between lanes (0: spread across the cloud's width)", 0.0, 100.0)
-    lane_y_m: tuple = param((), "m", "explicit lane y positions in the cloud's local frame (overrides count and spacing)")
-    lane_margin_m: float = param(1.0, "m", "first and last automatic lane lie this far outside the cloud's y extent", -50.0, 50.0)
+    lane_y_m: tuple = param((), "m", "explicit lane y positions in the cloud's local frame "
+                            "(overrides count and spacing)")
+    lane_margin_m: float = param(1.0, "m", "first and last automatic lane lie this far outside the cloud's y extent",
+                                 -50.0, 50.0)
     lane_overrun_m: float = param(3.0, "m", "lanes run this far beyond the cloud's x extent before turning", 0.5, 50.0)
     road_offset_m: float = param(15.0, "m", "open road this far west (or east) of the lanes' ends", 2.0, 500.0)
     road_length_m: float = param(20.0, "m", "open road driven before entering and after leaving the stand", 0.0, 1000.0)
@@ -90,9 +92,11 @@ class ResimulationParams:
     min_range_m: float = param(0.5, "m", "closest return", 0.0, 10.0)
     max_range_m: float = param(30.0, "m", "farthest return", 1.0, 1000.0)
     blind_sector_deg: float = param(60.0, "deg", "sector around nadir hidden by the operator", 0.0, 180.0)
-    point_footprint_m: float = param(0.08, "m", "surface patch a real point stands for when it hides what lies behind it (0: nearest per bin only)", 0.0, 1.0)
+    point_footprint_m: float = param(0.08, "m", "surface patch a real point stands for when it hides what lies behind "
+                                     "it (0: nearest per bin only)", 0.0, 1.0)
     sensor_height_m: float = param(1.6, "m", "scanner (body origin) height above ground", 0.3, 5.0)
-    canopy_margin_m: float = param(3.0, "m", "the canopy over the cloud reaches this far beyond its extent (crowns overhang the edge lanes)", 0.0, 100.0)
+    canopy_margin_m: float = param(3.0, "m", "the canopy over the cloud reaches this far beyond its extent (crowns "
+                                   "overhang the edge lanes)", 0.0, 100.0)
     gnss: GnssSection = field(default_factory=lambda: GnssSection(canopy_sigma_xy_m=0.35, degrade_s=5.0))
     origin_m: tuple = param((385000.0, 6790000.0, 0.0), "m", "EPSG:3067 world position of the cloud's local (0, 0, 0)")
     gps_week: int = param(2450, "week", "GPS week of the survey", 0, 5000)

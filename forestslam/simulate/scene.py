@@ -33,7 +33,8 @@ class TerrainSection:
     slope_deg: float = param(2.0, "deg", "mean terrain slope", 0.0, 40.0)
     slope_azimuth_deg: float = param(30.0, "deg", "direction of steepest ascent, clockwise from north", -360.0, 360.0)
     relief_m: float = param(0.4, "m", "amplitude of rolling relief (wavelengths 10-40 m)", 0.0, 10.0)
-    micro_relief_m: float = param(0.04, "m", "amplitude of micro-relief (wavelengths 0.8-3 m: hummocks, stones)", 0.0, 0.5)
+    micro_relief_m: float = param(0.04, "m", "amplitude of micro-relief (wavelengths 0.8-3 m: hummocks, stones)",
+                                  0.0, 0.5)
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,8 @@ class StandSection:
     min_spacing_m: float = param(1.4, "m", "smallest distance between stems", 0.3, 20.0)
     lean_max_deg: float = param(3.0, "deg", "largest stem lean (uniform in 0..max)", 0.0, 20.0)
     bark_roughness_m: float = param(0.003, "m", "amplitude of bark relief around the smooth stem", 0.0, 0.03)
-    dead_branch_probability: float = param(0.3, "1", "probability that a whorl below the crown keeps dead branches", 0.0, 1.0)
+    dead_branch_probability: float = param(0.3, "1", "probability that a whorl below the crown keeps dead branches",
+                                           0.0, 1.0)
     shrubs_per_ha: float = param(600.0, "1/ha", "undergrowth shrubs (turbid spheroids 0.2-1.6 m tall)", 0.0, 20000.0)
     trail_half_width_m: float = param(1.5, "m", "no stems this close to the driving lanes", 0.3, 10.0)
 
@@ -122,7 +124,8 @@ class GnssSection:
     recover_s: float = param(20.0, "s", "time for the solution to reconverge on open road", 0.1, 600.0)
     jumps_per_min: float = param(0.0, "1/min", "sudden decimetre jumps of the horizontal error under canopy", 0.0, 60.0)
     jump_size_m: float = param(0.25, "m", "typical horizontal jump size", 0.0, 5.0)
-    sigma_report_error: float = param(0.35, "1", "log-normal spread of the reported 1-sigma around the true one", 0.0, 2.0)
+    sigma_report_error: float = param(0.35, "1", "log-normal spread of the reported 1-sigma around the true one",
+                                      0.0, 2.0)
 
 
 @dataclass(frozen=True)
