@@ -220,10 +220,9 @@ def _read_manifest_csv(path: Path) -> tuple[list[BatchJob], list[str]]:
         if empty:
             raise InputFormatError(f"{label}: empty {', '.join(empty)} field; each row needs "
                                    f"{', '.join(REQUIRED_COLUMNS)}")
-        rel = {key: (base / Path(cell[key]).expanduser()).resolve() if cell.get(key) else None
-               for key in MANIFEST_COLUMNS[1:]}
-        jobs.append(BatchJob(cell["name"], rel["survey"], rel["trajectory"], rel["config"], rel["reference"],
-                             rel["control"]))
+        rel = {key: (base / Path(cell[key]).expanduser()).resolve() for key in MANIFEST_COLUMNS[1:] if cell.get(key)}
+        jobs.append(BatchJob(cell["name"], rel["survey"], rel["trajectory"], rel.get("config"), rel.get("reference"),
+                             rel.get("control")))
         where.append(label)
     return jobs, where
 

@@ -12,7 +12,7 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
@@ -51,7 +51,8 @@ class StagedProgress:
     """One tqdm bar per pipeline stage, fed by the API's ``progress(stage, done, total)`` callback."""
 
     def __init__(self, labels: dict[str, str], unit: str = "points"):
-        self.labels, self.unit, self.bars = labels, unit, {}
+        self.labels, self.unit = labels, unit
+        self.bars: dict[str, Any] = {}
 
     def __call__(self, stage: str, done: float, total: float) -> None:
         if stage not in self.bars:
@@ -402,8 +403,9 @@ def _run(argv: list[str] | None) -> int:
         # Usage errors of click (or the click that typer vendors): they know how to show themselves.
         if type(exc).__name__ == "Abort":
             return 130
-        if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
-            exc.show()
+        show = getattr(exc, "show", None)
+        if callable(show) and isinstance(getattr(exc, "exit_code", None), int):
+            show()
             return 2
         if _state["verbose"]:
             raise

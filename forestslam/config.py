@@ -301,7 +301,7 @@ class Config:
 
 def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
     meta = f.metadata
-    expected = type(f.default)
+    expected: Any = type(f.default)
     if expected is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
     if expected is tuple and isinstance(value, list):
@@ -344,7 +344,7 @@ def dataclass_from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> 
         if f.default_factory is not dataclasses.MISSING and dataclasses.is_dataclass(f.default_factory):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"[{key}] must be a table of keys, got {value!r}")
-            values[name] = dataclass_from_dict(f.default_factory, value, key)  # type: ignore[arg-type]
+            values[name] = dataclass_from_dict(f.default_factory, value, key)
         else:
             values[name] = _check_value(key, f, value)
     return cls(**values)

@@ -30,6 +30,7 @@ from .geometry.pose import Trajectory
 if TYPE_CHECKING:
     from .frontend.observations import Observations
     from .io.stems_table import StemTable
+    from .report import AccuracyReport
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +95,7 @@ class CorrectionResult:
     reprojection: dict = field(default_factory=dict)
     input_checks: dict = field(default_factory=dict)
     control: dict = field(default_factory=dict)  # ties and residuals at the control stems (empty without)
-    accuracy: object | None = None  # the AccuracyReport, when forestslam.correct was given a reference or truth
+    accuracy: AccuracyReport | None = None  # when forestslam.correct was given a reference or truth
 
     def summary(self) -> CorrectionSummary:
         be = self.backend

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from .errors import InputFormatError
 from .geometry.pose import CorrectionField, Points3, Times, Trajectory
 from .io.las_read import PointBlock
 from .io.las_write import rewrite_xyz
@@ -33,6 +34,9 @@ def reproject_cloud(src_path: str | Path, dst_path: str | Path, source: Trajecto
 
     def new_xyz(block: PointBlock) -> Points3:
         nonlocal left
+        if block.gps_time_s is None:
+            raise InputFormatError(f"{src_path} has no gps_time (its LAS point format stores none): its points "
+                                   "cannot be placed on the trajectory")
         xyz, n_out = reproject_block(block.xyz_m, block.gps_time_s, correction)
         left += n_out
         return xyz

@@ -25,9 +25,11 @@ def survey_summary(survey_path: str | Path, trajectory_path: str | Path, config:
     traj = read_trajectory(trajectory_path, origin_m=origin, time_offset_s=config.io.time_offset_s)
     t_min, t_max, n_outside = np.inf, -np.inf, 0
     for block in iter_point_chunks(survey_path, config.io.chunk_points, origin_m=origin):  # one streamed pass
-        t_min = min(t_min, float(block.gps_time_s.min()))
-        t_max = max(t_max, float(block.gps_time_s.max()))
-        n_outside += count_outside(block.gps_time_s, traj.span_s)
+        t = block.gps_time_s
+        assert t is not None  # require_gps_time above: the point format stores gps_time
+        t_min = min(t_min, float(t.min()))
+        t_max = max(t_max, float(t.max()))
+        n_outside += count_outside(t, traj.span_s)
     overlap = check_time_overlap((t_min, t_max), traj.span_s, cloud_time_type=info.gps_time_type,
                                  cloud_name=info.path.name, trajectory_name=Path(trajectory_path).name)
     tsum = trajectory_summary(traj)

@@ -135,6 +135,8 @@ def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
     # 3. One look at the points: times finite, their span, points outside the trajectory's span.
     scan = scan_points(survey_path, span_s=trajectory.span_s, chunk_points=cfg.io.chunk_points)
     _check_point_times(scan)
+    # The header counts points (check_survey_header) and every time read is finite; the span was given.
+    assert scan.time_span_s is not None and scan.n_outside_span is not None
     # 4. The two time spans overlap.
     offset = cfg.io.time_offset_s
     shifted = f" (shifted by {offset:+.3f} s, io.time_offset_s)" if offset else ""
@@ -191,6 +193,7 @@ def _check_same_place(scan: PointScan, trajectory: Trajectory, cloud_name: str, 
 
 # --- notes ---------------------------------------------------------------------------------------------
 def _note_cloud(notes: list[str], info: LasInfo, scan: PointScan, name: str) -> None:
+    assert scan.time_span_s is not None  # _check_point_times passed
     t0, t1 = scan.time_span_s
     how = "" if scan.exact else f" (from {scan.points_read:,} points in windows spread over the file)"
     _note(notes, f"{name}: {info.point_count:,} points, LAS {info.version} point format {info.point_format_id}, "

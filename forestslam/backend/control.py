@@ -63,7 +63,9 @@ def control_tie(stems_near: StemsNear, trajectory: Trajectory, control: "StemTab
         gate, ratio = cfg.association.gates_m[-1], cfg.association.ambiguity_ratio
         centres = world_centres(att, current)[:, :2]
         landmark = landmark.copy()
-        targets, lm_of, rows = [], [], []
+        targets: list[F64] = []
+        lm_of: list[int] = []
+        rows: list[np.integer] = []
         for i, xy, dbh in zip(tied, stem_xy, control.dbh_m[tied]):
             d = np.hypot(*(landmarks[:, :2] - xy).T) if len(landmarks) else np.empty(0)
             near = np.argsort(d)[:2]
@@ -132,7 +134,7 @@ def control_residuals(control: "StemTable", stems: StemFits, match_m: float) -> 
     return out
 
 
-def control_report(ties: dict, control: "StemTable | None", sigma: F64 | None, path, stems: StemFits,
+def control_report(ties: dict, control: "StemTable | None", sigma: F64, path, stems: StemFits,
                    cfg: Config) -> dict:
     """The control stems' part of report.json, with a plain-words ``summary`` line; ``ties`` is what the
     tie did (:attr:`~forestslam.backend.rounds.BackEnd.control`)."""

@@ -72,14 +72,14 @@ def edge_densities(trajectory: Trajectory, motion: MotionModel, cfg: GraphConfig
     global_dens = np.array([np.radians(motion.roll_pitch_deg_per_sqrt_s)] * 2
                            + [np.radians(motion.heading_deg_per_sqrt_s)]
                            + [motion.position_m_per_sqrt_s] * 2 + [motion.vertical_m_per_sqrt_s])
-    local = (cfg.motion_from_local_sigma and motion.source != "configured"
-             and trajectory.sigma_xyz_m is not None and trajectory.sigma_rpy_deg is not None)
-    if not local:
+    sigma_xyz, sigma_rpy = trajectory.sigma_xyz_m, trajectory.sigma_rpy_deg
+    if not (cfg.motion_from_local_sigma and motion.source != "configured"
+            and sigma_xyz is not None and sigma_rpy is not None):
         return np.tile(global_dens, (max(n - 1, 0), 1))
-    sx = np.maximum(np.hypot(*trajectory.sigma_xyz_m[:, :2].T) / np.sqrt(2), 0.01)
-    sz = np.maximum(trajectory.sigma_xyz_m[:, 2], 0.005)
-    syaw = np.radians(np.maximum(trajectory.sigma_rpy_deg[:, 2], 0.005))
-    srp = np.radians(np.maximum(trajectory.sigma_rpy_deg[:, :2].max(axis=1), 0.001))
+    sx = np.maximum(np.hypot(*sigma_xyz[:, :2].T) / np.sqrt(2), 0.01)
+    sz = np.maximum(sigma_xyz[:, 2], 0.005)
+    syaw = np.radians(np.maximum(sigma_rpy[:, 2], 0.005))
+    srp = np.radians(np.maximum(sigma_rpy[:, :2].max(axis=1), 0.001))
     per_sample = np.column_stack([srp, srp, syaw, sx, sx, sz]) / (cfg.motion_stiffness * np.sqrt(cfg.drift_time_s))
     return np.maximum(per_sample[:-1], per_sample[1:])
 
@@ -176,7 +176,7 @@ def add_smooth_error_prior(gtsam, graph, values, trajectory: Trajectory, input_p
     graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(0), L0, np.zeros(12), unit), lin_point))
     A_a = np.empty((len(knots) - 1, 12, 12))
     A_b = np.empty_like(A_a)
-    cache: dict[float, tuple[F64, F64]] = {}
+    cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
     for j in range(len(knots) - 1):
         h = round(float(t[j + 1] - t[j]), 6)
         if h not in cache:

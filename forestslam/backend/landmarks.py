@@ -229,7 +229,8 @@ def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: 
         vec[o] = A[sl].T @ b[sl]
     const = np.bincount(obs_of_point, b * b, minlength=m)
     rms = np.sqrt(np.bincount(obs_of_point, e * e, minlength=m) / np.maximum(counts, 1))
-    return StemTerms(info, vec, const, rms, weight)
+    # const: with weights bincount gives floats, where numpy's stub says integers.
+    return StemTerms(info, vec, const, rms, weight)  # type: ignore[arg-type]
 
 
 def stem_factors(gtsam, terms: StemTerms, constraints: StemConstraints, values) -> list:

@@ -3,6 +3,8 @@ input's own 1-σ, and where the stand's absolute position comes from, in plain w
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
@@ -116,8 +118,8 @@ def _absolute_reference(time_s: F64, xy_m: F64, sigma_h_m: F64, used_times_s: F6
     after = float(dt[open_sky & (time_s > t1)].sum())
     stand = (time_s >= t0) & (time_s <= t1)
     canopy_sigma = float(np.median(sigma_h_m[stand])) if stand.any() else float(np.median(sigma_h_m))
-    out = {"open_sky_sigma_m": OPEN_SKY_SIGMA_M, "open_sky_before_s": round(before, 1),
-           "open_sky_after_s": round(after, 1), "median_sigma_among_stems_m": round(canopy_sigma, 3)}
+    out: dict[str, Any] = {"open_sky_sigma_m": OPEN_SKY_SIGMA_M, "open_sky_before_s": round(before, 1),
+                           "open_sky_after_s": round(after, 1), "median_sigma_among_stems_m": round(canopy_sigma, 3)}
     if before + after > 0:
         best = float(np.median(sigma_h_m[open_sky]))
         out["summary"] = (f"absolute position: held by {before:.0f} s of open-sky GNSS before the stems and "

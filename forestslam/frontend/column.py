@@ -22,6 +22,7 @@ as :func:`~forestslam.frontend.stems.fit_stems` gathers them.
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -175,8 +176,9 @@ def _layer_circles(pts: SlicePoints, cfg: StemConfig, slices: SliceConfig, radiu
     """(layer, centre at the layer's middle, radius, inliers) of the circles in each layer of the column."""
     hag = pts.height_above_ground_m
     layer = np.floor((hag - slices.dbh_min_m) / _LAYER_M).astype(np.int64)
-    fit_args = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations, radius_range_m=radius_range,
-                    bin_deg=cfg.arc_bin_deg, adaptive_threshold=False, rng=rng)
+    fit_args: dict[str, Any] = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations,
+                                    radius_range_m=radius_range, bin_deg=cfg.arc_bin_deg, adaptive_threshold=False,
+                                    rng=rng)
     out = []
     for k in np.unique(layer[layer >= 0]):
         idx = np.flatnonzero(layer == k)
@@ -287,7 +289,8 @@ def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, 
     if len(cand) < cfg.min_points:
         return None
     xy, z = pts.xyz_m[cand, :2], pts.xyz_m[cand, 2]
-    taper, inliers = 0.0, None
+    taper = 0.0
+    inliers: NDArray[np.bool_] | None = None
     for _ in range(2):  # the ground at the stem, then the fit, twice: the centre moves the ground on a slope
         ground_z = float(model.height_at(np.array(centre[0]), np.array(centre[1])))
         h = z - ground_z - 1.3
@@ -295,7 +298,7 @@ def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, 
         for _ in range(6):
             resid = np.hypot(*(xy - centre - np.outer(h, tilt)).T) - (radius + taper * h)
             sel = np.abs(resid) <= gate
-            if np.array_equal(sel, inliers) or sel.sum() < cfg.min_points:
+            if (inliers is not None and np.array_equal(sel, inliers)) or sel.sum() < cfg.min_points:
                 break
             inliers = sel
             centre, radius, tilt, taper = fit_tapered_axis(xy[sel], h[sel], centre, radius, tilt, taper,

@@ -103,7 +103,7 @@ class GroundModel:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.heights_m.shape  # type: ignore[return-value]
+        return self.heights_m.shape
 
     @property
     def coverage(self) -> float:
@@ -504,7 +504,7 @@ def _fit_dtm(cand: NDArray[np.float64], x0: float, y0: float, seed_cell: float, 
         else:
             w = _ground_weights(cz - _bilinear(surface, x0, y0, s_cell, cx, cy), has, tol)
         for _ in range(_ITERATIONS):
-            heights, _support = _plane_heights(cx, cy, cz, w, x0, y0, cell, x0, y0, cell, *cz.shape,
+            heights, _support = _plane_heights(cx, cy, cz, w, x0, y0, cell, x0, y0, cell, cz.shape[0], cz.shape[1],
                                                half, _MIN_SUPPORT)
             heights = _fill_from(heights, surface, x0, y0, cell, x0, y0, s_cell)
             w = _ground_weights(cz - _bilinear(heights, x0, y0, cell, cx, cy), has, tol)
@@ -570,10 +570,10 @@ class SlicePoints:
         parts = list(parts)
         if not parts:
             return SlicePoints(np.empty((0, 3)), np.empty(0), np.empty(0), np.empty(0, np.int64))
-        times = [p.gps_time_s for p in parts]
+        times = [p.gps_time_s for p in parts if p.gps_time_s is not None]
         return SlicePoints(
             np.concatenate([p.xyz_m for p in parts]),
-            None if any(t is None for t in times) else np.concatenate(times),
+            None if len(times) < len(parts) else np.concatenate(times),
             np.concatenate([p.height_above_ground_m for p in parts]),
             np.concatenate([p.index for p in parts]),
         )

@@ -242,6 +242,8 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
         return Observations.empty(origin, trajectory is not None)
     # 1. Stem surface, 2. generous candidates, 3. passes of each candidate (and the stems within a pass).
     pts = band.subset(surface)
+    point_times = pts.gps_time_s
+    assert point_times is not None  # observations() refuses a column without times
     labels = cluster_xy(pts.xyz_m[:, :2], cfg.cluster_eps_m, stem_cfg.cluster_min_samples)
     order = np.argsort(labels, kind="stable")
     groups = np.split(order, np.flatnonzero(np.diff(labels[order])) + 1)
@@ -249,7 +251,7 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
     for members in groups:
         if len(members) < cfg.min_points or labels[members[0]] < 0:
             continue
-        for run in split_by_time_gaps(pts.gps_time_s[members], cfg.gap_s):
+        for run in split_by_time_gaps(point_times[members], cfg.gap_s):
             if len(run) < cfg.min_points:
                 continue
             # Within one pass the georeferencing barely moves (a stem is swept in ~0.2 s), so a tight
@@ -257,7 +259,7 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
             idx = members[run]
             for part in connected_parts(pts.xyz_m[idx, :2], stem_cfg.cluster_eps_m):
                 if len(part) >= cfg.min_points:
-                    for piece in _cut_long_pass(idx[part], pts.gps_time_s, cfg.max_span_s, cfg.min_points):
+                    for piece in _cut_long_pass(idx[part], point_times, cfg.max_span_s, cfg.min_points):
                         passes.append((int(labels[members[0]]), piece))
     rng = np.random.default_rng(0)
     r_range = radius_search_range(cfg.min_diameter_m, cfg.max_diameter_m)
@@ -276,7 +278,7 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
                              iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
                              height_m=hag[remaining] - middle_m, bin_deg=stem_cfg.arc_bin_deg,
                              adaptive_threshold=False, rng=rng)
-            if (fit is None or not _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[remaining], middle_m)
+            if (fit is None or not _passes_tests(fit, cfg, band, all_tree, point_times[remaining], middle_m)
                     or np.ptp(hag[remaining][fit.inliers]) < min_extent):
                 leftovers.append((candidate, remaining))
                 break
@@ -295,10 +297,10 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
             dist, j = kd.query(mean)
             if dist > radii[j] + cfg.prior_search_m:
                 continue
-            away = _away_from_sensor(mean, pts.gps_time_s[idx], trajectory, origin, centres[j])
+            away = _away_from_sensor(mean, point_times[idx], trajectory, origin, centres[j])
             fit = _fit_known_radius(xy, mean + radii[j] * away, float(radii[j]), threshold, stem_cfg.arc_bin_deg)
             if (fit is not None and fit.inlier_fraction >= _PRIOR_MIN_INLIER_FRACTION
-                    and _passes_tests(fit, cfg, band, all_tree, pts.gps_time_s[idx], middle_m, check_shape=False)
+                    and _passes_tests(fit, cfg, band, all_tree, point_times[idx], middle_m, check_shape=False)
                     and np.ptp(hag[idx][fit.inliers]) >= min_extent):
                 _claim(found, candidate, idx, fit, pts, hag, middle_m, True)
     logger.debug("band at %.2f m: %d observations from %d passes over %d candidates (%d with a borrowed radius; "
@@ -395,7 +397,9 @@ def _passes_tests(fit: CircleFit, cfg: ObservationConfig, all_pts: SlicePoints, 
     t_in = times[fit.inliers]
     reach = fit.radius_m + float(np.hypot(*fit.tilt_xy)) * 0.5
     near = np.asarray(all_tree.query_ball_point(fit.centre_xy_m, reach), dtype=np.int64)
-    near = near[(all_pts.gps_time_s[near] >= t_in.min()) & (all_pts.gps_time_s[near] <= t_in.max())]
+    all_times = all_pts.gps_time_s
+    assert all_times is not None  # the band's, with times
+    near = near[(all_times[near] >= t_in.min()) & (all_times[near] <= t_in.max())]
     if len(near) == 0:
         return True
     h = all_pts.height_above_ground_m[near] - middle_m
@@ -411,9 +415,11 @@ def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Traje
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     flat = np.concatenate([idx for _, idx, _, _, _ in found])
     inlier = np.concatenate([inl for _, _, inl, _, _ in found])
-    times = pts.gps_time_s[flat]
-    t_start = np.array([pts.gps_time_s[idx][inl].min() for _, idx, inl, _, _ in found])
-    t_end = np.array([pts.gps_time_s[idx][inl].max() for _, idx, inl, _, _ in found])
+    point_times = pts.gps_time_s
+    assert point_times is not None  # the band's, with times
+    times = point_times[flat]
+    t_start = np.array([point_times[idx][inl].min() for _, idx, inl, _, _ in found])
+    t_end = np.array([point_times[idx][inl].max() for _, idx, inl, _, _ in found])
     t_mid = (t_start + t_end) / 2
     fits = [fit for _, _, _, fit, _ in found]
     ground = np.array([np.median(pts.xyz_m[idx, 2] - pts.height_above_ground_m[idx]) for _, idx, _, _, _ in found])

@@ -12,6 +12,7 @@ from the output folder alone.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -113,7 +114,7 @@ class ReportData:
         a = {k: np.asarray(arrays[k]) for k in arrays}
         examples = []
         for k in range(int(a.get("examples", 0))):
-            values = {name: a[f"example{k}_{name}"] for name in ExampleStem.__dataclass_fields__}
+            values: dict[str, Any] = {name: a[f"example{k}_{name}"] for name in ExampleStem.__dataclass_fields__}
             values["stem_id"], values["radius_m"] = int(values["stem_id"]), float(values["radius_m"])
             for name in ("before_xyz_m", "after_xyz_m"):
                 values[name] = values[name].astype(np.float64)

@@ -29,7 +29,9 @@ def refit_stems_and_double_stems(fe: FrontEnd, source: Trajectory, target: Traje
     field = CorrectionField.between(source, target)
     moved = moved_dbh_slice(fe, field)
     stems = _refit(fe, moved, cfg, field)
-    before, after, times = ((fe.dbh_slice.xyz_m, moved.xyz_m, moved.gps_time_s) if moved is not None
+    sl = fe.dbh_slice
+    before, after, times = ((sl.xyz_m, moved.xyz_m, moved.gps_time_s)
+                            if moved is not None and sl is not None and moved.gps_time_s is not None
                             else (np.empty((0, 3)), np.empty((0, 3)), np.empty(0)))
     return stems, report_data(before, after, times, source.span_s[0], stems, fe.stems, gap_s=cfg.observations.gap_s)
 

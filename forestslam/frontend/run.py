@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
-from typing import Callable, Iterable, Iterator, TypeVar
+from typing import Callable, Iterable, Iterator, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -221,7 +221,7 @@ def _read_ahead(items: Iterable[T]) -> Iterator[T]:
         pending = pool.submit(next, it, end)
         while (item := pending.result()) is not end:
             pending = pool.submit(next, it, end)
-            yield item
+            yield cast(T, item)  # not the end marker, so one of the items
 
 
 def _recut(points: SlicePoints, model: GroundModel, lo_m: float, hi_m: float) -> SlicePoints:

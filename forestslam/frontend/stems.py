@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -236,8 +237,9 @@ def _fit_one_stem(pts: SlicePoints, model: GroundModel, cfg: StemConfig, slices:
     """One cluster → (row, used) with row = (x, y, z, r, n, arc, rmse, t0, t1, quality, tilt), None (no
     circle) or "rejected"; ``used`` (n,) marks the points the circle explains (inliers and inside)."""
     used = np.zeros(len(pts), dtype=bool)
-    fit_args = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations, radius_range_m=radius_range,
-                    bin_deg=cfg.arc_bin_deg, adaptive_threshold=False, rng=rng)
+    fit_args: dict[str, Any] = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations,
+                                    radius_range_m=radius_range, bin_deg=cfg.arc_bin_deg, adaptive_threshold=False,
+                                    rng=rng)
     # First circle on the band above the ground below each point, only to locate the stem.
     hag = pts.height_above_ground_m
     sel = np.flatnonzero((hag >= slices.dbh_min_m) & (hag < slices.dbh_max_m))

@@ -368,7 +368,8 @@ def fit_circle(xy_m: Points2, *, threshold_m: float = 0.02, iterations: int = 20
             centre, radius = c_alg, r_alg
         use_tilt = h is not None and inliers.sum() >= 8 and np.ptp(h[inliers]) > 0.1
         centre, radius, tilt = fit_circle_geometric(
-            d[inliers], centre, radius, height_m=h[inliers] if use_tilt else None, huber_m=HUBER_FACTOR * thr)
+            d[inliers], centre, radius, height_m=h[inliers] if use_tilt and h is not None else None,
+            huber_m=HUBER_FACTOR * thr)
         if np.hypot(*tilt) > MAX_TILT:  # a lean beyond any stem's: the tilt fitted noise
             centre, radius, tilt = fit_circle_geometric(d[inliers], centre, radius, huber_m=HUBER_FACTOR * thr)
         resid = np.hypot(*(d - centre - np.outer(h if h is not None else np.zeros(n), tilt)).T) - radius

@@ -52,7 +52,7 @@ def rpy_deg_from_rotation(rotation: Rotation) -> NDArray[np.float64]:
     return rotation.as_euler(_EULER_SEQ, degrees=True)[..., ::-1]
 
 
-def _require_frozen_arrays(*arrays: np.ndarray) -> None:
+def _require_frozen_arrays(*arrays: np.ndarray | None) -> None:
     for a in arrays:
         if a is not None:
             a.setflags(write=False)

@@ -15,7 +15,8 @@ def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray], *, protect: tu
     """Write ``arrays`` (name → array) compressed; the file appears complete or not at all."""
     path = Path(path)
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
+    # numpy's stub lets a keyword be allow_pickle: no array is named so.
+    np.savez_compressed(buffer, **arrays)  # type: ignore[arg-type]
     with atomic_output(path, protect=protect) as tmp:
         tmp.write_bytes(buffer.getvalue())
     return path

@@ -228,7 +228,7 @@ def _trajectory_warnings(run: RunFolder, traj: TrajectoryAccuracy, truth: Trajec
     if truth is None:
         return out + ["No truth trajectory was given: the trajectory's errors are not measured, only how much "
                       "the correction moved it."]
-    if len(traj.error_before) < len(run.input_trajectory):
+    if traj.error_before is not None and len(traj.error_before) < len(run.input_trajectory):
         out.append(f"The truth trajectory covers {len(traj.error_before)} of the {len(run.input_trajectory)} "
                    "poses; the errors are measured on those.")
     stand = traj.to_dict()["error"]["in_stand"]
@@ -332,9 +332,9 @@ def accuracy_report(out_dir: str | Path, reference: str | Path | None = None,
                             software_versions())
     tables: dict[str, dict] = {}
     geojson = None
-    if ref is not None:
+    if ref is not None and after is not None:  # after is measured whenever there is a reference
         tables["stems.csv"] = stem_columns_with_match(after_tab, _match_columns(after, ref, len(after_tab)))
-        if before is not None:
+        if before is not None and before_tab is not None:
             tables["stems_input.csv"] = stem_columns_with_match(before_tab, _match_columns(before, ref,
                                                                                           len(before_tab)))
         geojson = {"name": "stems.geojson", "columns": tables["stems.csv"], "epsg": run.inputs.get("epsg")}
@@ -368,7 +368,7 @@ def _draw_figures(run: RunFolder, ref: StemTable | None, before: StemSetAccuracy
     notes: list[str] = []
     after_tab, before_tab = run.stems_after, run.stems_before
     # Stem map: errors exaggerated by a stated factor.
-    if ref is not None:
+    if ref is not None and after is not None:  # after is measured whenever there is a reference
         scale = params.arrow_scale or auto_arrow_scale((before if before is not None else after).match.distance_m,
                                                        ref.xy_m)
         numbers["stem_map"] = _stem_map_numbers(ref, before, after, scale)
@@ -379,7 +379,8 @@ def _draw_figures(run: RunFolder, ref: StemTable | None, before: StemSetAccuracy
     figures["stem_map"] = fig.stem_map_png(
         reference_xy_m=None if ref is None else ref.xy_m, reference_dbh_m=None if ref is None else ref.dbh_m,
         detected_before_xy_m=None if before_tab is None else before_tab.xy_m,
-        reference_of_before=None if before is None else before.match.reference_of_detected(len(before_tab)),
+        reference_of_before=(None if before is None or before_tab is None
+                             else before.match.reference_of_detected(len(before_tab))),
         detected_after_xy_m=after_tab.xy_m,
         reference_of_after=None if after is None else after.match.reference_of_detected(len(after_tab)),
         trajectory_xy_m=run.input_trajectory.xyz_m[idx, :2], arrow_scale=scale,

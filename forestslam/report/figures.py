@@ -73,6 +73,8 @@ def stem_map_png(*, reference_xy_m: F64 | None, reference_dbh_m: F64 | None, det
         ax.plot(*trajectory_xy_m.T, color="0.75", lw=1.0, zorder=1, label="trajectory (input)")
     k = arrow_scale
     if reference_xy_m is not None and len(reference_xy_m):
+        # The reference's diameters and the after match come with the reference.
+        assert reference_dbh_m is not None and reference_of_after is not None
         size = 12 + 400 * np.clip(reference_dbh_m, 0.0, 0.8)
         big = reference_dbh_m >= detection_limit_m
         ax.scatter(*reference_xy_m[big].T, s=size[big], facecolors="none", edgecolors=TRUTH_COLOUR, lw=1.1,

@@ -88,7 +88,7 @@ def _stem_rows(b: Mapping | None, a: Mapping) -> list[str]:
     return out
 
 
-def _dig(d: Mapping, keys: tuple) -> Any:
+def _dig(d: Mapping | None, keys: tuple) -> Any:
     for k in keys:
         if d is None:
             return None

@@ -537,7 +537,7 @@ class TrajectoryAccuracy:
                 series[f"gnss_sigma_{key}"] = np.round(values[idx], 4)
         out = {"correction": {**{k: v for k, v in c.summary().items() if k != "poses"}, "poses": len(c),
                               "series": _clean(series)}}
-        if self.error_before is not None and self.error_after is not None:
+        if self.error_before is not None and self.error_after is not None and self.in_stand is not None:
             b, a = self.error_before, self.error_after
             idx = thin_index(len(b))
             out["error"] = {

@@ -25,7 +25,7 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
         vtk.vtkLogger.SetStderrVerbosity(vtk.vtkLogger.VERBOSITY_OFF)
     except Exception:  # noqa: BLE001 - an older VTK without vtkLogger renders just as well
         pass
-    plotter = pv.Plotter(off_screen=True, shape=(1, 2), window_size=WINDOW_PX, border=False)
+    plotter = pv.Plotter(off_screen=True, shape=(1, 2), window_size=list(WINDOW_PX), border=False)
     plotter.set_background("white")
     views = ((before_xyz_m, "before the correction"), (after_xyz_m, "after the correction"))
     for col, (xyz, title) in enumerate(views):
@@ -46,6 +46,7 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
         plotter.camera.zoom(1.2)
     plotter.link_views()
     image = plotter.screenshot(return_img=True)
+    assert image is not None  # return_img=True
     plotter.close()
     from PIL import Image
 
