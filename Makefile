@@ -1,14 +1,15 @@
 # Two commands do all the set-up on a fresh machine (Python >= 3.10 with pip):
 #   make demo   - create .venv, install forestslam, run the main job on the shipped sample -> reports/demo/
-#   make test   - the same set-up, then the whole test suite
+#   make test   - the same set-up, then the linter, the type checker and the whole test suite
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.forestslam-installed
 SAMPLE := sample_clouds/boreal_sample
 PYTEST_WORKERS ?= 2
+LINT_PATHS := forestslam tests bench scripts
 
-.PHONY: setup demo test bench sample clean report-example
+.PHONY: setup demo lint test bench sample clean report-example
 
 $(STAMP): pyproject.toml
 	@bash scripts/check_system_deps.sh
@@ -27,7 +28,12 @@ demo: $(STAMP)
 report-example: demo
 	mkdir -p reports/example && cp reports/demo/report.html reports/demo/report.json reports/example/
 
-test: $(STAMP)
+# Lint (ruff, the rules in pyproject.toml; formatting is not checked yet) and types (mypy, the package).
+lint: $(STAMP)
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/mypy forestslam
+
+test: lint
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) -q
 
 # Regenerate the committed sample (the command its README records).
@@ -38,4 +44,4 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_simulate.py
 
 clean:
-	rm -rf $(VENV) reports/demo .pytest_cache
+	rm -rf $(VENV) reports/demo .pytest_cache .ruff_cache .mypy_cache
