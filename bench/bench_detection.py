@@ -14,8 +14,9 @@ Definitions:
 * eligible reference tree: DBH ≥ 10 cm, ≥ 20 truth-labelled stem hits 1.0–1.6 m above the stem base,
   and ≥ 30 % of the circle covered by them (``arc_fraction`` around the true centre at 1.3 m, the
   detector's gap rule ``stems.arc_bin_deg``);
-* matching: one-to-one (``forestslam.report.metrics.match_stems``, the report's own) between detections and ALL reference trees within
-  0.25 m; completeness = matched eligible / eligible; correctness = matched detections / detections;
+* matching: one-to-one (``forestslam.report.metrics.match_stems``, the report's own) between detections
+  and ALL reference trees within 0.25 m; completeness = matched eligible / eligible; correctness =
+  matched detections / detections;
 * centre and DBH RMSE over the matched eligible trees; "from column": detections flagged FROM_COLUMN,
   and their centre and DBH error where matched;
 * misses are split into: true DBH < 10.5 cm (at the detector's 10 cm limit: a circle measured a few
@@ -40,16 +41,17 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from bench_correct import SCANNERS, scene_with_scanner  # bench/ is on sys.path when this runs
-from forestslam.report.metrics import match_stems
 from forestslam.config import Config
 from forestslam.frontend import run_frontend_points
 from forestslam.frontend.ground import extract_slice
-from forestslam.simulate import load_scene, simulate_survey
-from forestslam.simulate.scanner import STEM
 from forestslam.frontend.quality import FROM_COLUMN
 from forestslam.frontend.stems import fit_stems
 from forestslam.geometry.circles import arc_fraction
+from forestslam.report.metrics import match_stems
+from forestslam.simulate import load_scene, simulate_survey
+from forestslam.simulate.scanner import STEM
+
+from bench_correct import SCANNERS, scene_with_scanner  # bench/ is on sys.path when this runs
 
 GATE_M = 0.25
 MIN_DBH_M, MIN_HITS, MIN_ARC = 0.10, 20, 0.30
@@ -101,7 +103,9 @@ def score(stems, data: dict) -> dict:
     m = match_stems(stems.xy_m, ref_xy, gate_m=GATE_M)
     r, c = m.detected, m.reference
     me = elig[c]
-    rms = lambda a: float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")  # noqa: E731
+    def rms(a):
+        return float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")
+
     col = (stems.quality & FROM_COLUMN) > 0
     col_matched = col[r]
     missed = np.setdiff1d(np.flatnonzero(elig), c[me])
@@ -169,9 +173,13 @@ def main() -> None:
                     stems, seconds = run(data, cfg, with_column)
                     s = score(stems, data)
                     tot = totals[with_column]
-                    tot[0] += s["matched_eligible"]; tot[1] += s["eligible"]
-                    tot[2] += s["detected"] - s["false"]; tot[3] += s["detected"]
-                    tot[4] += s["missed_limit"]; tot[5] += s["missed_overlap"]; tot[6] += s["missed_other"]
+                    tot[0] += s["matched_eligible"]
+                    tot[1] += s["eligible"]
+                    tot[2] += s["detected"] - s["false"]
+                    tot[3] += s["detected"]
+                    tot[4] += s["missed_limit"]
+                    tot[5] += s["missed_overlap"]
+                    tot[6] += s["missed_other"]
                     lines.append(table_row(data, "with" if with_column else "without", s, seconds))
                     print(lines[-1], flush=True)
                     if args.verbose:

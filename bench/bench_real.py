@@ -36,11 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_correct import control_stems, print_row, reference_without, stem_error  # the short-scene matching (bench/ is on sys.path when this runs)
 from forestslam.config import load_config
-from forestslam.pipeline import correct
 from forestslam.io.las_read import read_points
+from forestslam.pipeline import correct
 from forestslam.simulate.real import ResimulationParams, resimulate, save_resimulated
+
+# The short-scene matching (bench/ is on sys.path when this runs).
+from bench_correct import control_stems, print_row, reference_without, stem_error
 
 CLOUDS = {
     "treeiso_lpine1": "treeiso_lpine1/LPine1_demo.laz",
@@ -58,7 +60,8 @@ def main() -> None:
     ap.add_argument("--config", default=None, help="correction config TOML (default: the built-in defaults)")
     ap.add_argument("--data", default="/work/shared/data/real", help="folder of the real clouds")
     ap.add_argument("--control", type=int, default=0, metavar="N",
-                    help="give N reference stems (DBH >= 15 cm, spread) to correct as control stems; errors on the others")
+                    help="give N reference stems (DBH >= 15 cm, spread) to correct as control stems; "
+                         "errors on the others")
     ap.add_argument("--control-noise", type=float, default=0.01, metavar="M", help="their survey noise, m per axis")
     args = ap.parse_args()
     cfg = load_config(args.config)

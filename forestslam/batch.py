@@ -34,7 +34,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Collection, Iterable, Iterator
 
 from .config import Config, load_config
 from .errors import ClusterError, ForestSlamError, InputFormatError, NothingToCorrectError, OutputError
@@ -227,10 +227,9 @@ def _read_manifest_csv(path: Path) -> tuple[list[BatchJob], list[str]]:
         if empty:
             raise InputFormatError(f"{label}: empty {', '.join(empty)} field; each row needs "
                                    f"{', '.join(REQUIRED_COLUMNS)}")
-        rel = {key: (base / Path(cell[key]).expanduser()).resolve() if cell.get(key) else None
-               for key in MANIFEST_COLUMNS[1:]}
-        jobs.append(BatchJob(cell["name"], rel["survey"], rel["trajectory"], rel["config"], rel["reference"],
-                             rel["control"]))
+        rel = {key: (base / Path(cell[key]).expanduser()).resolve() for key in MANIFEST_COLUMNS[1:] if cell.get(key)}
+        jobs.append(BatchJob(cell["name"], rel["survey"], rel["trajectory"], rel.get("config"), rel.get("reference"),
+                             rel.get("control")))
         where.append(label)
     return jobs, where
 
@@ -505,7 +504,7 @@ def _failure_row(job: BatchJob, out: Path, exc: BaseException, time_s: float | N
     return BatchRow(job.name, status, code, time_s, error=message, out_dir=str(out / job.name))
 
 
-def _check_out_dir(out: Path, jobs: tuple[BatchJob, ...], overwrite: bool, skip: set[str] = frozenset()) -> None:
+def _check_out_dir(out: Path, jobs: tuple[BatchJob, ...], overwrite: bool, skip: Collection[str] = ()) -> None:
     """Refuse earlier results in ``out`` unless ``overwrite``, and output folders that hold an input;
     the jobs in ``skip`` (finished earlier, resumed) are left alone."""
     if out.exists() and not out.is_dir():

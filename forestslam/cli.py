@@ -12,7 +12,7 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
@@ -54,7 +54,8 @@ class StagedProgress:
     """One tqdm bar per pipeline stage, fed by the API's ``progress(stage, done, total)`` callback."""
 
     def __init__(self, labels: dict[str, str], unit: str = "points"):
-        self.labels, self.unit, self.bars = labels, unit, {}
+        self.labels, self.unit = labels, unit
+        self.bars: dict[str, Any] = {}
 
     def __call__(self, stage: str, done: float, total: float) -> None:
         if stage not in self.bars:
@@ -87,7 +88,6 @@ def simulate(
     Example: forestslam simulate out/dense --scene dense_spruce --seed 3 --duration 300 --scanner tilted_profiler
     """
     from .simulate import load_scene, save_survey, simulate_survey, with_scanner
-
     from .simulate.survey import scene_for_duration
 
     scene_cfg = load_scene(scene)
@@ -316,7 +316,8 @@ def report(
 
 @app.command(epilog=EXIT_CODES)
 def batch(
-    manifest: Path = typer.Argument(..., help="CSV manifest (header name,survey,trajectory[,config][,reference][,control]; "
+    manifest: Path = typer.Argument(..., help="CSV manifest (header "
+                                              "name,survey,trajectory[,config][,reference][,control]; "
                                               "paths relative to it) or a folder of survey folders."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder: one subfolder per survey, plus "
                                                       "batch_summary.csv and batch_summary.json."),
@@ -440,8 +441,9 @@ def _run(argv: list[str] | None) -> int:
         # Usage errors of click (or the click that typer vendors): they know how to show themselves.
         if type(exc).__name__ == "Abort" or _state["interrupted"] or _state["terminated"]:
             return 130
-        if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
-            exc.show()
+        show = getattr(exc, "show", None)
+        if callable(show) and isinstance(getattr(exc, "exit_code", None), int):
+            show()
             return 2
         if _state["verbose"]:
             raise

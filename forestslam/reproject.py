@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from .errors import InputFormatError
+from .geometry.pose import CorrectionField, Points3, Times, Trajectory
 from .io.las_read import PointBlock
 from .io.las_write import rewrite_xyz
 from .io.timebase import count_outside
-from .geometry.pose import CorrectionField, Points3, Times, Trajectory
 
 
 def reproject_block(xyz_m: Points3, gps_time_s: Times, correction: CorrectionField) -> tuple[Points3, int]:
@@ -33,6 +34,9 @@ def reproject_cloud(src_path: str | Path, dst_path: str | Path, source: Trajecto
 
     def new_xyz(block: PointBlock) -> Points3:
         nonlocal left
+        if block.gps_time_s is None:
+            raise InputFormatError(f"{src_path} has no gps_time (its LAS point format stores none): its points "
+                                   "cannot be placed on the trajectory")
         xyz, n_out = reproject_block(block.xyz_m, block.gps_time_s, correction)
         left += n_out
         return xyz

@@ -30,11 +30,11 @@ import numpy as np
 
 from .config import Config
 from .errors import InputFormatError
+from .geometry.pose import Trajectory
 from .io.las_header import LasInfo, check_survey_header, read_las_info
 from .io.survey_scan import PointScan, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary
-from .geometry.pose import Trajectory
 
 __all__ = ["CheckedCloud", "CheckedInputs", "validate_cloud", "validate_inputs"]
 
@@ -171,6 +171,8 @@ def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
     # 3. One look at the points: times finite, their span, points outside the trajectory's span.
     scan = scan_points(survey_path, span_s=trajectory.span_s, chunk_points=cfg.io.chunk_points)
     _check_point_times(scan)
+    # The header counts points (check_survey_header) and every time read is finite; the span was given.
+    assert scan.time_span_s is not None and scan.n_outside_span is not None
     # 4. The two time spans overlap.
     offset = cfg.io.time_offset_s
     shifted = f" (shifted by {offset:+.3f} s, io.time_offset_s)" if offset else ""
@@ -235,6 +237,7 @@ def _check_same_place(scan: PointScan, trajectory: Trajectory, cloud_name: str, 
 
 # --- notes ---------------------------------------------------------------------------------------------
 def _note_cloud(notes: list[str], info: LasInfo, scan: PointScan, name: str) -> None:
+    assert scan.time_span_s is not None  # _check_point_times passed
     t0, t1 = scan.time_span_s
     how = "" if scan.exact else f" (from {scan.points_read:,} points in windows spread over the file)"
     _note(notes, f"{name}: {info.point_count:,} points, LAS {info.version} point format {info.point_format_id}, "

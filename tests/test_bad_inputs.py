@@ -30,6 +30,7 @@ import pytest
 
 from forestslam.cli import main
 from forestslam.errors import InputFormatError, OutputError, TimeBaseError
+from forestslam.geometry.pose import Trajectory
 from forestslam.io import las_write, survey_scan
 from forestslam.io.las_header import read_las_info
 from forestslam.io.las_read import read_points
@@ -37,7 +38,6 @@ from forestslam.io.las_write import rewrite_xyz, write_points
 from forestslam.io.timebase import ADJUSTED_STANDARD_OFFSET_S, SECONDS_PER_WEEK
 from forestslam.io.trajectory import write_trajectory
 from forestslam.outputs import OUTPUT_FILES
-from forestslam.geometry.pose import Trajectory
 from forestslam.validation import validate_inputs
 
 # --- surveys and builders ------------------------------------------------------------------------------
@@ -387,8 +387,10 @@ def _single_pass(tmp: Path, s: Surveys) -> Inputs:
 CASES = [
     # input files
     Case("truncated LAZ", _truncated_laz, 2, ("survey_cut.laz", "truncated", "copy or export the file again")),
-    Case("LAS point format 0, no gps_time", _las_without_time(0), 2, ("no_time_pf0.las", "no gps_time", "point format 0")),
-    Case("LAS point format 2, no gps_time", _las_without_time(2), 2, ("no_time_pf2.las", "no gps_time", "point format 2")),
+    Case("LAS point format 0, no gps_time", _las_without_time(0), 2,
+         ("no_time_pf0.las", "no gps_time", "point format 0")),
+    Case("LAS point format 2, no gps_time", _las_without_time(2), 2,
+         ("no_time_pf2.las", "no gps_time", "point format 2")),
     Case("empty cloud", _empty_cloud, 2, ("empty.laz", "no points")),
     Case("NaN gps_time", _nan_gps_time, 2,
          ("nan_times.laz", "NaN or infinite gps_time", "point 1,234"), validated=True),

@@ -63,7 +63,9 @@ def control_tie(stems_near: StemsNear, trajectory: Trajectory, control: "StemTab
         gate, ratio = cfg.association.gates_m[-1], cfg.association.ambiguity_ratio
         centres = world_centres(att, current)[:, :2]
         landmark = landmark.copy()
-        targets, lm_of, rows = [], [], []
+        targets: list[F64] = []
+        lm_of: list[int] = []
+        rows: list[np.integer] = []
         for i, xy, dbh in zip(tied, stem_xy, control.dbh_m[tied]):
             d = np.hypot(*(landmarks[:, :2] - xy).T) if len(landmarks) else np.empty(0)
             near = np.argsort(d)[:2]
@@ -132,7 +134,7 @@ def control_residuals(control: "StemTable", stems: StemFits, match_m: float) -> 
     return out
 
 
-def control_report(ties: dict, control: "StemTable | None", sigma: F64 | None, path, stems: StemFits,
+def control_report(ties: dict, control: "StemTable | None", sigma: F64, path, stems: StemFits,
                    cfg: Config) -> dict:
     """The control stems' part of report.json, with a plain-words ``summary`` line; ``ties`` is what the
     tie did (:attr:`~forestslam.backend.rounds.BackEnd.control`)."""
@@ -154,8 +156,8 @@ def control_report(ties: dict, control: "StemTable | None", sigma: F64 | None, p
                           + (f"; before the tie the stand lay {100 * np.hypot(*off):.1f} cm off them" if off else "")
                           + (f"; now the corrected stems lie {100 * res['mean_m']:.1f} cm (mean) from them at 1.3 m"
                              if res.get("matched") else "")
-                          + (f"; {', '.join(suspect)} still more than 3 sigma off: check {'its' if len(suspect) == 1 else 'their'} survey"
-                             if suspect else ""))
+                          + (f"; {', '.join(suspect)} still more than 3 sigma off: check "
+                             f"{'its' if len(suspect) == 1 else 'their'} survey" if suspect else ""))
     elif out.get("ties_found"):
         out["summary"] = (f"control stems: only {out['ties_found']} of {n} could be tied ({why}), fewer than "
                           f"control.min_ties = {cfg.control.min_ties}: none applied, the GNSS alone holds the stand")

@@ -103,7 +103,7 @@ class GroundModel:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.heights_m.shape  # type: ignore[return-value]
+        return self.heights_m.shape
 
     @property
     def coverage(self) -> float:
@@ -409,12 +409,12 @@ def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0
     support = np.zeros((ny_n, nx_n), dtype=np.int64)
     # A small ridge on the slopes keeps nearly collinear supports solvable (slope → 0 across the line).
     ridge = (0.05 * half_m) ** 2
-    for I in range(ny_n):
-        yc = node_y0 + (I + 0.5) * node_cell
+    for ni in range(ny_n):
+        yc = node_y0 + (ni + 0.5) * node_cell
         i_lo = max(int(np.floor((yc - half_m - cand_y0) / cand_cell)), 0)
         i_hi = min(int(np.floor((yc + half_m - cand_y0) / cand_cell)), ny_c - 1)
-        for J in range(nx_n):
-            xc = node_x0 + (J + 0.5) * node_cell
+        for nj in range(nx_n):
+            xc = node_x0 + (nj + 0.5) * node_cell
             j_lo = max(int(np.floor((xc - half_m - cand_x0) / cand_cell)), 0)
             j_hi = min(int(np.floor((xc + half_m - cand_x0) / cand_cell)), nx_c - 1)
             s0 = sx = sy = sz = sxx = sxy = syy = sxz = syz = 0.0
@@ -439,7 +439,7 @@ def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0
                     syy += w * dy * dy
                     sxz += w * dx * z
                     syz += w * dy * z
-            support[I, J] = n
+            support[ni, nj] = n
             if n < min_support:
                 continue
             mx, my, mz = sx / s0, sy / s0, sz / s0
@@ -451,7 +451,7 @@ def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0
             det = cxx * cyy - cxy * cxy
             b = (cyy * cxz - cxy * cyz) / det
             c = (cxx * cyz - cxy * cxz) / det
-            out[I, J] = mz - b * mx - c * my
+            out[ni, nj] = mz - b * mx - c * my
     return out, support
 
 
@@ -504,7 +504,7 @@ def _fit_dtm(cand: NDArray[np.float64], x0: float, y0: float, seed_cell: float, 
         else:
             w = _ground_weights(cz - _bilinear(surface, x0, y0, s_cell, cx, cy), has, tol)
         for _ in range(_ITERATIONS):
-            heights, _support = _plane_heights(cx, cy, cz, w, x0, y0, cell, x0, y0, cell, *cz.shape,
+            heights, _support = _plane_heights(cx, cy, cz, w, x0, y0, cell, x0, y0, cell, cz.shape[0], cz.shape[1],
                                                half, _MIN_SUPPORT)
             heights = _fill_from(heights, surface, x0, y0, cell, x0, y0, s_cell)
             w = _ground_weights(cz - _bilinear(heights, x0, y0, cell, cx, cy), has, tol)
@@ -570,10 +570,10 @@ class SlicePoints:
         parts = list(parts)
         if not parts:
             return SlicePoints(np.empty((0, 3)), np.empty(0), np.empty(0), np.empty(0, np.int64))
-        times = [p.gps_time_s for p in parts]
+        times = [p.gps_time_s for p in parts if p.gps_time_s is not None]
         return SlicePoints(
             np.concatenate([p.xyz_m for p in parts]),
-            None if any(t is None for t in times) else np.concatenate(times),
+            None if len(times) < len(parts) else np.concatenate(times),
             np.concatenate([p.height_above_ground_m for p in parts]),
             np.concatenate([p.index for p in parts]),
         )

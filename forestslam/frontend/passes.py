@@ -12,6 +12,7 @@ from the output folder alone.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -113,7 +114,7 @@ class ReportData:
         a = {k: np.asarray(arrays[k]) for k in arrays}
         examples = []
         for k in range(int(a.get("examples", 0))):
-            values = {name: a[f"example{k}_{name}"] for name in ExampleStem.__dataclass_fields__}
+            values: dict[str, Any] = {name: a[f"example{k}_{name}"] for name in ExampleStem.__dataclass_fields__}
             values["stem_id"], values["radius_m"] = int(values["stem_id"]), float(values["radius_m"])
             for name in ("before_xyz_m", "after_xyz_m"):
                 values[name] = values[name].astype(np.float64)
@@ -202,7 +203,9 @@ def report_data(slice_xyz_m: F64, slice_after_xyz_m: F64, slice_gps_time_s: F64,
         for j, (a, b) in enumerate(windows):
             pass_of[(times[near] >= a - 1e-6) & (times[near] <= b + 1e-6)] = j
         keep = near[pass_of >= 0]
-        rel = lambda p: np.column_stack([p[:, :2] - centre, p[:, 2]])
+        def rel(p):
+            return np.column_stack([p[:, :2] - centre, p[:, 2]])
+
         close = np.hypot(*(stems_before.xy_m - centre).reshape(-1, 2).T) < BEFORE_SEARCH_M
         before_circles = np.column_stack([stems_before.xy_m[close] - centre, stems_before.radius_m[close]])
         examples.append(ExampleStem(int(stems_after.id[s]), centre.copy(), float(stems_after.radius_m[s]),

@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
-from typing import Callable, Iterable, Iterator, TypeVar
+from typing import Callable, Iterable, Iterator, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,9 +26,9 @@ from numpy.typing import NDArray
 from ..config import Config
 from ..errors import InputFormatError
 from ..geometry.normals import stem_surface_mask
+from ..geometry.pose import Trajectory
 from .ground import DtmAccumulator, DtmRefiner, GroundModel, SlicePoints, extract_slice
 from .observations import Observations, build_observations
-from ..geometry.pose import Trajectory
 from .stems import StemFits, fit_stems
 
 __all__ = ["FrontEnd", "detect_stems", "run_frontend", "run_frontend_points"]
@@ -221,7 +221,7 @@ def _read_ahead(items: Iterable[T]) -> Iterator[T]:
         pending = pool.submit(next, it, end)
         while (item := pending.result()) is not end:
             pending = pool.submit(next, it, end)
-            yield item
+            yield cast(T, item)  # not the end marker, so one of the items
 
 
 def _recut(points: SlicePoints, model: GroundModel, lo_m: float, hi_m: float) -> SlicePoints:

@@ -52,7 +52,7 @@ def rpy_deg_from_rotation(rotation: Rotation) -> NDArray[np.float64]:
     return rotation.as_euler(_EULER_SEQ, degrees=True)[..., ::-1]
 
 
-def _require_frozen_arrays(*arrays: np.ndarray) -> None:
+def _require_frozen_arrays(*arrays: np.ndarray | None) -> None:
     for a in arrays:
         if a is not None:
             a.setflags(write=False)
@@ -153,7 +153,9 @@ class Trajectory:
         """Every k-th sample (and the last), k such that the rate is at most ``rate_hz``; sigmas kept."""
         step = max(1, int(np.floor(self.rate_hz / rate_hz)))
         idx = np.unique(np.append(np.arange(0, len(self), step), len(self) - 1))
-        pick = lambda a: None if a is None else a[idx]
+        def pick(a):
+            return None if a is None else a[idx]
+
         return Trajectory(self.time_s[idx], self.xyz_m[idx], self.quat_xyzw[idx], self.origin_m,
                           pick(self.sigma_xyz_m), pick(self.sigma_rpy_deg))
 

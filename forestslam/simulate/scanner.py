@@ -308,7 +308,7 @@ def _nearest_hit(ox, oy, oz, dx, dy, dz, t_min, t_max, seed, beam, salt, grid, t
 # middle of `simulate`); OpenMP and numba's own work queue run the ray caster as well. A priority the user
 # set in NUMBA_THREADING_LAYER_PRIORITY is kept.
 if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
-    nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+    nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore[attr-defined]  # set from env at import
 
 
 @nb.njit(parallel=True, cache=True)
