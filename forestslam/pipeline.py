@@ -13,7 +13,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,7 +29,6 @@ from .geometry.pose import Trajectory
 
 if TYPE_CHECKING:
     from .io.stems_table import StemTable
-    from .report import AccuracyReport
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +93,9 @@ class CorrectionResult:
     reprojection: dict = field(default_factory=dict)
     input_checks: dict = field(default_factory=dict)
     control: dict = field(default_factory=dict)  # ties and residuals at the control stems (empty without)
-    accuracy: AccuracyReport | None = None  # when forestslam.correct was given a reference or truth
+    # A report.AccuracyReport when forestslam.correct was given a reference or truth (Any: the core may not
+    # import report, which sits above it).
+    accuracy: Any = None
 
     def summary(self) -> CorrectionSummary:
         be = self.backend
