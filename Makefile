@@ -31,6 +31,7 @@ report-example: demo
 # Lint (ruff, the rules in pyproject.toml; formatting is not checked yet) and types (mypy, the package).
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/ruff format --check $(LINT_PATHS)
 	$(BIN)/mypy forestslam
 
 test: lint

@@ -44,14 +44,23 @@ def main() -> None:
             out.mkdir(parents=True, exist_ok=True)
             t0 = time.perf_counter()
             res = correct(job.survey, job.trajectory, out, load_config(job.config_path) if job.config_path else cfg)
-            serial[job.name] = {"time_s": time.perf_counter() - t0,
-                                "sha256": trajectory_digest(res.corrected_trajectory)}
+            serial[job.name] = {
+                "time_s": time.perf_counter() - t0,
+                "sha256": trajectory_digest(res.corrected_trajectory),
+            }
             print(f"serial {job.name}: {serial[job.name]['time_s']:.1f} s", flush=True)
         serial["_total_s"] = time.perf_counter() - t_all
         serial_file.write_text(json.dumps(serial, indent=2))
     target = args.out / ("scheduler" if args.scheduler else "local")
-    summary = run_batch(jobs, target, cfg, scheduler=args.scheduler, workers=args.workers, overwrite=True,
-                        progress=lambda r, d, n: print(f"[{d}/{n}] {r.name}: {r.status}", flush=True))
+    summary = run_batch(
+        jobs,
+        target,
+        cfg,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        overwrite=True,
+        progress=lambda r, d, n: print(f"[{d}/{n}] {r.name}: {r.status}", flush=True),
+    )
     print(summary.to_text())
     print(f"\n{'name':10s} {'serial s':>9s} {'batch s':>8s}  identical")
     for r in summary.rows:

@@ -95,6 +95,7 @@ TARGETS = {
 
 # --- stems -------------------------------------------------------------------------------------
 
+
 def rigid_fit_2d(src_xy: np.ndarray, dst_xy: np.ndarray) -> tuple[float, np.ndarray]:
     """Rotation angle (rad) and translation (2,) of the least-squares rigid map src -> dst, no scale
     (Kabsch in 2-D: the angle has a closed form, no reflection can arise)."""
@@ -126,6 +127,7 @@ def stem_error(stems_xy, ref_xy, ref_dbh, relative=False, rigid=False):
 
 # --- table output ------------------------------------------------------------------------------
 
+
 def format_value(v) -> str:
     """A cell: floats to 4 decimals, ints with thousands separators, lists as a/b, None as –."""
     if v is None:
@@ -151,6 +153,7 @@ def print_row(rows: list[dict]) -> None:
 
 # --- control stems -----------------------------------------------------------------------------
 
+
 def pick_control(xy: np.ndarray, dbh: np.ndarray, n: int) -> np.ndarray:
     """Rows of n reference stems (DBH >= 15 cm) spread over the plot: farthest-point order from the
     stem nearest the plot's south-west corner, as a surveyor would spread control trees."""
@@ -161,15 +164,17 @@ def pick_control(xy: np.ndarray, dbh: np.ndarray, n: int) -> np.ndarray:
     return np.array(chosen, int)
 
 
-def control_stems(reference: dict, origin_m: np.ndarray, n: int, noise_m: float, seed: int,
-                  folder: Path) -> tuple[np.ndarray, Path | None]:
+def control_stems(
+    reference: dict, origin_m: np.ndarray, n: int, noise_m: float, seed: int, folder: Path
+) -> tuple[np.ndarray, Path | None]:
     """Rows of the reference used as control stems and their table in ``folder`` (none when n is 0)."""
     if not n:
         return np.empty(0, int), None
     world = np.column_stack([reference["x"], reference["y"]]) + origin_m[:2]
     rows = pick_control(world, reference["dbh"], n)
-    return rows, write_control(folder / "control.csv", reference["id"][rows], world[rows], reference["dbh"][rows],
-                               noise_m, seed)
+    return rows, write_control(
+        folder / "control.csv", reference["id"][rows], world[rows], reference["dbh"][rows], noise_m, seed
+    )
 
 
 def reference_without(reference: dict, rows: np.ndarray, shift_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -189,6 +194,7 @@ def write_control(path: Path, ids, world_xy: np.ndarray, dbh: np.ndarray, noise_
 
 
 # --- double stems ------------------------------------------------------------------------------
+
 
 def radial_rms(stand, tree_of, points, own_shift=False, reach_m=0.15):
     """RMS distance of stem points from their tree's true surface; ``own_shift``: after moving each
@@ -218,16 +224,26 @@ def double_stem_rms(survey, res, shift: np.ndarray) -> dict:
         trees.setdefault(tree, []).append(idx)
     idx = np.concatenate([np.concatenate(v) for v in trees.values() if len(v) >= 2])
     tree_of = np.concatenate([np.full(sum(len(i) for i in v), t) for t, v in trees.items() if len(v) >= 2])
-    p_cor = reproject_points(survey.xyz_m[idx] - shift, survey.gps_time_s[idx], res.input_trajectory,
-                             res.corrected_trajectory) + shift
+    p_cor = (
+        reproject_points(
+            survey.xyz_m[idx] - shift, survey.gps_time_s[idx], res.input_trajectory, res.corrected_trajectory
+        )
+        + shift
+    )
     p_true = survey.true_xyz_m(idx)
     rms_true, rms_in, rms_cor = (radial_rms(survey.stand, tree_of, p) for p in (p_true, survey.xyz_m[idx], p_cor))
     own_true, own_cor = (radial_rms(survey.stand, tree_of, p, own_shift=True) for p in (p_true, p_cor))
-    return dict(radial_rms_true_m=rms_true, radial_rms_before_m=rms_in, radial_rms_after_m=rms_cor,
-                radial_rms_own_true_m=own_true, radial_rms_own_after_m=own_cor)
+    return dict(
+        radial_rms_true_m=rms_true,
+        radial_rms_before_m=rms_in,
+        radial_rms_after_m=rms_cor,
+        radial_rms_own_true_m=own_true,
+        radial_rms_own_after_m=own_cor,
+    )
 
 
 # --- scanners ----------------------------------------------------------------------------------
+
 
 def scanner_presets():
     """(with_scanner, scanner_names) from forestslam.simulate, or None until they exist."""
@@ -246,15 +262,17 @@ def scene_with_scanner(scene, name: str):
     if name == "profiler":
         return scene
     if name == "tilted_profiler":
-        return dataclasses.replace(scene, scanner=dataclasses.replace(scene.scanner, mount_yaw_deg=-25.0,
-                                                                      mount_pitch_deg=10.0))
+        return dataclasses.replace(
+            scene, scanner=dataclasses.replace(scene.scanner, mount_yaw_deg=-25.0, mount_pitch_deg=10.0)
+        )
     return None
 
 
 # --- one run -----------------------------------------------------------------------------------
 
+
 def _rms(a: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(a ** 2))) if len(a) else float("nan")
+    return float(np.sqrt(np.mean(a**2))) if len(a) else float("nan")
 
 
 def _wrap_deg(a: np.ndarray) -> np.ndarray:
@@ -280,8 +298,9 @@ def measure(name: str, scanner: str, scene, seed: int, args, cfg) -> dict:
         tmp = Path(tmp)
         save_survey(tmp, survey)
         (tmp / "out").mkdir()
-        control, control_path = control_stems(survey.reference, survey.origin_m, args.control,
-                                              args.control_noise, seed, tmp)
+        control, control_path = control_stems(
+            survey.reference, survey.origin_m, args.control, args.control_noise, seed, tmp
+        )
         t1 = time.perf_counter()
         res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg, control_path=control_path)
         t_corr = time.perf_counter() - t1
@@ -294,8 +313,12 @@ def measure(name: str, scanner: str, scene, seed: int, args, cfg) -> dict:
     rel = stem_error(res.stems.xy_m, ref_xy, ref_dbh, rigid=True)
     # In the stand: the platform's true position inside the plot (stems in view).
     truth, nav, cor = survey.truth, res.input_trajectory, res.corrected_trajectory
-    inside = ((truth.xyz_m[:, 0] >= 0) & (truth.xyz_m[:, 0] <= survey.scene.plot.size_x_m)
-              & (truth.xyz_m[:, 1] >= 0) & (truth.xyz_m[:, 1] <= survey.scene.plot.size_y_m))
+    inside = (
+        (truth.xyz_m[:, 0] >= 0)
+        & (truth.xyz_m[:, 0] <= survey.scene.plot.size_x_m)
+        & (truth.xyz_m[:, 1] >= 0)
+        & (truth.xyz_m[:, 1] <= survey.scene.plot.size_y_m)
+    )
     truth_local = truth.xyz_m - shift
     err_in = (nav.xyz_m - truth_local)[:, :2]
     err_out = (cor.xyz_m - truth_local)[:, :2]
@@ -304,10 +327,13 @@ def measure(name: str, scanner: str, scene, seed: int, args, cfg) -> dict:
     rmse_in, rmse_out = _rms(np.hypot(*err_in[inside].T)), _rms(np.hypot(*err_out[inside].T))
     # Open sky: the reported horizontal 1-σ as `correct` computes it; does it hold both ends of the stand?
     sig = nav.sigma_xyz_m
-    open_sky = (np.hypot(sig[:, 0], sig[:, 1]) / np.sqrt(2) <= OPEN_SKY_SIGMA_M if sig is not None
-                else np.zeros(len(inside), bool))
+    open_sky = (
+        np.hypot(sig[:, 0], sig[:, 1]) / np.sqrt(2) <= OPEN_SKY_SIGMA_M
+        if sig is not None
+        else np.zeros(len(inside), bool)
+    )
     stand_idx = np.flatnonzero(inside)
-    both_ends = bool(len(stand_idx) and open_sky[:stand_idx[0]].any() and open_sky[stand_idx[-1] + 1:].any())
+    both_ends = bool(len(stand_idx) and open_sky[: stand_idx[0]].any() and open_sky[stand_idx[-1] + 1 :].any())
     # The corrected stand's common shift and turn, and the 1-σ the correction reports for them.
     offset = err_out[inside].mean(axis=0)
     turn = float(yaw_out[inside].mean())
@@ -315,25 +341,41 @@ def measure(name: str, scanner: str, scene, seed: int, args, cfg) -> dict:
     shift_sigma, turn_sigma = absolute.get("stand_shift_sigma_m"), absolute.get("stand_turn_sigma_deg")
     obs = rep["observations"]
     step = float(np.max(np.linalg.norm(np.diff(cor.xyz_m - nav.xyz_m, axis=0), axis=1)))
-    row = dict(scene=name, scanner=scanner, seed=seed, **{"pass": ""},
-               rel_stem_err_m=rel[0], abs_stem_err_m=after[0],
-               abs_heading_targets="judged" if both_ends else NOT_HELD,
-               heading_rms_canopy_in_deg=_rms(yaw_in[inside]), heading_rms_canopy_deg=_rms(yaw_out[inside]),
-               open_sky_in_m=_rms(np.hypot(*err_in[open_sky].T)), open_sky_out_m=_rms(np.hypot(*err_out[open_sky].T)),
-               stand_rmse_in_m=rmse_in, stand_rmse_out_m=rmse_out, reduction_pct=100 * (1 - rmse_out / rmse_in),
-               stand_offset_m=float(np.hypot(*offset)), stand_turn_deg=turn,
-               stand_shift_sigma_m=shift_sigma, stand_turn_sigma_deg=turn_sigma,
-               offset_within_2sigma=_within_2sigma(offset, shift_sigma),
-               turn_within_2sigma=_within_2sigma(np.array([turn]), turn_sigma),
-               stem_err_before_m=before[0],
-               stem_err_relative_after_m=stem_error(res.stems.xy_m, ref_xy, ref_dbh, relative=True)[0],
-               matched=f"{after[1]}/{after[2]}", landmarks=rep["rounds"][-1]["association"]["landmarks"],
-               observations=f"{obs.get('used', 0)}/{obs.get('total', 0)}",
-               control_tied=(rep["control"] or {}).get("tied", 0),
-               **double_stem_rms(survey, res, shift),
-               max_step_m=step, constrained=rep["constrained_fraction"],
-               points=survey.summary["points"], duration_s=survey.summary["duration_s"],
-               sim_s=t_sim, correct_s=t_corr)
+    row = dict(
+        scene=name,
+        scanner=scanner,
+        seed=seed,
+        **{"pass": ""},
+        rel_stem_err_m=rel[0],
+        abs_stem_err_m=after[0],
+        abs_heading_targets="judged" if both_ends else NOT_HELD,
+        heading_rms_canopy_in_deg=_rms(yaw_in[inside]),
+        heading_rms_canopy_deg=_rms(yaw_out[inside]),
+        open_sky_in_m=_rms(np.hypot(*err_in[open_sky].T)),
+        open_sky_out_m=_rms(np.hypot(*err_out[open_sky].T)),
+        stand_rmse_in_m=rmse_in,
+        stand_rmse_out_m=rmse_out,
+        reduction_pct=100 * (1 - rmse_out / rmse_in),
+        stand_offset_m=float(np.hypot(*offset)),
+        stand_turn_deg=turn,
+        stand_shift_sigma_m=shift_sigma,
+        stand_turn_sigma_deg=turn_sigma,
+        offset_within_2sigma=_within_2sigma(offset, shift_sigma),
+        turn_within_2sigma=_within_2sigma(np.array([turn]), turn_sigma),
+        stem_err_before_m=before[0],
+        stem_err_relative_after_m=stem_error(res.stems.xy_m, ref_xy, ref_dbh, relative=True)[0],
+        matched=f"{after[1]}/{after[2]}",
+        landmarks=rep["rounds"][-1]["association"]["landmarks"],
+        observations=f"{obs.get('used', 0)}/{obs.get('total', 0)}",
+        control_tied=(rep["control"] or {}).get("tied", 0),
+        **double_stem_rms(survey, res, shift),
+        max_step_m=step,
+        constrained=rep["constrained_fraction"],
+        points=survey.summary["points"],
+        duration_s=survey.summary["duration_s"],
+        sim_s=t_sim,
+        correct_s=t_corr,
+    )
     row = {k: _plain(v) for k, v in row.items()}
     failed = [t for t, ok in judge(row).items() if ok is False]
     row["pass"] = ", ".join(failed) if failed else "ok"
@@ -353,14 +395,17 @@ def judge(row: dict) -> dict[str, bool | None]:
     """Each target of TARGETS: met (True), missed (False), or not judged (None)."""
     held = row["abs_heading_targets"] == "judged"
     rel_max = 0.015 if row["scene"] == "dense_spruce" else 0.010
-    return {"rel_stem": row["rel_stem_err_m"] <= rel_max,   # NaN (nothing matched) fails
-            "abs_stem": row["abs_stem_err_m"] <= 0.020 if held else None,
-            "heading": row["heading_rms_canopy_deg"] <= 0.02 if held else None,
-            "open_sky": row["open_sky_out_m"] <= row["open_sky_in_m"] + 0.003,
-            "reduction": row["reduction_pct"] >= 90.0}
+    return {
+        "rel_stem": row["rel_stem_err_m"] <= rel_max,  # NaN (nothing matched) fails
+        "abs_stem": row["abs_stem_err_m"] <= 0.020 if held else None,
+        "heading": row["heading_rms_canopy_deg"] <= 0.02 if held else None,
+        "open_sky": row["open_sky_out_m"] <= row["open_sky_in_m"] + 0.003,
+        "reduction": row["reduction_pct"] >= 90.0,
+    }
 
 
 # --- the results files -------------------------------------------------------------------------
+
 
 def summary_lines(rows: list[dict]) -> list[str]:
     """How many rows meet each target, and the fraction of stands within 2σ of their reported σ."""
@@ -376,11 +421,15 @@ def summary_lines(rows: list[dict]) -> list[str]:
         given = [r[col] for r in rows if r[col] is not None]
         if given:
             k = sum(g == "yes" for g in given)
-            lines.append(f"{col}: {what} within 2x its reported 1-sigma in {k} of {len(given)} rows "
-                         f"({100 * k / len(given):.0f} %; target >= 90 %)")
+            lines.append(
+                f"{col}: {what} within 2x its reported 1-sigma in {k} of {len(given)} rows "
+                f"({100 * k / len(given):.0f} %; target >= 90 %)"
+            )
         else:
-            lines.append(f"{col}: the correction's report gives no posterior 1-sigma of the {what} "
-                         "(verdict.absolute_reference): not judged")
+            lines.append(
+                f"{col}: the correction's report gives no posterior 1-sigma of the {what} "
+                "(verdict.absolute_reference): not judged"
+            )
     lines.append(f"all per-row targets met (pass = ok): {sum(r['pass'] == 'ok' for r in rows)} of {len(rows)} rows")
     return lines
 
@@ -388,10 +437,15 @@ def summary_lines(rows: list[dict]) -> list[str]:
 def code_version() -> str:
     """The commit the run used, and whether forestslam/ or configs/ had uncommitted changes."""
     try:
-        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "forestslam", "configs"],
-                               capture_output=True, text=True, check=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(REPO), "status", "--porcelain", "--", "forestslam", "configs"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown (no git)"
     return head + (" with uncommitted changes in forestslam/ or configs/" if dirty else "")
@@ -401,8 +455,11 @@ def write_results(md_path: Path, rows: list[dict], meta: dict, expected: int) ->
     """The Markdown table and its JSON twin (rows, summary, run facts), rewritten after every row."""
     md_path.parent.mkdir(parents=True, exist_ok=True)
     summary = summary_lines(rows)
-    lines = [f"`{meta['command']}`", "",
-             f"date: {meta['date']}; config: {meta['config']}; code: {meta['code']}; scanners: {meta['scanners']}"]
+    lines = [
+        f"`{meta['command']}`",
+        "",
+        f"date: {meta['date']}; config: {meta['config']}; code: {meta['code']}; scanners: {meta['scanners']}",
+    ]
     lines += [f"note: {n}" for n in meta["notes"]]
     if len(rows) < expected:
         lines.append(f"in progress: {len(rows)} of {expected} rows")
@@ -414,8 +471,12 @@ def write_results(md_path: Path, rows: list[dict], meta: dict, expected: int) ->
     def finite(v):
         return None if isinstance(v, float) and not math.isfinite(v) else v
 
-    doc = {**meta, "rows_expected": expected, "rows": [{k: finite(v) for k, v in r.items()} for r in rows],
-           "summary": summary}
+    doc = {
+        **meta,
+        "rows_expected": expected,
+        "rows": [{k: finite(v) for k, v in r.items()} for r in rows],
+        "summary": summary,
+    }
     md_path.with_suffix(".json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
 
 
@@ -429,20 +490,43 @@ def command_line() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="sparse_pine,sloped_mixed,dense_spruce")
-    ap.add_argument("--scanners", default=",".join(SCANNERS),
-                    help="comma-separated scanner presets (forestslam.simulate.with_scanner; fallback until it exists)")
+    ap.add_argument(
+        "--scanners",
+        default=",".join(SCANNERS),
+        help="comma-separated scanner presets (forestslam.simulate.with_scanner; fallback until it exists)",
+    )
     ap.add_argument("--seeds", default="1,2,3", help="comma-separated simulator seeds")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--config", default=None)
-    ap.add_argument("--open-sigma-xy", type=float, default=None, metavar="M",
-                    help="replace the scenes' open-road GNSS 1-sigma (m): the survey's only absolute reference; "
-                         "with the same seed every other error is the same, so this isolates its share")
-    ap.add_argument("--control", type=int, default=0, metavar="N",
-                    help="give N surveyed reference stems to correct as control stems (errors measured on the others)")
-    ap.add_argument("--control-noise", type=float, default=0.01, metavar="M",
-                    help="1-sigma per axis of the control stems' surveyed positions (m)")
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="PATH",
-                    help="Markdown table to write, the JSON next to it (.json); default bench/results/bench_correct.md")
+    ap.add_argument(
+        "--open-sigma-xy",
+        type=float,
+        default=None,
+        metavar="M",
+        help="replace the scenes' open-road GNSS 1-sigma (m): the survey's only absolute reference; "
+        "with the same seed every other error is the same, so this isolates its share",
+    )
+    ap.add_argument(
+        "--control",
+        type=int,
+        default=0,
+        metavar="N",
+        help="give N surveyed reference stems to correct as control stems (errors measured on the others)",
+    )
+    ap.add_argument(
+        "--control-noise",
+        type=float,
+        default=0.01,
+        metavar="M",
+        help="1-sigma per axis of the control stems' surveyed positions (m)",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_OUT,
+        metavar="PATH",
+        help="Markdown table to write, the JSON next to it (.json); default bench/results/bench_correct.md",
+    )
     args = ap.parse_args()
     cfg = load_config(args.config)
     scenes = args.scenes.split(",")
@@ -456,15 +540,22 @@ def main() -> None:
             ap.error(f"unknown scanner {unknown[0]!r}; presets: {', '.join(presets[1]())}")
         scanner_source = "forestslam.simulate.with_scanner presets (configs/scanners/)"
     else:
-        scanner_source = ("fallback (forestslam.simulate.with_scanner not available): profiler = the scene's own, "
-                          "tilted_profiler = mount yaw -25 deg, pitch 10 deg")
+        scanner_source = (
+            "fallback (forestslam.simulate.with_scanner not available): profiler = the scene's own, "
+            "tilted_profiler = mount yaw -25 deg, pitch 10 deg"
+        )
         skipped = [s for s in scanners if s not in ("profiler", "tilted_profiler")]
         if skipped:
             notes.append(f"skipped {', '.join(skipped)}: forestslam.simulate.with_scanner is not available yet")
             print(f"note: {notes[-1]}", flush=True)
-    meta = dict(command=command_line(), date=datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-                config=args.config or "built-in defaults (= configs/default.toml)", code=code_version(),
-                scanners=scanner_source, notes=notes)
+    meta = dict(
+        command=command_line(),
+        date=datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        config=args.config or "built-in defaults (= configs/default.toml)",
+        code=code_version(),
+        scanners=scanner_source,
+        notes=notes,
+    )
     runs = []
     for name in scenes:
         base = load_scene(name)

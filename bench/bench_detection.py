@@ -88,9 +88,20 @@ def prepare(name: str, seed: int, scanner: str, duration_s: float | None, cfg: C
             k = tree[run[0]]
             hits[k] = len(run)
             arc[k] = arc_fraction(xyz_true[run, :2], np.array([ref["x"][k], ref["y"][k]]), cfg.stems.arc_bin_deg)
-    data = dict(scene=name, seed=seed, scanner=scanner, points=len(t), sim_s=sim_s, frontend_s=fe_s,
-                fe=fe, column=column, ref_xy=np.column_stack([ref["x"], ref["y"]]), ref_dbh=np.asarray(ref["dbh"]),
-                hits=hits, arc=arc)
+    data = dict(
+        scene=name,
+        seed=seed,
+        scanner=scanner,
+        points=len(t),
+        sim_s=sim_s,
+        frontend_s=fe_s,
+        fe=fe,
+        column=column,
+        ref_xy=np.column_stack([ref["x"], ref["y"]]),
+        ref_dbh=np.asarray(ref["dbh"]),
+        hits=hits,
+        arc=arc,
+    )
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(pickle.dumps(data))
@@ -103,6 +114,7 @@ def score(stems, data: dict) -> dict:
     m = match_stems(stems.xy_m, ref_xy, gate_m=GATE_M)
     r, c = m.detected, m.reference
     me = elig[c]
+
     def rms(a):
         return float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")
 
@@ -113,40 +125,60 @@ def score(stems, data: dict) -> dict:
     gap = cdist(ref_xy[missed], ref_xy) - (ref_dbh[missed, None] + ref_dbh[None, :]) / 2
     gap[np.arange(len(missed)), missed] = np.inf
     overlap = (np.min(gap, axis=1, initial=np.inf) < 0) & ~at_limit
-    return dict(eligible=int(elig.sum()), missed_limit=int(at_limit.sum()), missed_overlap=int(overlap.sum()),
-                missed_other=int(len(missed) - at_limit.sum() - overlap.sum()),
-                detected=len(stems), matched_eligible=int(me.sum()),
-                completeness=float(me.sum() / max(elig.sum(), 1)), correctness=len(r) / max(len(stems), 1),
-                false=len(stems) - len(r), centre_rmse_m=rms(np.hypot(*(stems.xy_m[r[me]] - ref_xy[c[me]]).T)),
-                dbh_rmse_m=rms(stems.dbh_m[r[me]] - ref_dbh[c[me]]), from_column=int(col.sum()),
-                col_dbh_rmse_m=rms(stems.dbh_m[r[col_matched]] - ref_dbh[c[col_matched]]),
-                col_centre_rmse_m=rms(np.hypot(*(stems.xy_m[r[col_matched]] - ref_xy[c[col_matched]]).T)),
-                missed=[(int(k), int(data["hits"][k]), round(float(data["arc"][k]), 2), round(float(ref_dbh[k]), 3))
-                        for k in missed],
-                false_at=[tuple(np.round(stems.xy_m[k], 2)) for k in np.setdiff1d(np.arange(len(stems)), r)])
+    return dict(
+        eligible=int(elig.sum()),
+        missed_limit=int(at_limit.sum()),
+        missed_overlap=int(overlap.sum()),
+        missed_other=int(len(missed) - at_limit.sum() - overlap.sum()),
+        detected=len(stems),
+        matched_eligible=int(me.sum()),
+        completeness=float(me.sum() / max(elig.sum(), 1)),
+        correctness=len(r) / max(len(stems), 1),
+        false=len(stems) - len(r),
+        centre_rmse_m=rms(np.hypot(*(stems.xy_m[r[me]] - ref_xy[c[me]]).T)),
+        dbh_rmse_m=rms(stems.dbh_m[r[me]] - ref_dbh[c[me]]),
+        from_column=int(col.sum()),
+        col_dbh_rmse_m=rms(stems.dbh_m[r[col_matched]] - ref_dbh[c[col_matched]]),
+        col_centre_rmse_m=rms(np.hypot(*(stems.xy_m[r[col_matched]] - ref_xy[c[col_matched]]).T)),
+        missed=[
+            (int(k), int(data["hits"][k]), round(float(data["arc"][k]), 2), round(float(ref_dbh[k]), 3)) for k in missed
+        ],
+        false_at=[tuple(np.round(stems.xy_m[k], 2)) for k in np.setdiff1d(np.arange(len(stems)), r)],
+    )
 
 
 def run(data: dict, cfg: Config, with_column: bool):
     fe = data["fe"]
     t0 = time.perf_counter()
-    stems = fit_stems(fe.dbh_slice, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m,
-                      gap_s=cfg.observations.gap_s, surface_mask=fe.dbh_surface_mask,
-                      **({"column": data["column"]} if with_column else {}))
+    stems = fit_stems(
+        fe.dbh_slice,
+        fe.ground,
+        cfg.stems,
+        cfg.slices,
+        origin_m=fe.origin_m,
+        gap_s=cfg.observations.gap_s,
+        surface_mask=fe.dbh_surface_mask,
+        **({"column": data["column"]} if with_column else {}),
+    )
     return stems, time.perf_counter() - t0
 
 
-HEADER = ("| scene | seed | scanner | points | eligible | column | detected | from column | completeness | "
-          "correctness | false | misses: DBH < 10.5 cm / overlapping / other | centre RMSE cm | DBH RMSE cm "
-          "| from column: centre / DBH RMSE cm | fit_stems s |")
+HEADER = (
+    "| scene | seed | scanner | points | eligible | column | detected | from column | completeness | "
+    "correctness | false | misses: DBH < 10.5 cm / overlapping / other | centre RMSE cm | DBH RMSE cm "
+    "| from column: centre / DBH RMSE cm | fit_stems s |"
+)
 
 
 def table_row(data: dict, label: str, s: dict, seconds: float) -> str:
-    return (f"| {data['scene']} | {data['seed']} | {data['scanner']} | {data['points']:,} | {s['eligible']} | {label} "
-            f"| {s['detected']} | {s['from_column']} | {s['completeness']:.3f} | {s['correctness']:.3f} | {s['false']} "
-            f"| {s['missed_limit']} / {s['missed_overlap']} / {s['missed_other']} "
-            f"| {100 * s['centre_rmse_m']:.2f} | {100 * s['dbh_rmse_m']:.2f} "
-            f"| {100 * s['col_centre_rmse_m']:.2f} / {100 * s['col_dbh_rmse_m']:.2f} "
-            f"| {seconds:.1f} |")
+    return (
+        f"| {data['scene']} | {data['seed']} | {data['scanner']} | {data['points']:,} | {s['eligible']} | {label} "
+        f"| {s['detected']} | {s['from_column']} | {s['completeness']:.3f} | {s['correctness']:.3f} | {s['false']} "
+        f"| {s['missed_limit']} / {s['missed_overlap']} / {s['missed_other']} "
+        f"| {100 * s['centre_rmse_m']:.2f} | {100 * s['dbh_rmse_m']:.2f} "
+        f"| {100 * s['col_centre_rmse_m']:.2f} / {100 * s['col_dbh_rmse_m']:.2f} "
+        f"| {seconds:.1f} |"
+    )
 
 
 def main() -> None:
@@ -155,8 +187,12 @@ def main() -> None:
     ap.add_argument("--seeds", default="1,2")
     ap.add_argument("--scanners", default=",".join(SCANNERS))
     ap.add_argument("--duration", type=float, default=None, help="survey length, s (default: the scene's)")
-    ap.add_argument("--cache", type=Path, default=None,
-                    help="keep the simulated front-end inputs here (re-runs skip the simulation)")
+    ap.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="keep the simulated front-end inputs here (re-runs skip the simulation)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
     ap.add_argument("--no-column", action="store_true", help="only the breast-height slice")
     ap.add_argument("--verbose", action="store_true", help="list misses and false detections")
@@ -187,8 +223,10 @@ def main() -> None:
                         print(f"    false at: {s['false_at']}", file=sys.stderr)
     for with_column, (me, el, md, det, m1, m2, m3) in totals.items():
         if el:
-            lines.append(f"| all | | | | {el} | {'with' if with_column else 'without'} | {det} | | "
-                         f"{me / el:.3f} | {md / max(det, 1):.3f} | {det - md} | {m1} / {m2} / {m3} | | | | |")
+            lines.append(
+                f"| all | | | | {el} | {'with' if with_column else 'without'} | {det} | | "
+                f"{me / el:.3f} | {md / max(det, 1):.3f} | {det - md} | {m1} / {m2} / {m3} | | | | |"
+            )
             print(lines[-1], flush=True)
     if args.out is not None:
         # The command without --cache (which only skips re-simulating: the simulator is deterministic).
@@ -200,9 +238,12 @@ def main() -> None:
             argv.append(a)
         code = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(f"`.venv/bin/python bench/bench_detection.py {' '.join(argv)}`\n\n"
-                            f"{time.strftime('%Y-%m-%d')}, code {code}; definitions in the script's docstring.\n\n"
-                            + "\n".join(lines) + "\n")
+        args.out.write_text(
+            f"`.venv/bin/python bench/bench_detection.py {' '.join(argv)}`\n\n"
+            f"{time.strftime('%Y-%m-%d')}, code {code}; definitions in the script's docstring.\n\n"
+            + "\n".join(lines)
+            + "\n"
+        )
 
 
 if __name__ == "__main__":

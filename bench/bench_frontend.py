@@ -50,7 +50,7 @@ MATCH_M = 0.5
 
 # Run by the dendromatics interpreter (a separate venv: never a dependency of forestslam). 3DFin's
 # default pipeline: CSF ground, 0.7–3.5 m stripe, verticality clustering, individualisation, sections.
-_DENDRO_RUNNER = r'''
+_DENDRO_RUNNER = r"""
 import json, sys, time
 import numpy as np
 import dendromatics as dm
@@ -78,7 +78,7 @@ outliers = dm.tilt_detection(X_c, Y_c, R, sections, w_1=3, w_2=1)
 dbh, loc = dm.tree_locator(sections, X_c, Y_c, tree_vector, sector_perct, R, outliers)
 json.dump({"x": loc[:, 0].tolist(), "y": loc[:, 1].tolist(), "dbh": dbh[:, 0].tolist(),
            "seconds": time.perf_counter() - t0}, open(sys.argv[2], "w"))
-'''
+"""
 
 
 def eligible_stems(survey, xyz_true, bin_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -106,13 +106,19 @@ def stem_scores(det_xy, det_dbh, survey, elig) -> dict:
     me = elig[c]
     d_pos = np.hypot(*(det_xy[r[me]] - ref_xy[c[me]]).T)
     d_dbh = det_dbh[r[me]] - ref["dbh"][c[me]]
-    def rms(a):
-        return float(np.sqrt(np.mean(a ** 2))) if len(a) else float("nan")
 
-    return {"detected": len(det_xy), "eligible": int(elig.sum()),
-            "completeness": float(me.sum() / max(elig.sum(), 1)), "correctness": len(r) / max(len(det_xy), 1),
-            "centre_rmse_m": rms(d_pos), "dbh_rmse_m": rms(d_dbh),
-            "dbh_bias_m": float(np.mean(d_dbh)) if len(d_dbh) else float("nan")}
+    def rms(a):
+        return float(np.sqrt(np.mean(a**2))) if len(a) else float("nan")
+
+    return {
+        "detected": len(det_xy),
+        "eligible": int(elig.sum()),
+        "completeness": float(me.sum() / max(elig.sum(), 1)),
+        "correctness": len(r) / max(len(det_xy), 1),
+        "centre_rmse_m": rms(d_pos),
+        "dbh_rmse_m": rms(d_dbh),
+        "dbh_bias_m": float(np.mean(d_dbh)) if len(d_dbh) else float("nan"),
+    }
 
 
 def dtm_scores(model, survey) -> dict:
@@ -121,8 +127,12 @@ def dtm_scores(model, survey) -> dict:
     under = (X >= 0) & (X <= p.size_x_m) & (Y >= 0) & (Y <= p.size_y_m)
     err = model.heights_m - survey.terrain.height(X, Y)
     v = under & model.valid
-    return {"rmse_m": float(np.sqrt(np.mean(err[v] ** 2))), "bias_m": float(np.mean(err[v])),
-            "coverage": float(v.sum() / under.sum()), "p99_m": float(np.percentile(np.abs(err[v]), 99))}
+    return {
+        "rmse_m": float(np.sqrt(np.mean(err[v] ** 2))),
+        "bias_m": float(np.mean(err[v])),
+        "coverage": float(v.sum() / under.sum()),
+        "p99_m": float(np.percentile(np.abs(err[v]), 99)),
+    }
 
 
 def observation_scores(obs, survey, slice_middle_m: float) -> dict:
@@ -156,14 +166,20 @@ def observation_scores(obs, survey, slice_middle_m: float) -> dict:
         by_tree.setdefault(tr, []).append(k)
     multi = [tr for tr, ks in by_tree.items() if len(ks) >= 2 and trees.dbh_m[tr] >= 0.10]
     multi_all = [tr for tr, ks in by_tree.items() if len(ks) >= 2]
+
     def frac(trs):
         return float(np.mean([covered[by_tree[tr]].all() for tr in trs])) if trs else float("nan")
 
     ce = np.asarray(centre_err)
-    return {"observations": len(obs), "false_observations": false_obs, "trees_2plus": len(multi),
-            "all_passes_observed": frac(multi), "all_passes_observed_any_dbh": frac(multi_all),
-            "centre_err_median_m": float(np.median(ce)) if len(ce) else float("nan"),
-            "centre_err_p90_m": float(np.percentile(ce, 90)) if len(ce) else float("nan")}
+    return {
+        "observations": len(obs),
+        "false_observations": false_obs,
+        "trees_2plus": len(multi),
+        "all_passes_observed": frac(multi),
+        "all_passes_observed_any_dbh": frac(multi_all),
+        "centre_err_median_m": float(np.median(ce)) if len(ce) else float("nan"),
+        "centre_err_p90_m": float(np.percentile(ce, 90)) if len(ce) else float("nan"),
+    }
 
 
 def run_dendromatics(python: str, xyz: np.ndarray, timeout_s: float, n_points: int, relaxed: bool) -> dict | None:
@@ -172,9 +188,12 @@ def run_dendromatics(python: str, xyz: np.ndarray, timeout_s: float, n_points: i
         np.savez(npz, xyz=xyz)
         script.write_text(_DENDRO_RUNNER)
         try:
-            proc = subprocess.run([python, str(script), str(npz), str(out), str(n_points),
-                                   "1" if relaxed else "0"], capture_output=True, text=True,
-                                  timeout=timeout_s)
+            proc = subprocess.run(
+                [python, str(script), str(npz), str(out), str(n_points), "1" if relaxed else "0"],
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+            )
         except subprocess.TimeoutExpired:
             print(f"  dendromatics: no result within {timeout_s:.0f} s", file=sys.stderr)
             return None
@@ -198,9 +217,15 @@ def bench_scene(name: str, seed: int, duration_s: float, cfg: Config, dendro: st
     first_pass.add(xyz_true)
     one_pass = first_pass.finish()
     elig, _ = eligible_stems(survey, xyz_true, cfg.stems.arc_bin_deg)
-    row = {"scene": name, "points": len(t), "simulate_s": sim_s, "truth_frontend_s": truth_s,
-           "dtm": dtm_scores(fe.ground, survey), "dtm_one_pass": dtm_scores(one_pass, survey),
-           "stems": stem_scores(fe.stems.xy_m, fe.stems.dbh_m, survey, elig)}
+    row = {
+        "scene": name,
+        "points": len(t),
+        "simulate_s": sim_s,
+        "truth_frontend_s": truth_s,
+        "dtm": dtm_scores(fe.ground, survey),
+        "dtm_one_pass": dtm_scores(one_pass, survey),
+        "stems": stem_scores(fe.stems.xy_m, fe.stems.dbh_m, survey, elig),
+    }
     # Drifted cloud as delivered: observations per pass.
     t0 = time.perf_counter()
     fe_err = run_frontend_points(survey.xyz_m, t, cfg, trajectory=survey.navigation, origin_m=survey.origin_m)
@@ -216,38 +241,50 @@ def bench_scene(name: str, seed: int, duration_s: float, cfg: Config, dendro: st
             dbh = np.asarray(res["dbh"])
             keep = dbh > 0  # tree_locator gives 0 where no DBH could be computed
             row.setdefault("dendromatics", {})[label] = {
-                **stem_scores(xy[keep], dbh[keep], survey, elig), "seconds": res["seconds"],
-                "trees_without_dbh": int((~keep).sum())}
+                **stem_scores(xy[keep], dbh[keep], survey, elig),
+                "seconds": res["seconds"],
+                "trees_without_dbh": int((~keep).sum()),
+            }
     return row
 
 
 def print_table(rows: list[dict]) -> None:
-    head = (f"{'scene':13s} {'points':>9s} {'DTM RMSE cm 1p/2p':>17s} {'cover':>6s} {'elig':>5s} {'det':>4s} "
-            f"{'compl':>6s} {'corr':>6s} {'ctr RMSE cm':>11s} {'DBH RMSE cm':>11s} {'DBH bias cm':>11s} "
-            f"{'t truth s':>9s}")
+    head = (
+        f"{'scene':13s} {'points':>9s} {'DTM RMSE cm 1p/2p':>17s} {'cover':>6s} {'elig':>5s} {'det':>4s} "
+        f"{'compl':>6s} {'corr':>6s} {'ctr RMSE cm':>11s} {'DBH RMSE cm':>11s} {'DBH bias cm':>11s} "
+        f"{'t truth s':>9s}"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:
         d, d1, s = r["dtm"], r["dtm_one_pass"], r["stems"]
-        print(f"{r['scene']:13s} {r['points']:>9,d} {100 * d1['rmse_m']:>8.2f}/{100 * d['rmse_m']:<8.2f} "
-              f"{d['coverage']:>6.3f} {s['eligible']:>5d} {s['detected']:>4d} {s['completeness']:>6.3f} "
-              f"{s['correctness']:>6.3f} {100 * s['centre_rmse_m']:>11.2f} {100 * s['dbh_rmse_m']:>11.2f} "
-              f"{100 * s['dbh_bias_m']:>+11.2f} {r['truth_frontend_s']:>9.1f}")
+        print(
+            f"{r['scene']:13s} {r['points']:>9,d} {100 * d1['rmse_m']:>8.2f}/{100 * d['rmse_m']:<8.2f} "
+            f"{d['coverage']:>6.3f} {s['eligible']:>5d} {s['detected']:>4d} {s['completeness']:>6.3f} "
+            f"{s['correctness']:>6.3f} {100 * s['centre_rmse_m']:>11.2f} {100 * s['dbh_rmse_m']:>11.2f} "
+            f"{100 * s['dbh_bias_m']:>+11.2f} {r['truth_frontend_s']:>9.1f}"
+        )
         for label, m in r.get("dendromatics", {}).items():
-            print(f"{'  ' + label:13s} {'':>9s} {'':>17s} {'':>6s} {m['eligible']:>5d} {m['detected']:>4d} "
-                  f"{m['completeness']:>6.3f} {m['correctness']:>6.3f} {100 * m['centre_rmse_m']:>11.2f} "
-                  f"{100 * m['dbh_rmse_m']:>11.2f} {100 * m['dbh_bias_m']:>+11.2f} {m['seconds']:>9.1f}")
+            print(
+                f"{'  ' + label:13s} {'':>9s} {'':>17s} {'':>6s} {m['eligible']:>5d} {m['detected']:>4d} "
+                f"{m['completeness']:>6.3f} {m['correctness']:>6.3f} {100 * m['centre_rmse_m']:>11.2f} "
+                f"{100 * m['dbh_rmse_m']:>11.2f} {100 * m['dbh_bias_m']:>+11.2f} {m['seconds']:>9.1f}"
+            )
     print()
-    head = (f"{'drifted':13s} {'obs':>5s} {'false':>5s} {'trees 2+ passes':>15s} {'all passes observed':>19s} "
-            f"{'(any DBH)':>9s} {'ctr err med/p90 cm':>18s} {'t drifted s':>11s}")
+    head = (
+        f"{'drifted':13s} {'obs':>5s} {'false':>5s} {'trees 2+ passes':>15s} {'all passes observed':>19s} "
+        f"{'(any DBH)':>9s} {'ctr err med/p90 cm':>18s} {'t drifted s':>11s}"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:
         o = r["obs"]
-        print(f"{r['scene']:13s} {o['observations']:>5d} {o['false_observations']:>5d} {o['trees_2plus']:>15d} "
-              f"{o['all_passes_observed']:>19.3f} {o['all_passes_observed_any_dbh']:>9.3f} "
-              f"{100 * o['centre_err_median_m']:>8.2f}/{100 * o['centre_err_p90_m']:<9.2f} "
-              f"{r['drifted_frontend_s']:>11.1f}")
+        print(
+            f"{r['scene']:13s} {o['observations']:>5d} {o['false_observations']:>5d} {o['trees_2plus']:>15d} "
+            f"{o['all_passes_observed']:>19.3f} {o['all_passes_observed_any_dbh']:>9.3f} "
+            f"{100 * o['centre_err_median_m']:>8.2f}/{100 * o['centre_err_p90_m']:<9.2f} "
+            f"{r['drifted_frontend_s']:>11.1f}"
+        )
 
 
 def bench_big(n_points: int, cfg: Config) -> None:
@@ -268,8 +305,10 @@ def bench_big(n_points: int, cfg: Config) -> None:
         del xyz, times
         t0 = time.perf_counter()
         fe = run_frontend(path, cfg)
-        print(f"run_frontend on {fe.points:,} points: {time.perf_counter() - t0:.0f} s "
-              f"({len(fe.stems)} stems, {len(fe.observations)} observations)")
+        print(
+            f"run_frontend on {fe.points:,} points: {time.perf_counter() - t0:.0f} s "
+            f"({len(fe.stems)} stems, {len(fe.observations)} observations)"
+        )
 
 
 def main() -> None:
@@ -287,8 +326,10 @@ def main() -> None:
     for name in args.scenes:
         rows.append(bench_scene(name, args.seed, args.duration, cfg, args.dendromatics, args.dendromatics_timeout))
         print(f"  {name}: simulated in {rows[-1]['simulate_s']:.0f} s", file=sys.stderr)
-    print(f"forestslam front-end, seed {args.seed}, {args.duration:.0f} s surveys "
-          f"(stems: DBH >= 10 cm and >= 30 % arc seen; matches within {MATCH_M} m)\n")
+    print(
+        f"forestslam front-end, seed {args.seed}, {args.duration:.0f} s surveys "
+        f"(stems: DBH >= 10 cm and >= 30 % arc seen; matches within {MATCH_M} m)\n"
+    )
     print_table(rows)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

@@ -54,14 +54,21 @@ CLOUDS = {
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--clouds", default="treeiso_lpine1,spanner_ftvalley_sparse,treels_pine_plot",
-                    help=f"comma-separated, of {', '.join(CLOUDS)}")
+    ap.add_argument(
+        "--clouds",
+        default="treeiso_lpine1,spanner_ftvalley_sparse,treels_pine_plot",
+        help=f"comma-separated, of {', '.join(CLOUDS)}",
+    )
     ap.add_argument("--seeds", default="1,2", help="comma-separated re-simulation seeds, one row per cloud and seed")
     ap.add_argument("--config", default=None, help="correction config TOML (default: the built-in defaults)")
     ap.add_argument("--data", default="/work/shared/data/real", help="folder of the real clouds")
-    ap.add_argument("--control", type=int, default=0, metavar="N",
-                    help="give N reference stems (DBH >= 15 cm, spread) to correct as control stems; "
-                         "errors on the others")
+    ap.add_argument(
+        "--control",
+        type=int,
+        default=0,
+        metavar="N",
+        help="give N reference stems (DBH >= 15 cm, spread) to correct as control stems; errors on the others",
+    )
     ap.add_argument("--control-noise", type=float, default=0.01, metavar="M", help="their survey noise, m per axis")
     args = ap.parse_args()
     cfg = load_config(args.config)
@@ -76,8 +83,9 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as tmp:
                 tmp = Path(tmp)
                 save_resimulated(tmp, survey)
-                control, control_path = control_stems(survey.reference, survey.origin_m, args.control,
-                                                      args.control_noise, seed, tmp)
+                control, control_path = control_stems(
+                    survey.reference, survey.origin_m, args.control, args.control_noise, seed, tmp
+                )
                 (tmp / "out").mkdir()
                 t1 = time.perf_counter()
                 res = correct(tmp / "survey.laz", tmp / "trajectory.csv", tmp / "out", cfg, control_path=control_path)
@@ -91,22 +99,38 @@ def main() -> None:
             truth_local = survey.truth.xyz_m - shift
             e_in = (res.input_trajectory.xyz_m - truth_local)[over, :2]
             e_out = (res.corrected_trajectory.xyz_m - truth_local)[over, :2]
-            rmse_in = float(np.sqrt(np.mean(np.sum(e_in ** 2, axis=1))))
-            rmse_out = float(np.sqrt(np.mean(np.sum(e_out ** 2, axis=1))))
-            step = float(np.max(np.linalg.norm(np.diff(res.corrected_trajectory.xyz_m - res.input_trajectory.xyz_m,
-                                                       axis=0), axis=1)))
+            rmse_in = float(np.sqrt(np.mean(np.sum(e_in**2, axis=1))))
+            rmse_out = float(np.sqrt(np.mean(np.sum(e_out**2, axis=1))))
+            step = float(
+                np.max(
+                    np.linalg.norm(np.diff(res.corrected_trajectory.xyz_m - res.input_trajectory.xyz_m, axis=0), axis=1)
+                )
+            )
             rep = res.report()
-            rows.append(dict(cloud=name, seed=seed, points=survey.summary["points"],
-                             duration_s=survey.summary["duration_s"], ref_stems=before[2],
-                             stem_err_before_m=before[0], stem_err_after_m=after[0],
-                             matched_before=before[1], matched_after=after[1],
-                             stem_err_rel_after_m=stem_error(res.stems.xy_m, ref_xy, ref_dbh, relative=True)[0],
-                             traj_rmse_before_m=rmse_in, traj_rmse_after_m=rmse_out,
-                             reduction_pct=100 * (1 - rmse_out / rmse_in),
-                             stand_offset_after_m=float(np.hypot(*e_out.mean(axis=0))),
-                             max_step_m=step, landmarks=rep["rounds"][-1]["association"]["landmarks"],
-                             control_tied=(rep["control"] or {}).get("tied", 0),
-                             constrained=rep["constrained_fraction"], resim_s=t_sim, correct_s=t_corr))
+            rows.append(
+                dict(
+                    cloud=name,
+                    seed=seed,
+                    points=survey.summary["points"],
+                    duration_s=survey.summary["duration_s"],
+                    ref_stems=before[2],
+                    stem_err_before_m=before[0],
+                    stem_err_after_m=after[0],
+                    matched_before=before[1],
+                    matched_after=after[1],
+                    stem_err_rel_after_m=stem_error(res.stems.xy_m, ref_xy, ref_dbh, relative=True)[0],
+                    traj_rmse_before_m=rmse_in,
+                    traj_rmse_after_m=rmse_out,
+                    reduction_pct=100 * (1 - rmse_out / rmse_in),
+                    stand_offset_after_m=float(np.hypot(*e_out.mean(axis=0))),
+                    max_step_m=step,
+                    landmarks=rep["rounds"][-1]["association"]["landmarks"],
+                    control_tied=(rep["control"] or {}).get("tied", 0),
+                    constrained=rep["constrained_fraction"],
+                    resim_s=t_sim,
+                    correct_s=t_corr,
+                )
+            )
             print_row(rows)
 
 

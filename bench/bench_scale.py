@@ -86,6 +86,7 @@ TARGETS_HOUR = Targets(None, 720_000, None, 8.0, 600.0)
 
 # --- scene and survey --------------------------------------------------------------------------------
 
+
 def effective_scene(spec: dict):
     """The scene as simulated: shipped or TOML scene, scanner overrides, plot length for the duration."""
     from forestslam.simulate import load_scene, scene_for_duration
@@ -121,14 +122,18 @@ def reuse_problem(survey_dir: Path, scene, seed: int) -> str | None:
     if saved.get("seed") != seed:
         return f"{survey_dir}/scene.json has seed {saved.get('seed')}, not {seed}"
     flat_saved, flat_want = _flatten(saved.get("scene", {})), _flatten(want)
-    diff = [f"{k}: {flat_saved.get(k)!r} there, {flat_want.get(k)!r} here"
-            for k in sorted(set(flat_saved) | set(flat_want)) if flat_saved.get(k) != flat_want.get(k)]
+    diff = [
+        f"{k}: {flat_saved.get(k)!r} there, {flat_want.get(k)!r} here"
+        for k in sorted(set(flat_saved) | set(flat_want))
+        if flat_saved.get(k) != flat_want.get(k)
+    ]
     if diff:
         return f"{survey_dir}/scene.json describes another scene ({'; '.join(diff[:3])})"
     return None
 
 
 # --- child processes: their own peak RSS -----------------------------------------------------------
+
 
 class RssSampler:
     """Resident set size of this process every ``period_s`` (Linux /proc), as (seconds since start, bytes)."""
@@ -185,9 +190,13 @@ def child_simulate(spec: dict, result_path: Path) -> None:
         t_sim = time.perf_counter() - sampler.t0
         save_survey(out, survey)
         t_end = time.perf_counter() - sampler.t0
-    result = {"simulate_s": t_sim, "save_s": t_end - t_sim, "summary": survey.summary,
-              "stage_peak_rss_bytes": sampler.peaks([("simulate", 0.0, t_sim), ("save", t_sim, t_end)]),
-              **_self_usage()}
+    result = {
+        "simulate_s": t_sim,
+        "save_s": t_end - t_sim,
+        "summary": survey.summary,
+        "stage_peak_rss_bytes": sampler.peaks([("simulate", 0.0, t_sim), ("save", t_sim, t_end)]),
+        **_self_usage(),
+    }
     result_path.write_text(json.dumps(result, indent=1))
     (out / "simulate.json").write_text(json.dumps(result, indent=1))
 
@@ -207,8 +216,14 @@ def child_correct(spec: dict, result_path: Path) -> None:
             last[0] = stage
 
     with RssSampler() as sampler:
-        res = correct(spec["survey"], spec["trajectory"], spec["out_dir"], cfg, progress=progress,
-                      control_path=spec.get("control"))
+        res = correct(
+            spec["survey"],
+            spec["trajectory"],
+            spec["out_dir"],
+            cfg,
+            progress=progress,
+            control_path=spec.get("control"),
+        )
     rep = res.report()
     tm = rep["timings_s"]
     # timings_s: validate, frontend and total run from the start; backend, stems_corrected, write are durations.
@@ -230,19 +245,24 @@ def run_child(stage: str, spec: dict, work_dir: Path) -> dict:
     print(f"  {stage}: running in a child process (log: {log_path})", flush=True)
     t0 = time.perf_counter()
     with open(log_path, "w") as log:
-        proc = subprocess.run([sys.executable, __file__, "--child", stage, str(spec_path), str(result_path)],
-                              stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.run(
+            [sys.executable, __file__, "--child", stage, str(spec_path), str(result_path)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
     wall = time.perf_counter() - t0
     if proc.returncode != 0 or not result_path.exists():
         tail = log_path.read_text().strip().splitlines()[-15:]
-        raise SystemExit(f"{stage} failed (exit {proc.returncode}) after {wall:.0f} s; last lines of {log_path}:\n"
-                         + "\n".join(tail))
+        raise SystemExit(
+            f"{stage} failed (exit {proc.returncode}) after {wall:.0f} s; last lines of {log_path}:\n" + "\n".join(tail)
+        )
     result = json.loads(result_path.read_text())
     result["wall_s"] = wall
     return result
 
 
 # --- floor, read-back, accuracy ----------------------------------------------------------------------
+
 
 def _laz_backend():
     import laspy
@@ -272,8 +292,14 @@ def measure_floor(src: Path, dst: Path, chunk_points: int) -> dict:
                 n += len(points)
             t0 = time.perf_counter()
         t_write += time.perf_counter() - t0  # the last chunk, chunk table and header are written on close
-    return {"points": n, "read_s": t_read, "write_s": t_write, "total_s": t_read + t_write,
-            "bytes_in": src.stat().st_size, "bytes_out": dst.stat().st_size}
+    return {
+        "points": n,
+        "read_s": t_read,
+        "write_s": t_write,
+        "total_s": t_read + t_write,
+        "bytes_in": src.stat().st_size,
+        "bytes_out": dst.stat().st_size,
+    }
 
 
 def check_read_back(src: Path, out: Path, chunk_points: int) -> dict:
@@ -314,8 +340,9 @@ def check_read_back(src: Path, out: Path, chunk_points: int) -> dict:
             xyz_b = np.column_stack([np.asarray(pb.x), np.asarray(pb.y), np.asarray(pb.z)])
             xyz_a = np.column_stack([np.asarray(pa.x), np.asarray(pa.y), np.asarray(pa.z)])
             if not np.isfinite(xyz_b).all():
-                problems.append(f"chunk at point {n:,}: {int((~np.isfinite(xyz_b)).any(axis=1).sum()):,} "
-                                "non-finite coordinates")
+                problems.append(
+                    f"chunk at point {n:,}: {int((~np.isfinite(xyz_b)).any(axis=1).sum()):,} non-finite coordinates"
+                )
             outside = ((xyz_b < lo) | (xyz_b > hi)).any(axis=1)
             if outside.any():
                 problems.append(f"chunk at point {n:,}: {int(outside.sum()):,} points outside the header bounds")
@@ -329,8 +356,13 @@ def check_read_back(src: Path, out: Path, chunk_points: int) -> dict:
         stale = np.maximum(np.abs(seen_lo - np.asarray(hb.mins)), np.abs(seen_hi - np.asarray(hb.maxs)))
         if n and (stale > np.asarray(hb.scales)).any():
             problems.append(f"header bounds are not the points' bounds (off by up to {stale.max():.3f} m)")
-    return {"points": n, "problems": problems, "moved_mean_m": moved_sum / max(n, 1), "moved_max_m": moved_max,
-            "seconds": time.perf_counter() - t0}
+    return {
+        "points": n,
+        "problems": problems,
+        "moved_mean_m": moved_sum / max(n, 1),
+        "moved_max_m": moved_max,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def rigid_aligned_rmse_m(xy_m, truth_xy_m) -> float:
@@ -355,8 +387,9 @@ def seconds_from_open_sky(nav) -> np.ndarray:
     if len(t_open) == 0:
         return np.full(len(t), np.inf)
     k = np.searchsorted(t_open, t)
-    return np.minimum(np.abs(t - t_open[np.clip(k - 1, 0, len(t_open) - 1)]),
-                      np.abs(t_open[np.clip(k, 0, len(t_open) - 1)] - t))
+    return np.minimum(
+        np.abs(t - t_open[np.clip(k - 1, 0, len(t_open) - 1)]), np.abs(t_open[np.clip(k, 0, len(t_open) - 1)] - t)
+    )
 
 
 def accuracy(survey_dir: Path, corrected_dir: Path) -> dict:
@@ -371,47 +404,72 @@ def accuracy(survey_dir: Path, corrected_dir: Path) -> dict:
     nav = read_trajectory(survey_dir / "trajectory.csv", origin_m=origin)
     cor = read_trajectory(corrected_dir / "trajectory_corrected.csv", origin_m=origin)
     truth_xyz, _ = truth.interpolate(nav.time_s)
-    inside = ((truth_xyz[:, 0] >= 0) & (truth_xyz[:, 0] <= plot["size_x_m"])
-              & (truth_xyz[:, 1] >= 0) & (truth_xyz[:, 1] <= plot["size_y_m"]))
+    inside = (
+        (truth_xyz[:, 0] >= 0)
+        & (truth_xyz[:, 0] <= plot["size_x_m"])
+        & (truth_xyz[:, 1] >= 0)
+        & (truth_xyz[:, 1] <= plot["size_y_m"])
+    )
     if not np.array_equal(cor.time_s, nav.time_s):
         raise SystemExit(f"{corrected_dir}/trajectory_corrected.csv has other times than the input trajectory")
     err = {k: np.hypot(*(t.xyz_m - truth_xyz)[inside, :2].T) for k, t in (("before", nav), ("after", cor))}
-    rmse = {k: float(np.sqrt(np.mean(e ** 2))) for k, e in err.items()}
+    rmse = {k: float(np.sqrt(np.mean(e**2))) for k, e in err.items()}
     from_sky = seconds_from_open_sky(nav)[inside]
     bands = []
     for lo, hi in zip(FROM_OPEN_SKY_BANDS_S[:-1], FROM_OPEN_SKY_BANDS_S[1:]):
         m = (from_sky >= lo) & (from_sky < hi)
         if m.any():
-            bands.append({"from_s": lo, "to_s": hi, "poses": int(m.sum()),
-                          "rmse_before_m": float(np.sqrt(np.mean(err["before"][m] ** 2))),
-                          "rmse_after_m": float(np.sqrt(np.mean(err["after"][m] ** 2)))})
+            bands.append(
+                {
+                    "from_s": lo,
+                    "to_s": hi,
+                    "poses": int(m.sum()),
+                    "rmse_before_m": float(np.sqrt(np.mean(err["before"][m] ** 2))),
+                    "rmse_after_m": float(np.sqrt(np.mean(err["after"][m] ** 2))),
+                }
+            )
     ref = read_reference_stems(survey_dir / "reference_stems.csv", origin_m=origin)
     stems = {}
     for k, name in (("before", "stems_input.csv"), ("after", "stems.csv")):
         det = read_reference_stems(corrected_dir / name, origin_m=origin, allow_empty=True)
         stems[k] = stem_error(det.xy_m, ref.xy_m, ref.dbh_m)
-    return {"inside_fraction": float(inside.mean()), "traj_rmse_before_m": rmse["before"],
-            "traj_rmse_after_m": rmse["after"], "traj_p95_after_m": float(np.percentile(err["after"], 95)),
-            "traj_max_after_m": float(err["after"].max()),
-            "traj_rigid_after_m": rigid_aligned_rmse_m(cor.xyz_m[inside, :2], truth_xyz[inside, :2]),
-            "reduction_pct": 100 * (1 - rmse["after"] / rmse["before"]),
-            "stem_err_before_m": stems["before"][0], "stem_err_after_m": stems["after"][0],
-            "matched_after": f"{stems['after'][1]}/{stems['after'][2]}", "by_time_from_open_sky": bands}
+    return {
+        "inside_fraction": float(inside.mean()),
+        "traj_rmse_before_m": rmse["before"],
+        "traj_rmse_after_m": rmse["after"],
+        "traj_p95_after_m": float(np.percentile(err["after"], 95)),
+        "traj_max_after_m": float(err["after"].max()),
+        "traj_rigid_after_m": rigid_aligned_rmse_m(cor.xyz_m[inside, :2], truth_xyz[inside, :2]),
+        "reduction_pct": 100 * (1 - rmse["after"] / rmse["before"]),
+        "stem_err_before_m": stems["before"][0],
+        "stem_err_after_m": stems["after"][0],
+        "matched_after": f"{stems['after'][1]}/{stems['after'][2]}",
+        "by_time_from_open_sky": bands,
+    }
 
 
 # --- one survey: simulate (or reuse), floor, correct, check ---------------------------------------
 
+
 def survey_spec(args, duration_s: float, angular_step_deg: float | None) -> dict:
-    return {"scene": args.scene, "seed": args.seed, "duration_s": duration_s,
-            "profile_rate_hz": args.profile_rate_hz, "angular_step_deg": angular_step_deg}
+    return {
+        "scene": args.scene,
+        "seed": args.seed,
+        "duration_s": duration_s,
+        "profile_rate_hz": args.profile_rate_hz,
+        "angular_step_deg": angular_step_deg,
+    }
 
 
 def prepare_survey(spec: dict, survey_dir: Path, reuse: bool) -> dict:
     """Simulate into ``survey_dir`` unless --reuse finds the same survey there; the simulator's numbers."""
     scene = effective_scene(spec)
-    print(f"scene {scene.name}: plot {scene.plot.size_x_m:.0f} x {scene.plot.size_y_m:.0f} m, "
-          f"{scene.platform.lane_count} lanes, scanner {scene.scanner.profile_rate_hz:g} profiles/s x "
-          f"{scene.scanner.angular_step_deg:g} deg = {beams_per_s(scene):,.0f} beams/s", flush=True)
+    print(
+        f"scene {scene.name}: plot {scene.plot.size_x_m:.0f} x {scene.plot.size_y_m:.0f} m, "
+        f"{scene.platform.lane_count} lanes, scanner {scene.scanner.profile_rate_hz:g} profiles/s x "
+        f"{scene.scanner.angular_step_deg:g} deg = {beams_per_s(scene):,.0f} beams/s",
+        flush=True,
+    )
     problem = reuse_problem(survey_dir, scene, spec["seed"]) if reuse else "no --reuse"
     if problem is None:
         print(f"  survey: reusing {survey_dir}", flush=True)
@@ -445,8 +503,10 @@ def run_case(args, spec: dict, out: Path, *, floor: bool) -> dict:
     survey, trajectory = survey_dir / "survey.laz", survey_dir / "trajectory.csv"
     n_points = read_las_info(survey).point_count
     n_poses = len(read_trajectory(trajectory))
-    print(f"  survey: {n_points:,} points, {n_poses:,} trajectory rows, {survey.stat().st_size / 1e6:,.0f} MB LAZ",
-          flush=True)
+    print(
+        f"  survey: {n_points:,} points, {n_poses:,} trajectory rows, {survey.stat().st_size / 1e6:,.0f} MB LAZ",
+        flush=True,
+    )
     chunk_points = load_config(args.config).io.chunk_points
     fl = None
     if floor:
@@ -466,19 +526,43 @@ def run_case(args, spec: dict, out: Path, *, floor: bool) -> dict:
 
         ref = read_reference_stems(survey_dir / "reference_stems.csv", origin_m=np.zeros(3))
         rows = pick_control(ref.xy_m, ref.dbh_m, args.control)
-        control = write_control(out / f"control{args.control}.csv", ref.id[rows], ref.xy_m[rows], ref.dbh_m[rows],
-                                args.control_noise, spec["seed"])
+        control = write_control(
+            out / f"control{args.control}.csv",
+            ref.id[rows],
+            ref.xy_m[rows],
+            ref.dbh_m[rows],
+            args.control_noise,
+            spec["seed"],
+        )
         print(f"  control: {len(rows)} reference stems as control stems ({control}; they count in the stem error too)")
-    cor = run_child("correct", {"survey": str(survey), "trajectory": str(trajectory), "out_dir": str(corrected_dir),
-                                "config": args.config, "control": str(control) if control else None}, out / "logs")
+    cor = run_child(
+        "correct",
+        {
+            "survey": str(survey),
+            "trajectory": str(trajectory),
+            "out_dir": str(corrected_dir),
+            "config": args.config,
+            "control": str(control) if control else None,
+        },
+        out / "logs",
+    )
     print(f"  correct: {cor['wall_s']:.0f} s wall, peak RSS {cor['peak_rss_bytes'] / GB:.2f} GB", flush=True)
     back = check_read_back(survey, corrected_dir / "corrected.laz", chunk_points) if floor else None
     acc = accuracy(survey_dir, corrected_dir)
-    return {"spec": spec, "points": n_points, "poses": n_poses, "simulate": sim, "floor": fl, "correct": cor,
-            "read_back": back, "accuracy": acc}
+    return {
+        "spec": spec,
+        "points": n_points,
+        "poses": n_poses,
+        "simulate": sim,
+        "floor": fl,
+        "correct": cor,
+        "read_back": back,
+        "accuracy": acc,
+    }
 
 
 # --- printing -------------------------------------------------------------------------------------
+
 
 def _rate(points: int, seconds: float | None) -> str:
     return f"{points / seconds / 1e6:.2f} M/s" if seconds else "-"
@@ -492,8 +576,12 @@ def print_table(head: tuple, rows: list[tuple]) -> None:
     cells = [[str(c) for c in r] for r in [head, *rows]]
     widths = [max(len(r[i]) for r in cells) for i in range(len(head))]
     for j, r in enumerate(cells):
-        print("  " + " | ".join(c.ljust(w) if i in (0, len(r) - 1) else c.rjust(w)
-                                for i, (c, w) in enumerate(zip(r, widths))).rstrip())
+        print(
+            "  "
+            + " | ".join(
+                c.ljust(w) if i in (0, len(r) - 1) else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))
+            ).rstrip()
+        )
         if j == 0:
             print("  " + "-+-".join("-" * w for w in widths))
 
@@ -509,93 +597,220 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
     rows = []
     if not sim.get("reused") or "simulate_s" in sim:
         sp = sim.get("stage_peak_rss_bytes", {})
-        rows.append(("simulate" + (" (earlier run)" if sim.get("reused") else ""), f"{sim['simulate_s']:.1f}",
-                     _rate(n, sim["simulate_s"]), _gb(sp.get("simulate")), ""))
+        rows.append(
+            (
+                "simulate" + (" (earlier run)" if sim.get("reused") else ""),
+                f"{sim['simulate_s']:.1f}",
+                _rate(n, sim["simulate_s"]),
+                _gb(sp.get("simulate")),
+                "",
+            )
+        )
         rows.append(("save_survey", f"{sim['save_s']:.1f}", _rate(n, sim["save_s"]), _gb(sp.get("save")), ""))
     if fl:
-        rows += [("floor: laspy read", f"{fl['read_s']:.1f}", _rate(n, fl["read_s"]), "-", ""),
-                 ("floor: laspy write", f"{fl['write_s']:.1f}", _rate(n, fl["write_s"]), "-", ""),
-                 ("floor: read + write", f"{fl['total_s']:.1f}", _rate(n, fl["total_s"]), "-", "1.00 x floor")]
-    durations = {"validate": tm["validate"], "frontend": tm["frontend"] - tm["validate"],
-                 "backend": tm["backend"], "stems_corrected": tm["stems_corrected"], "write": tm.get("write", 0.0)}
+        rows += [
+            ("floor: laspy read", f"{fl['read_s']:.1f}", _rate(n, fl["read_s"]), "-", ""),
+            ("floor: laspy write", f"{fl['write_s']:.1f}", _rate(n, fl["write_s"]), "-", ""),
+            ("floor: read + write", f"{fl['total_s']:.1f}", _rate(n, fl["total_s"]), "-", "1.00 x floor"),
+        ]
+    durations = {
+        "validate": tm["validate"],
+        "frontend": tm["frontend"] - tm["validate"],
+        "backend": tm["backend"],
+        "stems_corrected": tm["stems_corrected"],
+        "write": tm.get("write", 0.0),
+    }
     per_points = {"frontend", "write"}
     for name, s in durations.items():
         share = f"{100 * s / tm['total']:.0f} % of total"
-        rows.append((f"correct: {name}", f"{s:.1f}", _rate(n, s) if name in per_points else "-", _gb(peaks.get(name)),
-                     share))
+        rows.append(
+            (f"correct: {name}", f"{s:.1f}", _rate(n, s) if name in per_points else "-", _gb(peaks.get(name)), share)
+        )
     ratio = tm["total"] / fl["total_s"] if fl else None
-    rows.append(("correct: end to end", f"{tm['total']:.1f}", _rate(n, tm["total"]), _gb(cor["peak_rss_bytes"]),
-                 f"{ratio:.2f} x floor" if ratio else ""))
-    rows.append(("correct: child process", f"{cor['wall_s']:.1f}", "-", _gb(cor["peak_rss_bytes"]),
-                 f"CPU {cpu:.0f} s = {cpu / cor['wall_s']:.2f} cores (imports included)"))
+    rows.append(
+        (
+            "correct: end to end",
+            f"{tm['total']:.1f}",
+            _rate(n, tm["total"]),
+            _gb(cor["peak_rss_bytes"]),
+            f"{ratio:.2f} x floor" if ratio else "",
+        )
+    )
+    rows.append(
+        (
+            "correct: child process",
+            f"{cor['wall_s']:.1f}",
+            "-",
+            _gb(cor["peak_rss_bytes"]),
+            f"CPU {cpu:.0f} s = {cpu / cor['wall_s']:.2f} cores (imports included)",
+        )
+    )
     print_table(("stage", "wall s", "points/s", "peak RSS GB", "note"), rows)
 
     print("\ngraph rounds")
     g_rows = []
     for i, r in enumerate(rep["rounds"], 1):
         g, a = r["graph"], r["association"]
-        g_rows.append((i, f"{r['gate_m']:.2f}", "centres" if r["coarse"] else "circles", f"{g['poses']:,}",
-                       f"{g['landmarks']:,}", f"{a.get('used', 0):,} / {a.get('unmatched', 0):,}", f"{g['factors']:,}",
-                       g["relinearisations"],
-                       g["iterations"], f"{g['build_s']:.1f}", f"{g['solve_s']:.1f}",
-                       f"{g['initial_error']:.4g} -> {g['final_error']:.4g}"))
-    print_table(("round", "gate m", "terms", "poses", "landmarks", "obs used / unmatched", "factors", "relin",
-                 "LM iter", "build s", "solve s", "error"), g_rows)
-    print(f"  observations {rep['observations']['total']:,}, stems detected {rep['stems_detected']:,}, "
-          f"constrained fraction {rep['constrained_fraction']:.3f}")
+        g_rows.append(
+            (
+                i,
+                f"{r['gate_m']:.2f}",
+                "centres" if r["coarse"] else "circles",
+                f"{g['poses']:,}",
+                f"{g['landmarks']:,}",
+                f"{a.get('used', 0):,} / {a.get('unmatched', 0):,}",
+                f"{g['factors']:,}",
+                g["relinearisations"],
+                g["iterations"],
+                f"{g['build_s']:.1f}",
+                f"{g['solve_s']:.1f}",
+                f"{g['initial_error']:.4g} -> {g['final_error']:.4g}",
+            )
+        )
+    print_table(
+        (
+            "round",
+            "gate m",
+            "terms",
+            "poses",
+            "landmarks",
+            "obs used / unmatched",
+            "factors",
+            "relin",
+            "LM iter",
+            "build s",
+            "solve s",
+            "error",
+        ),
+        g_rows,
+    )
+    print(
+        f"  observations {rep['observations']['total']:,}, stems detected {rep['stems_detected']:,}, "
+        f"constrained fraction {rep['constrained_fraction']:.3f}"
+    )
 
     acc = case["accuracy"]
-    print("\naccuracy (truth platform inside the plot: "
-          f"{100 * acc['inside_fraction']:.0f} % of poses)")
-    a_rows = [("this survey", f"{acc['traj_rmse_before_m']:.4f}", f"{acc['traj_rmse_after_m']:.4f}",
-               f"{acc['traj_p95_after_m']:.4f}", f"{acc['traj_max_after_m']:.4f}", f"{acc['traj_rigid_after_m']:.4f}",
-               f"{acc['reduction_pct']:.1f}", f"{acc['stem_err_before_m']:.4f}", f"{acc['stem_err_after_m']:.4f}",
-               acc["matched_after"])]
+    print(f"\naccuracy (truth platform inside the plot: {100 * acc['inside_fraction']:.0f} % of poses)")
+    a_rows = [
+        (
+            "this survey",
+            f"{acc['traj_rmse_before_m']:.4f}",
+            f"{acc['traj_rmse_after_m']:.4f}",
+            f"{acc['traj_p95_after_m']:.4f}",
+            f"{acc['traj_max_after_m']:.4f}",
+            f"{acc['traj_rigid_after_m']:.4f}",
+            f"{acc['reduction_pct']:.1f}",
+            f"{acc['stem_err_before_m']:.4f}",
+            f"{acc['stem_err_after_m']:.4f}",
+            acc["matched_after"],
+        )
+    ]
     if baseline:
         b = baseline["accuracy"]
-        a_rows.append((f"short survey ({baseline['spec']['duration_s']:.0f} s)", f"{b['traj_rmse_before_m']:.4f}",
-                       f"{b['traj_rmse_after_m']:.4f}", f"{b['traj_p95_after_m']:.4f}", f"{b['traj_max_after_m']:.4f}",
-                       f"{b['traj_rigid_after_m']:.4f}", f"{b['reduction_pct']:.1f}", f"{b['stem_err_before_m']:.4f}",
-                       f"{b['stem_err_after_m']:.4f}", b["matched_after"]))
-    print_table(("survey", "traj RMSE before m", "after m", "after p95 m", "after max m",
-                 "after, rigid-aligned m", "reduction %", "stem err before m", "after m",
-                 "matched (DBH>=10cm)"), a_rows)
-    print_from_open_sky(acc, baseline["accuracy"] if baseline else None,
-                        f"short survey ({baseline['spec']['duration_s']:.0f} s)" if baseline else "")
+        a_rows.append(
+            (
+                f"short survey ({baseline['spec']['duration_s']:.0f} s)",
+                f"{b['traj_rmse_before_m']:.4f}",
+                f"{b['traj_rmse_after_m']:.4f}",
+                f"{b['traj_p95_after_m']:.4f}",
+                f"{b['traj_max_after_m']:.4f}",
+                f"{b['traj_rigid_after_m']:.4f}",
+                f"{b['reduction_pct']:.1f}",
+                f"{b['stem_err_before_m']:.4f}",
+                f"{b['stem_err_after_m']:.4f}",
+                b["matched_after"],
+            )
+        )
+    print_table(
+        (
+            "survey",
+            "traj RMSE before m",
+            "after m",
+            "after p95 m",
+            "after max m",
+            "after, rigid-aligned m",
+            "reduction %",
+            "stem err before m",
+            "after m",
+            "matched (DBH>=10cm)",
+        ),
+        a_rows,
+    )
+    print_from_open_sky(
+        acc,
+        baseline["accuracy"] if baseline else None,
+        f"short survey ({baseline['spec']['duration_s']:.0f} s)" if baseline else "",
+    )
 
     checks: list[tuple[str, bool | str | None, str]] = []
     if targets.min_points is not None:
         checks.append(("points", n >= targets.min_points, f"{n:,} >= {targets.min_points:,}"))
     checks.append(("poses", case["poses"] >= targets.min_poses, f"{case['poses']:,} >= {targets.min_poses:,}"))
     if targets.max_floor_ratio is not None and ratio is not None:
-        checks.append(("end to end / floor", ratio <= targets.max_floor_ratio,
-                       f"{tm['total']:.0f} s / {fl['total_s']:.0f} s = {ratio:.2f} <= {targets.max_floor_ratio:g}"))
+        checks.append(
+            (
+                "end to end / floor",
+                ratio <= targets.max_floor_ratio,
+                f"{tm['total']:.0f} s / {fl['total_s']:.0f} s = {ratio:.2f} <= {targets.max_floor_ratio:g}",
+            )
+        )
     if targets.max_backend_s is not None:
-        checks.append(("back-end (build + optimise)", tm["backend"] <= targets.max_backend_s,
-                       f"{tm['backend']:.0f} s <= {targets.max_backend_s:.0f} s"))
-    checks.append(("peak RSS of correct", cor["peak_rss_bytes"] <= targets.max_rss_gb * GB,
-                   f"{cor['peak_rss_bytes'] / GB:.2f} GB <= {targets.max_rss_gb:g} GB"))
+        checks.append(
+            (
+                "back-end (build + optimise)",
+                tm["backend"] <= targets.max_backend_s,
+                f"{tm['backend']:.0f} s <= {targets.max_backend_s:.0f} s",
+            )
+        )
+    checks.append(
+        (
+            "peak RSS of correct",
+            cor["peak_rss_bytes"] <= targets.max_rss_gb * GB,
+            f"{cor['peak_rss_bytes'] / GB:.2f} GB <= {targets.max_rss_gb:g} GB",
+        )
+    )
     if case["read_back"] is not None:
         rb = case["read_back"]
-        checks.append(("read back corrected.laz", not rb["problems"],
-                       "ok" if not rb["problems"] else "; ".join(rb["problems"][:5])))
+        checks.append(
+            (
+                "read back corrected.laz",
+                not rb["problems"],
+                "ok" if not rb["problems"] else "; ".join(rb["problems"][:5]),
+            )
+        )
     if baseline:
         short = baseline["accuracy"]["traj_rmse_after_m"]
         bound = max(SAME_ACCURACY_FACTOR * short, short + SAME_ACCURACY_SLACK_M)
-        checks.append(("accuracy as on the short survey", acc["traj_rmse_after_m"] <= bound,
-                       f"RMSE after {acc['traj_rmse_after_m']:.4f} m <= {bound:.4f} m"))
+        checks.append(
+            (
+                "accuracy as on the short survey",
+                acc["traj_rmse_after_m"] <= bound,
+                f"RMSE after {acc['traj_rmse_after_m']:.4f} m <= {bound:.4f} m",
+            )
+        )
     sim_peak = sim.get("peak_rss_bytes")
     if sim_peak is not None:
-        checks.append(("simulator peak RSS (information)", None if sim_peak <= 8 * GB else "WARN",
-                       f"{sim_peak / GB:.2f} GB" + ("" if sim_peak <= 8 * GB else " > 8 GB: simulate_survey "
-                                                    "holds the whole cloud and its copies in memory")))
+        checks.append(
+            (
+                "simulator peak RSS (information)",
+                None if sim_peak <= 8 * GB else "WARN",
+                f"{sim_peak / GB:.2f} GB"
+                + (
+                    ""
+                    if sim_peak <= 8 * GB
+                    else " > 8 GB: simulate_survey holds the whole cloud and its copies in memory"
+                ),
+            )
+        )
     return checks
 
 
 def print_from_open_sky(acc: dict, short: dict | None, short_name: str) -> None:
     """Trajectory RMSE inside the plot by time from the nearest open-sky fix, this survey beside the short one."""
+
     def key(b):
         return (b["from_s"], b["to_s"])
+
     mine = {key(b): b for b in acc.get("by_time_from_open_sky", [])}
     other = {key(b): b for b in (short or {}).get("by_time_from_open_sky", [])}
     if not mine:
@@ -606,48 +821,81 @@ def print_from_open_sky(acc: dict, short: dict | None, short_name: str) -> None:
         row = [label]
         for d in (mine, other) if short else (mine,):
             b = d.get(k)
-            row += ([f"{b['poses']:,}", f"{b['rmse_before_m']:.3f}", f"{b['rmse_after_m']:.3f}"] if b
-                    else ["-", "-", "-"])
+            row += (
+                [f"{b['poses']:,}", f"{b['rmse_before_m']:.3f}", f"{b['rmse_after_m']:.3f}"] if b else ["-", "-", "-"]
+            )
         rows.append(tuple(row))
     head = ["from open sky", "poses", "RMSE before m", "after m"]
     if short:
         head += [f"{short_name}: poses", "before m", "after m"]
-    print("\naccuracy by time from the nearest open-sky fix (reported 1-sigma <= "
-          f"{100 * OPEN_SKY_SIGMA_M:.0f} cm), inside the plot")
+    print(
+        "\naccuracy by time from the nearest open-sky fix (reported 1-sigma <= "
+        f"{100 * OPEN_SKY_SIGMA_M:.0f} cm), inside the plot"
+    )
     print_table(tuple(head), rows)
 
 
 def print_checks(checks) -> None:
     print("\ntargets")
-    print_table(("check", "result", "detail"),
-                [(name, "info" if ok is None else ok if isinstance(ok, str) else "PASS" if ok else "FAIL", detail)
-                 for name, ok, detail in checks])
+    print_table(
+        ("check", "result", "detail"),
+        [
+            (name, "info" if ok is None else ok if isinstance(ok, str) else "PASS" if ok else "FAIL", detail)
+            for name, ok, detail in checks
+        ],
+    )
 
 
 # --- main -----------------------------------------------------------------------------------------
 
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=None, help="output folder (default bench/out/scale, "
-                                                           "bench/out/scale_hour with --hour)")
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (default bench/out/scale, bench/out/scale_hour with --hour)",
+    )
     ap.add_argument("--scene", default="sparse_pine", help="shipped scene name or scene TOML path")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=None, help="survey length, s (default 600, 3600 with --hour)")
     ap.add_argument("--profile-rate-hz", type=float, default=None, help="override the scene's scanner profile rate")
-    ap.add_argument("--angular-step-deg", type=float, default=None,
-                    help=f"override the scene's angle between beams (default with --hour: {HOUR_ANGULAR_STEP_DEG})")
+    ap.add_argument(
+        "--angular-step-deg",
+        type=float,
+        default=None,
+        help=f"override the scene's angle between beams (default with --hour: {HOUR_ANGULAR_STEP_DEG})",
+    )
     ap.add_argument("--reuse", action="store_true", help="reuse OUT/survey when it holds the same scene and seed")
     ap.add_argument("--hour", action="store_true", help="the hour-long trajectory (720 000 poses, thinned cloud)")
-    ap.add_argument("--baseline", type=float, default=180.0,
-                    help="also correct a survey this long (s) of the same scene for the short-scene accuracy; 0: skip")
+    ap.add_argument(
+        "--baseline",
+        type=float,
+        default=180.0,
+        help="also correct a survey this long (s) of the same scene for the short-scene accuracy; 0: skip",
+    )
     ap.add_argument("--config", default=None, help="forestslam config TOML (default: the defaults)")
-    ap.add_argument("--print-only", action="store_true",
-                    help="print the tables of the run saved in OUT again (accuracy recomputed), run nothing")
-    ap.add_argument("--control", type=int, default=0, metavar="N",
-                    help="give N reference stems spread over the plot to correct as control stems (outputs in "
-                         "OUT/corrected_controlN, numbers in OUT/bench_scale_controlN.json)")
-    ap.add_argument("--control-noise", type=float, default=0.01, metavar="M",
-                    help="1-sigma per axis of the control stems' surveyed positions (m)")
+    ap.add_argument(
+        "--print-only",
+        action="store_true",
+        help="print the tables of the run saved in OUT again (accuracy recomputed), run nothing",
+    )
+    ap.add_argument(
+        "--control",
+        type=int,
+        default=0,
+        metavar="N",
+        help="give N reference stems spread over the plot to correct as control stems (outputs in "
+        "OUT/corrected_controlN, numbers in OUT/bench_scale_controlN.json)",
+    )
+    ap.add_argument(
+        "--control-noise",
+        type=float,
+        default=0.01,
+        metavar="M",
+        help="1-sigma per axis of the control stems' surveyed positions (m)",
+    )
     ap.add_argument("--child", nargs=3, metavar=("STAGE", "SPEC", "RESULT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -669,21 +917,31 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()
     t_all = time.perf_counter()
-    print(f"bench_scale: {'hour' if args.hour else '10-minute'} case, {duration:.0f} s, out {out}; "
-          f"{os.cpu_count()} cores, load average {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (1/5/15 min)")
+    print(
+        f"bench_scale: {'hour' if args.hour else '10-minute'} case, {duration:.0f} s, out {out}; "
+        f"{os.cpu_count()} cores, load average {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (1/5/15 min)"
+    )
     case = run_case(args, survey_spec(args, duration, step), out, floor=True)
     baseline = None
     if args.baseline > 0:
         print(f"\nshort survey for the accuracy baseline ({args.baseline:.0f} s)")
-        baseline = run_case(args, survey_spec(args, args.baseline, step), out / f"baseline_{args.baseline:.0f}s",
-                            floor=False)
+        baseline = run_case(
+            args, survey_spec(args, args.baseline, step), out / f"baseline_{args.baseline:.0f}s", floor=False
+        )
     print_results(case, baseline, targets)
     load1 = os.getloadavg()
-    print(f"\nbench wall {time.perf_counter() - t_all:.0f} s; load average now {load1[0]:.2f} / {load1[1]:.2f} / "
-          f"{load1[2]:.2f}: timings are contended when the load exceeds what this bench uses")
+    print(
+        f"\nbench wall {time.perf_counter() - t_all:.0f} s; load average now {load1[0]:.2f} / {load1[1]:.2f} / "
+        f"{load1[2]:.2f}: timings are contended when the load exceeds what this bench uses"
+    )
     saved = out / f"bench_scale{_control_suffix(args)}.json"
-    saved.write_text(json.dumps({"hour": args.hour, "case": case, "baseline": baseline,
-                                 "load_average": [load0, load1]}, indent=1, default=str))
+    saved.write_text(
+        json.dumps(
+            {"hour": args.hour, "case": case, "baseline": baseline, "load_average": [load0, load1]},
+            indent=1,
+            default=str,
+        )
+    )
     print(f"all numbers: {saved}")
 
 
@@ -691,16 +949,20 @@ def print_results(case: dict, baseline: dict | None, targets: Targets) -> None:
     checks = print_case(case, targets, baseline)
     if case["read_back"] is not None:
         rb = case["read_back"]
-        print(f"\nread back: {'ok' if not rb['problems'] else 'DIFFERENT: ' + '; '.join(rb['problems'])} "
-              f"({rb['points']:,} points, {rb['seconds']:.0f} s; horizontal move of the correction: mean "
-              f"{rb['moved_mean_m']:.3f} m, max {rb['moved_max_m']:.3f} m)")
+        print(
+            f"\nread back: {'ok' if not rb['problems'] else 'DIFFERENT: ' + '; '.join(rb['problems'])} "
+            f"({rb['points']:,} points, {rb['seconds']:.0f} s; horizontal move of the correction: mean "
+            f"{rb['moved_mean_m']:.3f} m, max {rb['moved_max_m']:.3f} m)"
+        )
     if targets.min_points is not None and case["points"] < targets.min_points:
         scene = effective_scene(case["spec"])
         want = scene.scanner.profile_rate_hz * targets.min_points / case["points"] * 1.05
-        print(f"\nWARNING: the survey has {case['points']:,} points, fewer than the {targets.min_points:,} issue 6 "
-              f"asks for a 10-minute survey: scene {scene.name!r} at {case['spec']['duration_s']:.0f} s is too "
-              f"sparse. Use a denser scanner, e.g. --profile-rate-hz {math.ceil(want / 5) * 5:.0f}, or a denser "
-              "scene TOML (--scene PATH).")
+        print(
+            f"\nWARNING: the survey has {case['points']:,} points, fewer than the {targets.min_points:,} issue 6 "
+            f"asks for a 10-minute survey: scene {scene.name!r} at {case['spec']['duration_s']:.0f} s is too "
+            f"sparse. Use a denser scanner, e.g. --profile-rate-hz {math.ceil(want / 5) * 5:.0f}, or a denser "
+            "scene TOML (--scene PATH)."
+        )
     print_checks(checks)
 
 
@@ -718,11 +980,14 @@ def print_saved(out: Path, hour: bool, suffix: str = "") -> None:
         baseline["accuracy"] = accuracy(base_dir / "survey", base_dir / f"corrected{suffix}")
     hour = saved.get("hour", hour)
     load = saved.get("load_average")
-    print(f"bench_scale (saved run in {out}): {'hour' if hour else '10-minute'} case, "
-          f"{case['spec']['duration_s']:.0f} s" + (f"; load average at start {load[0][0]:.2f}, at end {load[1][0]:.2f}"
-                                                   if load else ""))
+    print(
+        f"bench_scale (saved run in {out}): {'hour' if hour else '10-minute'} case, "
+        f"{case['spec']['duration_s']:.0f} s"
+        + (f"; load average at start {load[0][0]:.2f}, at end {load[1][0]:.2f}" if load else "")
+    )
     print_results(case, baseline, TARGETS_HOUR if hour else TARGETS_10MIN)
     path.write_text(json.dumps({**saved, "case": case, "baseline": baseline}, indent=1, default=str))
+
 
 if __name__ == "__main__":
     main()

@@ -29,14 +29,40 @@ def main() -> None:
         same = ""
         if args.check:
             again = simulate_survey(load_scene(name), args.seed, duration_s=args.duration)
-            same = ("yes" if (np.array_equal(again.xyz_m, s.xyz_m) and np.array_equal(again.gps_time_s, s.gps_time_s))
-                    else "NO")
+            same = (
+                "yes"
+                if (np.array_equal(again.xyz_m, s.xyz_m) and np.array_equal(again.gps_time_s, s.gps_time_s))
+                else "NO"
+            )
         m = s.summary
-        rows.append((name, m["points"], m["duration_s"], m["poses"], m["stems"], m["trees_seen_on_2plus_passes"],
-                     m["median_double_stem_offset_m"], m["horizontal_error_m"]["max"], m["heading_error_deg_max"],
-                     wall, same))
-    head = ("scene", "points", "duration_s", "poses", "stems", "trees_2+_passes", "median_offset_m",
-            "max_err_xy_m", "max_err_yaw_deg", "gen_time_s", "deterministic")
+        rows.append(
+            (
+                name,
+                m["points"],
+                m["duration_s"],
+                m["poses"],
+                m["stems"],
+                m["trees_seen_on_2plus_passes"],
+                m["median_double_stem_offset_m"],
+                m["horizontal_error_m"]["max"],
+                m["heading_error_deg_max"],
+                wall,
+                same,
+            )
+        )
+    head = (
+        "scene",
+        "points",
+        "duration_s",
+        "poses",
+        "stems",
+        "trees_2+_passes",
+        "median_offset_m",
+        "max_err_xy_m",
+        "max_err_yaw_deg",
+        "gen_time_s",
+        "deterministic",
+    )
     print(" | ".join(head))
     for r in rows:
         print(" | ".join(f"{v:,}" if isinstance(v, int) else f"{v:.3f}" if isinstance(v, float) else str(v) for v in r))

@@ -22,5 +22,15 @@ from .geometry.pose import Trajectory
 from .pipeline import CorrectionResult, CorrectionSummary
 from .report import AccuracyReport, accuracy_report
 
-__all__ = ["AccuracyReport", "Config", "CorrectionResult", "CorrectionSummary", "ForestSlamError", "Trajectory",
-           "accuracy_report", "correct", "detect_stems", "load_config"]
+__all__ = [
+    "AccuracyReport",
+    "Config",
+    "CorrectionResult",
+    "CorrectionSummary",
+    "ForestSlamError",
+    "Trajectory",
+    "accuracy_report",
+    "correct",
+    "detect_stems",
+    "load_config",
+]

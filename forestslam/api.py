@@ -10,10 +10,18 @@ from .frontend.stems import StemFits
 from .pipeline import CorrectionResult, Progress
 
 
-def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str | Path | None = None,
-            config: Config | None = None, progress: Progress | None = None,
-            control_path: str | Path | None = None, *, reference: str | Path | None = None,
-            truth_trajectory: str | Path | None = None, overwrite: bool = False) -> CorrectionResult:
+def correct(
+    survey_path: str | Path,
+    trajectory_path: str | Path,
+    out_dir: str | Path | None = None,
+    config: Config | None = None,
+    progress: Progress | None = None,
+    control_path: str | Path | None = None,
+    *,
+    reference: str | Path | None = None,
+    truth_trajectory: str | Path | None = None,
+    overwrite: bool = False,
+) -> CorrectionResult:
     """Correct a survey's trajectory with its stems; write the corrected cloud, tables and report.
 
     Parameters
@@ -45,8 +53,9 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     measured = reference is not None or truth_trajectory is not None
     if measured and out_dir is None:
         raise ValueError("a reference or truth trajectory is measured from an output folder: give out_dir")
-    inputs = tuple(Path(p) for p in (survey_path, trajectory_path, control_path, reference, truth_trajectory)
-                   if p is not None)
+    inputs = tuple(
+        Path(p) for p in (survey_path, trajectory_path, control_path, reference, truth_trajectory) if p is not None
+    )
     if out_dir is not None:
         check_output_target(out_dir, overwrite=overwrite, inputs=inputs)
     if measured:
@@ -56,17 +65,23 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     final = Path(out_dir)
     with whole_or_absent(final, overwrite=overwrite, inputs=inputs) as staging:
         result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path)
-        accuracy = (accuracy_report(staging, reference=reference, truth_trajectory=truth_trajectory)
-                    if measured else None)
+        accuracy = (
+            accuracy_report(staging, reference=reference, truth_trajectory=truth_trajectory) if measured else None
+        )
     outputs = {name: str(final / name) for name in result.outputs}
     if accuracy is not None:
         accuracy = dataclasses.replace(accuracy, outputs={name: str(final / name) for name in accuracy.outputs})
     return dataclasses.replace(result, outputs=outputs, accuracy=accuracy)
 
 
-def detect_stems(las_path: str | Path, config: Config | None = None, out: str | Path | None = None,
-                 geojson: str | Path | None = None, progress: Progress | None = None,
-                 overwrite: bool = False) -> StemFits:
+def detect_stems(
+    las_path: str | Path,
+    config: Config | None = None,
+    out: str | Path | None = None,
+    geojson: str | Path | None = None,
+    progress: Progress | None = None,
+    overwrite: bool = False,
+) -> StemFits:
     """Find the stems in a cloud and measure their DBH at 1.3 m above ground; with ``out``, write the
     stem table (CSV), and with ``geojson`` also the stems as GeoJSON points in the cloud's CRS.
 
@@ -94,9 +109,15 @@ def detect_stems(las_path: str | Path, config: Config | None = None, out: str | 
         columns = found.columns()
         props = {k: v for k, v in columns.items() if k not in ("x", "y", "z")}
         props["quality_flags"] = quality_names(columns["quality"])
-        write_point_geojson(geojson, found.x_m + found.origin_m[0], found.y_m + found.origin_m[1], props,
-                            z_m=found.z_m + found.origin_m[2], epsg=epsg_from_wkt(info.crs_wkt),
-                            protect=tuple(p for p in (las_path, out) if p is not None))
+        write_point_geojson(
+            geojson,
+            found.x_m + found.origin_m[0],
+            found.y_m + found.origin_m[1],
+            props,
+            z_m=found.z_m + found.origin_m[2],
+            epsg=epsg_from_wkt(info.crs_wkt),
+            protect=tuple(p for p in (las_path, out) if p is not None),
+        )
     return found
 
 

@@ -82,17 +82,17 @@ class BatchRow:
     """What one job reports back from its worker: a few numbers, never the point slices."""
 
     name: str
-    status: str                            # ok / failed / nothing-to-correct
-    exit_code: int                         # 0 ok; else the exit code of the error's kind (3: nothing to correct)
-    time_s: float | None                   # wall time of the job on its worker
-    stems: int | None = None               # stems in the corrected cloud
-    landmarks: int | None = None           # stems seen on 2+ passes, last round
-    observations_used: int | None = None   # observations associated in the last round
+    status: str  # ok / failed / nothing-to-correct
+    exit_code: int  # 0 ok; else the exit code of the error's kind (3: nothing to correct)
+    time_s: float | None  # wall time of the job on its worker
+    stems: int | None = None  # stems in the corrected cloud
+    landmarks: int | None = None  # stems seen on 2+ passes, last round
+    observations_used: int | None = None  # observations associated in the last round
     correction_mean_m: float | None = None  # horizontal correction of the trajectory, mean
-    correction_max_m: float | None = None   # ... and max
-    error: str = ""                        # one-line message when not ok
+    correction_max_m: float | None = None  # ... and max
+    error: str = ""  # one-line message when not ok
     out_dir: str = ""
-    trajectory_sha256: str = ""            # fingerprint of the corrected trajectory (time, xyz, quat float64)
+    trajectory_sha256: str = ""  # fingerprint of the corrected trajectory (time, xyz, quat float64)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -108,12 +108,14 @@ class BatchSummary:
 
     rows: tuple[BatchRow, ...]
     wall_time_s: float
-    scheduler: str            # "a local cluster (N workers x T threads)" or "ADDRESS (N workers)"
+    scheduler: str  # "a local cluster (N workers x T threads)" or "ADDRESS (N workers)"
     out_dir: str
 
     def counts(self) -> dict[str, int]:
-        return {s: sum(r.status == s for r in self.rows)
-                for s in (STATUS_OK, STATUS_FAILED, STATUS_NOTHING, STATUS_INTERRUPTED)}
+        return {
+            s: sum(r.status == s for r in self.rows)
+            for s in (STATUS_OK, STATUS_FAILED, STATUS_NOTHING, STATUS_INTERRUPTED)
+        }
 
     @property
     def exit_code(self) -> int:
@@ -121,19 +123,33 @@ class BatchSummary:
         return EXIT_SOME_FAILED if self.counts()[STATUS_FAILED] else 0
 
     def to_dict(self) -> dict:
-        return {"jobs": [r.to_dict() for r in self.rows], "counts": self.counts(),
-                "wall_time_s": self.wall_time_s, "scheduler": self.scheduler, "out_dir": self.out_dir}
+        return {
+            "jobs": [r.to_dict() for r in self.rows],
+            "counts": self.counts(),
+            "wall_time_s": self.wall_time_s,
+            "scheduler": self.scheduler,
+            "out_dir": self.out_dir,
+        }
 
     def to_text(self) -> str:
         """An aligned table, one line per survey, and a closing count."""
-        header = ("name", "status", "stems", "landmarks", "obs used", "corr mean m", "corr max m", "time s",
-                  "error")
+        header = ("name", "status", "stems", "landmarks", "obs used", "corr mean m", "corr max m", "time s", "error")
         lines = [header]
         for r in self.rows:
             status = r.status if r.status == STATUS_OK else f"{r.status} ({r.exit_code})"
-            lines.append((r.name, status, _cell(r.stems), _cell(r.landmarks), _cell(r.observations_used),
-                          _cell(r.correction_mean_m, 3), _cell(r.correction_max_m, 3), _cell(r.time_s, 1),
-                          r.error))
+            lines.append(
+                (
+                    r.name,
+                    status,
+                    _cell(r.stems),
+                    _cell(r.landmarks),
+                    _cell(r.observations_used),
+                    _cell(r.correction_mean_m, 3),
+                    _cell(r.correction_max_m, 3),
+                    _cell(r.time_s, 1),
+                    r.error,
+                )
+            )
         widths = [max(len(line[i]) for line in lines) for i in range(len(header) - 1)]
         numeric = range(2, 8)
         text = []
@@ -142,8 +158,10 @@ class BatchSummary:
             text.append("  ".join(cells + [line[-1]]).rstrip())
         c = self.counts()
         stopped = f", {c[STATUS_INTERRUPTED]} interrupted" if c[STATUS_INTERRUPTED] else ""
-        text.append(f"{_plural(len(self.rows), 'survey')}: {c[STATUS_OK]} ok, {c[STATUS_FAILED]} failed, "
-                    f"{c[STATUS_NOTHING]} nothing to correct{stopped}; {self.wall_time_s:.1f} s on {self.scheduler}")
+        text.append(
+            f"{_plural(len(self.rows), 'survey')}: {c[STATUS_OK]} ok, {c[STATUS_FAILED]} failed, "
+            f"{c[STATUS_NOTHING]} nothing to correct{stopped}; {self.wall_time_s:.1f} s on {self.scheduler}"
+        )
         return "\n".join(text)
 
 
@@ -200,8 +218,11 @@ def _read_manifest_csv(path: Path) -> tuple[list[BatchJob], list[str]]:
             records = [(i + 1, row) for i, row in enumerate(csv.reader(f))]
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputFormatError(f"cannot read manifest {path}: {exc}") from None
-    records = [(n, [c.strip() for c in row]) for n, row in records
-               if any(c.strip() for c in row) and not row[0].strip().startswith("#")]
+    records = [
+        (n, [c.strip() for c in row])
+        for n, row in records
+        if any(c.strip() for c in row) and not row[0].strip().startswith("#")
+    ]
     if not records:
         raise InputFormatError(f"manifest {path} is empty; expected the header {','.join(MANIFEST_COLUMNS)}")
     header_line, header = records[0]
@@ -213,23 +234,34 @@ def _read_manifest_csv(path: Path) -> tuple[list[BatchJob], list[str]]:
             f"{path.name} line {header_line}: header {','.join(header)} is not "
             f"name,survey,trajectory[,config][,reference][,control]"
             + (f" (unknown: {', '.join(unknown)})" if unknown else "")
-            + (f" (missing: {', '.join(missing)})" if missing else ""))
+            + (f" (missing: {', '.join(missing)})" if missing else "")
+        )
     if len(records) == 1:
         raise InputFormatError(f"manifest {path} lists no survey below its header")
     jobs, where = [], []
     for line, row in records[1:]:
         if len(row) != len(header):
-            raise InputFormatError(f"{path.name} line {line}: {len(row)} fields, the header has {len(header)} "
-                                   f"({','.join(header)})")
+            raise InputFormatError(
+                f"{path.name} line {line}: {len(row)} fields, the header has {len(header)} ({','.join(header)})"
+            )
         cell = dict(zip(header, row))
         label = f"{path.name} line {line} ({cell['name'] or 'no name'})"
         empty = [key for key in REQUIRED_COLUMNS if not cell[key]]
         if empty:
-            raise InputFormatError(f"{label}: empty {', '.join(empty)} field; each row needs "
-                                   f"{', '.join(REQUIRED_COLUMNS)}")
+            raise InputFormatError(
+                f"{label}: empty {', '.join(empty)} field; each row needs {', '.join(REQUIRED_COLUMNS)}"
+            )
         rel = {key: (base / Path(cell[key]).expanduser()).resolve() for key in MANIFEST_COLUMNS[1:] if cell.get(key)}
-        jobs.append(BatchJob(cell["name"], rel["survey"], rel["trajectory"], rel.get("config"), rel.get("reference"),
-                             rel.get("control")))
+        jobs.append(
+            BatchJob(
+                cell["name"],
+                rel["survey"],
+                rel["trajectory"],
+                rel.get("config"),
+                rel.get("reference"),
+                rel.get("control"),
+            )
+        )
         where.append(label)
     return jobs, where
 
@@ -247,30 +279,45 @@ def _read_manifest_folder(path: Path) -> tuple[list[BatchJob], list[str]]:
         surveys = [p for p in files if p.suffix.lower() in SURVEY_SUFFIXES]
         if len(surveys) != 1:
             found = ", ".join(p.name for p in surveys) if surveys else "none"
-            problems.append(f"{label}: holds {len(surveys)} *.las/*.laz files ({found}); each survey folder "
-                            "needs exactly one (or list the surveys in a CSV manifest)")
+            problems.append(
+                f"{label}: holds {len(surveys)} *.las/*.laz files ({found}); each survey folder "
+                "needs exactly one (or list the surveys in a CSV manifest)"
+            )
             continue
         named = [p for p in files if p.name.lower() in TRAJECTORY_NAMES]
-        others = [p for p in files if p.suffix.lower() in TRAJECTORY_SUFFIXES
-                  and p.name.lower() not in (REFERENCE_NAME, CONTROL_NAME)]
+        others = [
+            p
+            for p in files
+            if p.suffix.lower() in TRAJECTORY_SUFFIXES and p.name.lower() not in (REFERENCE_NAME, CONTROL_NAME)
+        ]
         candidates = named if named else others
         if len(candidates) != 1:
             found = ", ".join(p.name for p in candidates) if candidates else "none"
-            problems.append(f"{label}: cannot tell the trajectory ({found}); name it trajectory.csv or "
-                            "trajectory.txt, or list the surveys in a CSV manifest")
+            problems.append(
+                f"{label}: cannot tell the trajectory ({found}); name it trajectory.csv or "
+                "trajectory.txt, or list the surveys in a CSV manifest"
+            )
             continue
         config = folder / CONFIG_NAME
         reference = next((p for p in files if p.name.lower() == REFERENCE_NAME), None)
         control = next((p for p in files if p.name.lower() == CONTROL_NAME), None)
-        jobs.append(BatchJob(folder.name, surveys[0].resolve(), candidates[0].resolve(),
-                             config.resolve() if config.is_file() else None,
-                             reference.resolve() if reference else None, control.resolve() if control else None))
+        jobs.append(
+            BatchJob(
+                folder.name,
+                surveys[0].resolve(),
+                candidates[0].resolve(),
+                config.resolve() if config.is_file() else None,
+                reference.resolve() if reference else None,
+                control.resolve() if control else None,
+            )
+        )
         where.append(label)
     if problems:
         raise InputFormatError(f"manifest folder {path} has {len(problems)} problem(s):\n  " + "\n  ".join(problems))
     if not jobs:
-        raise InputFormatError(f"manifest folder {path} holds no survey subfolder (one *.laz/*.las and its "
-                               "trajectory.csv each)")
+        raise InputFormatError(
+            f"manifest folder {path} holds no survey subfolder (one *.laz/*.las and its trajectory.csv each)"
+        )
     return jobs, where
 
 
@@ -282,15 +329,23 @@ def _check_jobs(jobs: Iterable[BatchJob], where: list[str] | None = None) -> lis
     seen: dict[str, str] = {}
     for job, w in zip(jobs, where):
         if not _SAFE_NAME.fullmatch(job.name) or job.name.lower() in SUMMARY_FILES:
-            problems.append(f"{w}: name {job.name!r} cannot be an output folder; use 1-100 letters, digits, "
-                            "'.', '_' or '-', starting with a letter or digit")
+            problems.append(
+                f"{w}: name {job.name!r} cannot be an output folder; use 1-100 letters, digits, "
+                "'.', '_' or '-', starting with a letter or digit"
+            )
         key = job.name.lower()
         if key in seen:
-            problems.append(f"{w}: name {job.name!r} repeats {seen[key]}; names are output folders and must "
-                            "differ (ignoring case)")
+            problems.append(
+                f"{w}: name {job.name!r} repeats {seen[key]}; names are output folders and must differ (ignoring case)"
+            )
         seen.setdefault(key, w)
-        for label, p in (("survey", job.survey), ("trajectory", job.trajectory), ("config", job.config_path),
-                         ("reference", job.reference), ("control", job.control)):
+        for label, p in (
+            ("survey", job.survey),
+            ("trajectory", job.trajectory),
+            ("config", job.config_path),
+            ("reference", job.reference),
+            ("control", job.control),
+        ):
             if p is not None and not Path(p).is_file():
                 problems.append(f"{w}: {label} {p} not found")
         if Path(job.survey).suffix.lower() not in SURVEY_SUFFIXES:
@@ -302,9 +357,18 @@ def _check_jobs(jobs: Iterable[BatchJob], where: list[str] | None = None) -> lis
 # Running
 
 
-def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | None = None, *,
-              scheduler: str | None = None, workers: int | None = None, threads_per_worker: int = 1,
-              overwrite: bool = False, resume: bool = False, progress: BatchProgress | None = None) -> BatchSummary:
+def run_batch(
+    jobs: Iterable[BatchJob],
+    out_dir: str | Path,
+    config: Config | None = None,
+    *,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    threads_per_worker: int = 1,
+    overwrite: bool = False,
+    resume: bool = False,
+    progress: BatchProgress | None = None,
+) -> BatchSummary:
     """Correct every job on a Dask cluster; write ``out_dir/NAME/`` per job and the batch summary.
 
     Parameters
@@ -340,8 +404,9 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
     The local cluster spawns worker processes, which import the caller's main module again: a script
     that calls this must do so under ``if __name__ == "__main__":``.
     """
-    jobs = tuple(dataclasses.replace(j, survey=Path(j.survey).resolve(), trajectory=Path(j.trajectory).resolve())
-                 for j in jobs)
+    jobs = tuple(
+        dataclasses.replace(j, survey=Path(j.survey).resolve(), trajectory=Path(j.trajectory).resolve()) for j in jobs
+    )
     if not jobs:
         raise InputFormatError("the batch holds no job")
     problems = _check_jobs(jobs)
@@ -357,8 +422,9 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
 
     def finished(row: BatchRow) -> None:
         rows[row.name] = row
-        logger.info("%s: %s in %s s%s", row.name, row.status, _cell(row.time_s, 1),
-                    f" ({row.error})" if row.error else "")
+        logger.info(
+            "%s: %s in %s s%s", row.name, row.status, _cell(row.time_s, 1), f" ({row.error})" if row.error else ""
+        )
         if progress is not None:
             progress(row, len(rows), total)
 
@@ -376,17 +442,28 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
     # 2. The cluster: an existing scheduler, or a local one for this batch (none when every job is done).
     interrupted, where = False, "no cluster (every survey had finished)"
     if job_cfg:
-        interrupted, where = _run_on_cluster(jobs, job_cfg, out, overwrite or resume, scheduler, workers,
-                                             threads_per_worker, finished)
+        interrupted, where = _run_on_cluster(
+            jobs, job_cfg, out, overwrite or resume, scheduler, workers, threads_per_worker, finished
+        )
     if interrupted:
         # What finished stays (each folder is whole), also a job that ended while the cluster closed; the
         # summary says which, and --resume goes on from there.
         late = _finished_earlier(out, tuple(j for j in jobs if j.name not in rows))
         for job in jobs:
-            rows.setdefault(job.name, late.get(job.name) or BatchRow(
-                job.name, STATUS_INTERRUPTED, 130, None, error="the batch was interrupted before this survey finished"))
-        _write_summary_quietly(BatchSummary(tuple(rows[j.name] for j in jobs), time.perf_counter() - t0, where,
-                                            str(out)), out)
+            rows.setdefault(
+                job.name,
+                late.get(job.name)
+                or BatchRow(
+                    job.name,
+                    STATUS_INTERRUPTED,
+                    130,
+                    None,
+                    error="the batch was interrupted before this survey finished",
+                ),
+            )
+        _write_summary_quietly(
+            BatchSummary(tuple(rows[j.name] for j in jobs), time.perf_counter() - t0, where, str(out)), out
+        )
         raise KeyboardInterrupt
     summary = BatchSummary(tuple(rows[j.name] for j in jobs), time.perf_counter() - t0, where, str(out))
     # 5. The summary, each file complete or absent.
@@ -395,9 +472,16 @@ def run_batch(jobs: Iterable[BatchJob], out_dir: str | Path, config: Config | No
     return summary
 
 
-def _run_on_cluster(jobs: tuple[BatchJob, ...], job_cfg: dict[str, Config], out: Path, overwrite: bool,
-                    scheduler: str | None, workers: int | None, threads_per_worker: int,
-                    finished: Callable[[BatchRow], None]) -> tuple[bool, str]:
+def _run_on_cluster(
+    jobs: tuple[BatchJob, ...],
+    job_cfg: dict[str, Config],
+    out: Path,
+    overwrite: bool,
+    scheduler: str | None,
+    workers: int | None,
+    threads_per_worker: int,
+    finished: Callable[[BatchRow], None],
+) -> tuple[bool, str]:
     """Steps 3-4 of :func:`run_batch`: every job with a config as a task, rows as they finish.
     Returns (interrupted, where the jobs ran)."""
     from distributed import as_completed
@@ -411,8 +495,15 @@ def _run_on_cluster(jobs: tuple[BatchJob, ...], job_cfg: dict[str, Config], out:
             # 3. One task per job; a unique key, as a shared scheduler may hold another batch's job of that name.
             for job in jobs:
                 if job.name in job_cfg:
-                    fut = client.submit(run_job, job, str(out), job_cfg[job.name], overwrite,
-                                        key=f"forestslam-{job.name}-{uuid.uuid4().hex[:8]}", pure=False)
+                    fut = client.submit(
+                        run_job,
+                        job,
+                        str(out),
+                        job_cfg[job.name],
+                        overwrite,
+                        key=f"forestslam-{job.name}-{uuid.uuid4().hex[:8]}",
+                        pure=False,
+                    )
                     job_of[fut.key] = job
                     futures.append(fut)
             # 4. Rows as jobs finish. run_job turns every error into a row, so a task that raises here lost
@@ -470,13 +561,29 @@ def run_job(job: BatchJob, out_dir: str, config: Config, overwrite: bool = False
     t0 = time.perf_counter()
     sub = Path(out_dir) / job.name
     try:
-        result = correct(job.survey, job.trajectory, sub, config, control_path=job.control, reference=job.reference,
-                         overwrite=overwrite)
+        result = correct(
+            job.survey,
+            job.trajectory,
+            sub,
+            config,
+            control_path=job.control,
+            reference=job.reference,
+            overwrite=overwrite,
+        )
         s = result.summary()
-        row = BatchRow(job.name, STATUS_OK, 0, time.perf_counter() - t0, stems=s.stems,
-                       landmarks=s.landmarks, observations_used=s.observations_used,
-                       correction_mean_m=s.correction_mean_m, correction_max_m=s.correction_max_m, out_dir=str(sub),
-                       trajectory_sha256=trajectory_digest(result.corrected_trajectory))
+        row = BatchRow(
+            job.name,
+            STATUS_OK,
+            0,
+            time.perf_counter() - t0,
+            stems=s.stems,
+            landmarks=s.landmarks,
+            observations_used=s.observations_used,
+            correction_mean_m=s.correction_mean_m,
+            correction_max_m=s.correction_max_m,
+            out_dir=str(sub),
+            trajectory_sha256=trajectory_digest(result.corrected_trajectory),
+        )
         write_json(sub / COMPLETE_MARKER, row.to_dict())  # the folder is whole: mark it finished for --resume
         return row
     except Exception as exc:  # noqa: BLE001 - one survey's failure, of any kind, must not stop the batch
@@ -499,7 +606,7 @@ def _failure_row(job: BatchJob, out: Path, exc: BaseException, time_s: float | N
         message, code = f"{type(exc).__name__}: {exc}", 1
     message = prefix + " ".join(message.split())
     if len(message) > _MESSAGE_CHARS:
-        message = message[:_MESSAGE_CHARS - 3] + "..."
+        message = message[: _MESSAGE_CHARS - 3] + "..."
     status = STATUS_NOTHING if isinstance(exc, NothingToCorrectError) else STATUS_FAILED
     return BatchRow(job.name, status, code, time_s, error=message, out_dir=str(out / job.name))
 
@@ -520,12 +627,15 @@ def _check_out_dir(out: Path, jobs: tuple[BatchJob, ...], overwrite: bool, skip:
             busy.append(job.name + "/")
         for p in (job.survey, job.trajectory):
             if p.parent == sub.resolve():
-                raise OutputError(f"output folder {sub} holds the input {p.name} of job {job.name!r}; "
-                                  "choose another output folder")
+                raise OutputError(
+                    f"output folder {sub} holds the input {p.name} of job {job.name!r}; choose another output folder"
+                )
     if busy and not overwrite:
         shown = ", ".join(busy[:5]) + (f" and {len(busy) - 5} more" if len(busy) > 5 else "")
-        raise OutputError(f"{out} already holds results ({shown}); pass --resume to go on where an earlier run "
-                          "stopped, --overwrite (overwrite=True) to replace them, or choose another output folder")
+        raise OutputError(
+            f"{out} already holds results ({shown}); pass --resume to go on where an earlier run "
+            "stopped, --overwrite (overwrite=True) to replace them, or choose another output folder"
+        )
 
 
 @contextlib.contextmanager
@@ -556,9 +666,11 @@ def _connect(scheduler: str | None, workers: int | None, threads_per_worker: int
         try:
             client = Client(scheduler, timeout="10s")
         except (OSError, TimeoutError, ValueError) as exc:  # ValueError: a malformed address
-            raise ClusterError(f"cannot reach the Dask scheduler at {scheduler}: {exc}; start one with "
-                               "'dask scheduler' and 'dask worker ADDRESS', or omit the address for a local "
-                               "cluster") from None
+            raise ClusterError(
+                f"cannot reach the Dask scheduler at {scheduler}: {exc}; start one with "
+                "'dask scheduler' and 'dask worker ADDRESS', or omit the address for a local "
+                "cluster"
+            ) from None
         n = len(client.scheduler_info().get("workers", {}))
         if n == 0:
             logger.warning("the scheduler at %s has no workers yet: jobs wait until one connects", scheduler)
@@ -583,13 +695,17 @@ def _connect(scheduler: str | None, workers: int | None, threads_per_worker: int
         with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in threads_env.items()}):
             # Workers' Dask logs only with --verbose: a job's own errors come back in its row, and a stopped
             # batch would otherwise print every worker's complaint about its closed connections.
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=threads_per_worker, processes=True,
-                                   dashboard_address=None,
-                                   silence_logs=(logging.WARNING if logger.isEnabledFor(logging.DEBUG)
-                                                 else logging.CRITICAL))
+            cluster = LocalCluster(
+                n_workers=n_workers,
+                threads_per_worker=threads_per_worker,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=(logging.WARNING if logger.isEnabledFor(logging.DEBUG) else logging.CRITICAL),
+            )
     except Exception as exc:  # noqa: BLE001 - ports, forks, limits: all mean "no cluster"
-        raise ClusterError(f"cannot start a local Dask cluster of {n_workers} workers: "
-                           f"{type(exc).__name__}: {exc}") from None
+        raise ClusterError(
+            f"cannot start a local Dask cluster of {n_workers} workers: {type(exc).__name__}: {exc}"
+        ) from None
     finally:
         if sigint is not None:
             signal.signal(signal.SIGINT, sigint)
@@ -618,7 +734,8 @@ def write_batch_summary(summary: BatchSummary, out_dir: str | Path) -> None:
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(columns)
     for r in summary.rows:
-        writer.writerow(["" if v is None else (f"{v:.6f}" if isinstance(v, float) else v)
-                         for v in (getattr(r, c) for c in columns)])
+        writer.writerow(
+            ["" if v is None else (f"{v:.6f}" if isinstance(v, float) else v) for v in (getattr(r, c) for c in columns)]
+        )
     write_text(out / SUMMARY_FILES[0], buf.getvalue())
     write_json(out / SUMMARY_FILES[1], summary.to_dict())

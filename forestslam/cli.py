@@ -22,32 +22,41 @@ from .io.output_folder import check_output_target, whole_or_absent
 app = typer.Typer(
     name="forestslam",
     help="Correct forest MLS trajectories with stems as Graph-SLAM landmarks.\n\n"
-         "Examples:\n\n"
-         "  forestslam simulate out/sparse --scene sparse_pine --seed 1\n\n"
-         "  forestslam correct out/sparse/survey.laz --trajectory out/sparse/trajectory.csv --out out/sparse/fixed\n\n"
-         "  forestslam report out/sparse/fixed --reference out/sparse/reference_stems.csv",
+    "Examples:\n\n"
+    "  forestslam simulate out/sparse --scene sparse_pine --seed 1\n\n"
+    "  forestslam correct out/sparse/survey.laz --trajectory out/sparse/trajectory.csv --out out/sparse/fixed\n\n"
+    "  forestslam report out/sparse/fixed --reference out/sparse/reference_stems.csv",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-EXIT_CODES = ("Exit codes: 0 success; 1 internal error (a bug: run again with --verbose and report it); 2 bad "
-              "input, configuration or output location; 3 nothing to correct (no stem seen on two passes); 4 some "
-              "surveys of a batch failed; 130 interrupted (Ctrl-C); 143 terminated (SIGTERM).")
+EXIT_CODES = (
+    "Exit codes: 0 success; 1 internal error (a bug: run again with --verbose and report it); 2 bad "
+    "input, configuration or output location; 3 nothing to correct (no stem seen on two passes); 4 some "
+    "surveys of a batch failed; 130 interrupted (Ctrl-C); 143 terminated (SIGTERM)."
+)
 _state: dict = {"verbose": False, "terminated": False, "interrupted": False, "finished": None}
 
 
 @app.callback()
 def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log details; show tracebacks of errors.")):
     _state["verbose"] = verbose
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
 
 
 def _progress_bar(desc: str, total: float, unit: str):
     from tqdm import tqdm
 
-    return tqdm(total=round(total, 1), desc=desc, unit=unit, disable=None, leave=False,
-                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}]")
+    return tqdm(
+        total=round(total, 1),
+        desc=desc,
+        unit=unit,
+        disable=None,
+        leave=False,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}]",
+    )
 
 
 class StagedProgress:
@@ -74,8 +83,10 @@ def simulate(
     outdir: Path = typer.Argument(..., help="Folder to write the survey into."),
     scene: str = typer.Option("sparse_pine", help="Scene name from configs/scenes/ or a scene TOML path."),
     scanner: Optional[str] = typer.Option(
-        None, help="Scanner preset from configs/scanners/ (profiler, tilted_profiler, backpack_spinning) or a "
-                   "preset TOML path; default: the scene's own scanner. Recorded in scene.json (scanner.preset)."),
+        None,
+        help="Scanner preset from configs/scanners/ (profiler, tilted_profiler, backpack_spinning) or a "
+        "preset TOML path; default: the scene's own scanner. Recorded in scene.json (scanner.preset).",
+    ),
     seed: int = typer.Option(1, help="Random seed; the same scene and seed give the same survey."),
     duration: Optional[float] = typer.Option(None, help="Survey length in seconds (the plot grows to fit)."),
     overwrite: bool = typer.Option(False, help="Replace a non-empty output folder as a whole."),
@@ -111,13 +122,17 @@ def simulate(
         save_survey(staging, survey)
     _state["finished"] = f"{outdir} had been written completely before it"
     s = survey.summary
-    typer.echo(f"{scene_cfg.name} (seed {seed}, scanner {scene_cfg.scanner.preset or 'of the scene'}): "
-               f"{s['points']:,} points, {s['duration_s']:.0f} s, {s['poses']:,} poses, {s['stems']} stems "
-               f"({s['stems_dbh_ge_10cm']} with DBH >= 10 cm)")
-    typer.echo(f"  horizontal GNSS-IMU error: mean {s['horizontal_error_m']['mean']:.3f} m, "
-               f"max {s['horizontal_error_m']['max']:.3f} m; median double-stem offset "
-               f"{s['median_double_stem_offset_m'] if s['median_double_stem_offset_m'] is not None else 'n/a'} m "
-               f"over {s['trees_seen_on_2plus_passes']} trees seen on 2+ passes")
+    typer.echo(
+        f"{scene_cfg.name} (seed {seed}, scanner {scene_cfg.scanner.preset or 'of the scene'}): "
+        f"{s['points']:,} points, {s['duration_s']:.0f} s, {s['poses']:,} poses, {s['stems']} stems "
+        f"({s['stems_dbh_ge_10cm']} with DBH >= 10 cm)"
+    )
+    typer.echo(
+        f"  horizontal GNSS-IMU error: mean {s['horizontal_error_m']['mean']:.3f} m, "
+        f"max {s['horizontal_error_m']['max']:.3f} m; median double-stem offset "
+        f"{s['median_double_stem_offset_m'] if s['median_double_stem_offset_m'] is not None else 'n/a'} m "
+        f"over {s['trees_seen_on_2plus_passes']} trees seen on 2+ passes"
+    )
     typer.echo(f"  generated in {s['generation_time_s']:.1f} s -> {outdir}")
 
 
@@ -133,8 +148,12 @@ def scenes():
 @app.command(epilog=EXIT_CODES)
 def summary(
     survey: Path = typer.Argument(..., help="LAS/LAZ survey file."),
-    trajectory: Optional[Path] = typer.Option(None, "--trajectory", "-t", help="Trajectory CSV or TUM file; "
-                                              "without it the cloud alone is described and checked."),
+    trajectory: Optional[Path] = typer.Option(
+        None,
+        "--trajectory",
+        "-t",
+        help="Trajectory CSV or TUM file; without it the cloud alone is described and checked.",
+    ),
     out: Optional[Path] = typer.Option(None, help="Folder for summary.json (created)."),
     config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
     overwrite: bool = typer.Option(False, help="Replace an existing summary.json."),
@@ -202,15 +221,19 @@ def stems(
         typer.echo(f"  note: {cloud.name} names no EPSG code; {geojson.name} carries no CRS")
     if len(found):
         d_cm = 100 * found.dbh_m
-        typer.echo(f"{cloud.name}: {len(found)} stems, DBH {d_cm.min():.1f}-{d_cm.max():.1f} cm "
-                   f"(median {np.median(d_cm):.1f} cm), median arc {100 * np.median(found.arc_fraction):.0f} %")
+        typer.echo(
+            f"{cloud.name}: {len(found)} stems, DBH {d_cm.min():.1f}-{d_cm.max():.1f} cm "
+            f"(median {np.median(d_cm):.1f} cm), median arc {100 * np.median(found.arc_fraction):.0f} %"
+        )
         flagged = {name: int(np.count_nonzero(found.quality & bit)) for bit, name in QUALITY_FLAGS.items()}
         notes = ", ".join(f"{n} {name.replace('_', ' ')}" for name, n in flagged.items() if n)
         if notes:
             typer.echo(f"  flags: {notes}")
     else:
-        typer.echo(f"{cloud.name}: no stems found (DBH >= {100 * cfg.stems.min_diameter_m:.0f} cm, "
-                   f"arc >= {100 * cfg.stems.min_arc_fraction:.0f} %)")
+        typer.echo(
+            f"{cloud.name}: no stems found (DBH >= {100 * cfg.stems.min_diameter_m:.0f} cm, "
+            f"arc >= {100 * cfg.stems.min_arc_fraction:.0f} %)"
+        )
     typer.echo(f"  stem table written to {out}" + (f", GeoJSON to {geojson}" if geojson else ""))
 
 
@@ -221,14 +244,25 @@ def correct(
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; must be empty unless --overwrite)."),
     config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
     overwrite: bool = typer.Option(False, help="Replace a non-empty output folder as a whole."),
-    reference: Optional[Path] = typer.Option(None, "--reference", help="Reference stems (CSV id,x,y,dbh[,z]) to "
-                                             "measure the stem map against; adds report.html and the accuracy "
-                                             "section of report.json."),
-    truth_trajectory: Optional[Path] = typer.Option(None, "--truth-trajectory", help="True trajectory (same format "
-                                                    "and time base as --trajectory) to measure trajectory errors."),
-    control: Optional[Path] = typer.Option(None, "--control", help="Control stems surveyed independently (CSV "
-                                           "id,x,y,dbh[,z][,sigma_xy], world metres at 1.3 m, the cloud's CRS): "
-                                           "tied to the corrected stems, they hold the stand's absolute position."),
+    reference: Optional[Path] = typer.Option(
+        None,
+        "--reference",
+        help="Reference stems (CSV id,x,y,dbh[,z]) to "
+        "measure the stem map against; adds report.html and the accuracy "
+        "section of report.json.",
+    ),
+    truth_trajectory: Optional[Path] = typer.Option(
+        None,
+        "--truth-trajectory",
+        help="True trajectory (same format and time base as --trajectory) to measure trajectory errors.",
+    ),
+    control: Optional[Path] = typer.Option(
+        None,
+        "--control",
+        help="Control stems surveyed independently (CSV "
+        "id,x,y,dbh[,z][,sigma_xy], world metres at 1.3 m, the cloud's CRS): "
+        "tied to the corrected stems, they hold the stand's absolute position.",
+    ),
 ):
     """Correct the trajectory with the stems as landmarks and reproject the cloud.
 
@@ -249,11 +283,26 @@ def correct(
     from .config import load_config
 
     cfg = load_config(config)
-    progress = StagedProgress({"ground": "ground (pass 1/3)", "slices": "slices (pass 2/3)",
-                               "optimize": "pose graph (rounds)", "reproject": "reproject (pass 3/3)"})
+    progress = StagedProgress(
+        {
+            "ground": "ground (pass 1/3)",
+            "slices": "slices (pass 2/3)",
+            "optimize": "pose graph (rounds)",
+            "reproject": "reproject (pass 3/3)",
+        }
+    )
     try:
-        result = api.correct(survey, trajectory, out, cfg, progress=progress, control_path=control, reference=reference,
-                             truth_trajectory=truth_trajectory, overwrite=overwrite)
+        result = api.correct(
+            survey,
+            trajectory,
+            out,
+            cfg,
+            progress=progress,
+            control_path=control,
+            reference=reference,
+            truth_trajectory=truth_trajectory,
+            overwrite=overwrite,
+        )
     finally:
         progress.close()
     _state["finished"] = f"{out} had been written completely before it"
@@ -271,26 +320,37 @@ def _metres(text: str, option: str) -> tuple[float, ...]:
     try:
         return tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise ConfigError(f"{option} takes comma-separated diameters in metres, e.g. 0.1,0.2,0.3,0.4; "
-                          f"got {text!r}") from None
+        raise ConfigError(
+            f"{option} takes comma-separated diameters in metres, e.g. 0.1,0.2,0.3,0.4; got {text!r}"
+        ) from None
 
 
 @app.command(epilog=EXIT_CODES)
 def report(
     folder: Path = typer.Argument(..., help="Output folder of `forestslam correct`."),
-    reference: Optional[Path] = typer.Option(None, "--reference", help="Reference stems (CSV id,x,y,dbh[,z], world "
-                                             "metres, DBH in metres)."),
-    truth_trajectory: Optional[Path] = typer.Option(None, "--truth-trajectory", help="True trajectory (same format "
-                                                    "and time base as the input trajectory)."),
-    trajectory: Optional[Path] = typer.Option(None, "--trajectory", "-t", help="Input trajectory (default: the "
-                                              "path FOLDER/report.json records)."),
+    reference: Optional[Path] = typer.Option(
+        None, "--reference", help="Reference stems (CSV id,x,y,dbh[,z], world metres, DBH in metres)."
+    ),
+    truth_trajectory: Optional[Path] = typer.Option(
+        None, "--truth-trajectory", help="True trajectory (same format and time base as the input trajectory)."
+    ),
+    trajectory: Optional[Path] = typer.Option(
+        None, "--trajectory", "-t", help="Input trajectory (default: the path FOLDER/report.json records)."
+    ),
     gate_m: float = typer.Option(0.5, "--gate-m", help="Largest distance of a detected–reference stem pair (m)."),
-    detection_limit_m: float = typer.Option(0.10, "--detection-limit-m", help="Reference stems thinner than this "
-                                            "DBH (m) are left out of completeness."),
-    dbh_classes_m: str = typer.Option("0.1,0.2,0.3,0.4", "--dbh-classes-m", help="Lower edges of the DBH classes "
-                                      "(m), comma-separated; the last class is open."),
-    arrow_scale: Optional[float] = typer.Option(None, "--arrow-scale", help="Exaggeration of the stem-map arrows "
-                                                "(default: chosen from the errors and the stem spacing)."),
+    detection_limit_m: float = typer.Option(
+        0.10, "--detection-limit-m", help="Reference stems thinner than this DBH (m) are left out of completeness."
+    ),
+    dbh_classes_m: str = typer.Option(
+        "0.1,0.2,0.3,0.4",
+        "--dbh-classes-m",
+        help="Lower edges of the DBH classes (m), comma-separated; the last class is open.",
+    ),
+    arrow_scale: Optional[float] = typer.Option(
+        None,
+        "--arrow-scale",
+        help="Exaggeration of the stem-map arrows (default: chosen from the errors and the stem spacing).",
+    ),
 ):
     """Build the accuracy report of a correction from its output folder.
 
@@ -305,10 +365,15 @@ def report(
     """
     from .report import ReportParams, accuracy_report
 
-    params = ReportParams(gate_m=gate_m, detection_limit_m=detection_limit_m,
-                          dbh_class_edges_m=_metres(dbh_classes_m, "--dbh-classes-m"), arrow_scale=arrow_scale)
-    result = accuracy_report(folder, reference=reference, truth_trajectory=truth_trajectory, trajectory=trajectory,
-                             params=params)
+    params = ReportParams(
+        gate_m=gate_m,
+        detection_limit_m=detection_limit_m,
+        dbh_class_edges_m=_metres(dbh_classes_m, "--dbh-classes-m"),
+        arrow_scale=arrow_scale,
+    )
+    result = accuracy_report(
+        folder, reference=reference, truth_trajectory=truth_trajectory, trajectory=trajectory, params=params
+    )
     typer.echo(f"{folder}: accuracy report rebuilt")
     for line in result.summary_lines():
         typer.echo(line)
@@ -316,20 +381,35 @@ def report(
 
 @app.command(epilog=EXIT_CODES)
 def batch(
-    manifest: Path = typer.Argument(..., help="CSV manifest (header "
-                                              "name,survey,trajectory[,config][,reference][,control]; "
-                                              "paths relative to it) or a folder of survey folders."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder: one subfolder per survey, plus "
-                                                      "batch_summary.csv and batch_summary.json."),
-    config: Optional[Path] = typer.Option(None, help="Config TOML for every survey (a manifest's config column "
-                                                     "replaces it for its row; default: built-in defaults)."),
-    scheduler: Optional[str] = typer.Option(None, help="Address of a running Dask scheduler, e.g. "
-                                                       "tcp://10.0.0.5:8786 (default: a local cluster)."),
-    workers: Optional[int] = typer.Option(None, min=1, help="Worker processes of the local cluster (default 1: one "
-                                                            "survey at a time, with all the cores)."),
+    manifest: Path = typer.Argument(
+        ...,
+        help="CSV manifest (header "
+        "name,survey,trajectory[,config][,reference][,control]; "
+        "paths relative to it) or a folder of survey folders.",
+    ),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        "-o",
+        help="Output folder: one subfolder per survey, plus batch_summary.csv and batch_summary.json.",
+    ),
+    config: Optional[Path] = typer.Option(
+        None,
+        help="Config TOML for every survey (a manifest's config column "
+        "replaces it for its row; default: built-in defaults).",
+    ),
+    scheduler: Optional[str] = typer.Option(
+        None, help="Address of a running Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a local cluster)."
+    ),
+    workers: Optional[int] = typer.Option(
+        None, min=1, help="Worker processes of the local cluster (default 1: one survey at a time, with all the cores)."
+    ),
     overwrite: bool = typer.Option(False, help="Replace the results of an earlier batch in --out."),
-    resume: bool = typer.Option(False, help="Go on where an earlier run of this batch stopped: surveys it finished "
-                                            "(OUT/NAME/batch_row.json) are skipped and reported again."),
+    resume: bool = typer.Option(
+        False,
+        help="Go on where an earlier run of this batch stopped: surveys it finished "
+        "(OUT/NAME/batch_row.json) are skipped and reported again.",
+    ),
 ):
     """Correct many surveys as tasks on Dask; a failing survey does not stop the others.
 
@@ -357,19 +437,24 @@ def batch(
         typer.echo(f"  [{done}/{total}] {row.name}: {row.status}{took}")
 
     try:
-        summary = run_batch(jobs, out, cfg, scheduler=scheduler, workers=workers, overwrite=overwrite, resume=resume,
-                            progress=progress)
+        summary = run_batch(
+            jobs, out, cfg, scheduler=scheduler, workers=workers, overwrite=overwrite, resume=resume, progress=progress
+        )
     except KeyboardInterrupt:
         if (out / "batch_summary.csv").is_file():
-            _state["finished"] = (f"the surveys listed 'ok' in {out / 'batch_summary.csv'} are complete, the others "
-                                  "left no folder; run again with --resume to correct the rest")
+            _state["finished"] = (
+                f"the surveys listed 'ok' in {out / 'batch_summary.csv'} are complete, the others "
+                "left no folder; run again with --resume to correct the rest"
+            )
         raise
     typer.echo(summary.to_text())
     typer.echo(f"summary written to {out / 'batch_summary.csv'} and {out / 'batch_summary.json'}")
     failed = [r.name for r in summary.rows if r.status == "failed"]
     if failed:
-        raise BatchFailedError(f"{len(failed)} of {len(summary.rows)} surveys failed ({', '.join(failed)}); "
-                               f"their messages are in the table above and in {out / 'batch_summary.csv'}")
+        raise BatchFailedError(
+            f"{len(failed)} of {len(summary.rows)} surveys failed ({', '.join(failed)}); "
+            f"their messages are in the table above and in {out / 'batch_summary.csv'}"
+        )
 
 
 _INTERRUPTED = "no output was finished; partial files were removed"
@@ -447,8 +532,11 @@ def _run(argv: list[str] | None) -> int:
             return 2
         if _state["verbose"]:
             raise
-        typer.echo(f"internal error: {type(exc).__name__}: {exc}\n"
-                   "This is a bug in forestslam; run again with --verbose and report the traceback.", err=True)
+        typer.echo(
+            f"internal error: {type(exc).__name__}: {exc}\n"
+            "This is a bug in forestslam; run again with --verbose and report the traceback.",
+            err=True,
+        )
         return 1
 
 

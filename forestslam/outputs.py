@@ -15,8 +15,16 @@ from .io.stems_table import write_stem_table
 from .io.trajectory import write_trajectory
 from .reproject import reproject_cloud
 
-OUTPUT_FILES = ("corrected.laz", "trajectory_corrected.csv", "trajectory_corrected.tum", "stems.csv", "stems_input.csv",
-                "report_data.npz", "report.json", "config.toml")
+OUTPUT_FILES = (
+    "corrected.laz",
+    "trajectory_corrected.csv",
+    "trajectory_corrected.tum",
+    "stems.csv",
+    "stems_input.csv",
+    "report_data.npz",
+    "report.json",
+    "config.toml",
+)
 
 
 def _inputs_record(survey_path: Path, trajectory_path: Path) -> dict:
@@ -25,26 +33,37 @@ def _inputs_record(survey_path: Path, trajectory_path: Path) -> dict:
     from .io.las_header import read_las_info
 
     info = read_las_info(survey_path)
-    return {"survey": str(survey_path), "trajectory": str(trajectory_path),
-            "survey_absolute": str(Path(survey_path).resolve()),
-            "trajectory_absolute": str(Path(trajectory_path).resolve()),
-            "survey_extent_m": {"min": info.mins, "max": info.maxs}, "epsg": epsg_from_wkt(info.crs_wkt)}
+    return {
+        "survey": str(survey_path),
+        "trajectory": str(trajectory_path),
+        "survey_absolute": str(Path(survey_path).resolve()),
+        "trajectory_absolute": str(Path(trajectory_path).resolve()),
+        "survey_extent_m": {"min": info.mins, "max": info.maxs},
+        "epsg": epsg_from_wkt(info.crs_wkt),
+    }
 
 
-def write_corrected_cloud(survey_path: str | Path, out_dir: Path, source: Trajectory, target: Trajectory,
-                          chunk_points: int, progress: Callable[[str, float, float], None] | None = None,
-                          total_points: int = 0) -> dict:
+def write_corrected_cloud(
+    survey_path: str | Path,
+    out_dir: Path,
+    source: Trajectory,
+    target: Trajectory,
+    chunk_points: int,
+    progress: Callable[[str, float, float], None] | None = None,
+    total_points: int = 0,
+) -> dict:
     """``corrected.laz``: the survey streamed through p' = T'(t)·T(t)⁻¹·p; returns the reprojection record."""
+
     def on_chunk(done: int) -> None:
         if progress is not None:
             progress("reproject", done, total_points)
 
-    return reproject_cloud(survey_path, out_dir / "corrected.laz", source, target, chunk_points=chunk_points,
-                           progress=on_chunk)
+    return reproject_cloud(
+        survey_path, out_dir / "corrected.laz", source, target, chunk_points=chunk_points, progress=on_chunk
+    )
 
 
-def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path,
-                             double_stems):
+def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path, double_stems):
     """Every output of :func:`forestslam.pipeline.correct` but the cloud (:func:`write_corrected_cloud`,
     recorded in ``result.reprojection``); the report goes last. ``double_stems`` is the
     :class:`~forestslam.frontend.passes.ReportData` measured on the refitted stems.

@@ -47,20 +47,20 @@ class CorrectionSummary:
 
     points: int
     observations: int
-    landmarks: int             # stems seen on 2+ passes, last round
+    landmarks: int  # stems seen on 2+ passes, last round
     observations_used: int
     ambiguous: int
     rounds: int
     poses: int
     factors: int
-    initial_error: float       # first round's graph error before, last round's after
+    initial_error: float  # first round's graph error before, last round's after
     final_error: float
     constrained_fraction: float
-    verdict: tuple[str, ...]   # plain-words lines (the first, the constrained share, is in the figures above)
-    control: str | None        # the control stems' line, when given
-    correction_mean_m: float   # horizontal
+    verdict: tuple[str, ...]  # plain-words lines (the first, the constrained share, is in the figures above)
+    control: str | None  # the control stems' line, when given
+    correction_mean_m: float  # horizontal
     correction_max_m: float
-    stems: int                 # in the corrected cloud
+    stems: int  # in the corrected cloud
     total_s: float
 
     def lines(self, survey_name: str, out: str | Path | None) -> list[str]:
@@ -104,15 +104,24 @@ class CorrectionResult:
         dh = np.hypot(*(self.corrected_trajectory.xyz_m - self.input_trajectory.xyz_m)[:, :2].T)
         obs = self.frontend.observations
         return CorrectionSummary(
-            points=self.frontend.points, observations=0 if obs is None else len(obs),
-            landmarks=int(assoc.get("landmarks", 0)), observations_used=int(assoc.get("used", 0)),
-            ambiguous=int(assoc.get("ambiguous", 0)), rounds=len(be.rounds),
-            poses=int(last.graph["poses"]) if last else 0, factors=int(last.graph["factors"]) if last else 0,
+            points=self.frontend.points,
+            observations=0 if obs is None else len(obs),
+            landmarks=int(assoc.get("landmarks", 0)),
+            observations_used=int(assoc.get("used", 0)),
+            ambiguous=int(assoc.get("ambiguous", 0)),
+            rounds=len(be.rounds),
+            poses=int(last.graph["poses"]) if last else 0,
+            factors=int(last.graph["factors"]) if last else 0,
             initial_error=float(be.rounds[0].graph["initial_error"]) if last else float("nan"),
             final_error=float(last.graph["final_error"]) if last else float("nan"),
-            constrained_fraction=be.constrained_fraction, verdict=tuple(be.verdict.get("summary", [])[1:]),
-            control=(self.control or {}).get("summary"), correction_mean_m=float(dh.mean()),
-            correction_max_m=float(dh.max()), stems=len(self.stems), total_s=float(self.timings_s.get("total", 0.0)))
+            constrained_fraction=be.constrained_fraction,
+            verdict=tuple(be.verdict.get("summary", [])[1:]),
+            control=(self.control or {}).get("summary"),
+            correction_mean_m=float(dh.mean()),
+            correction_max_m=float(dh.max()),
+            stems=len(self.stems),
+            total_s=float(self.timings_s.get("total", 0.0)),
+        )
 
     def report(self) -> dict:
         be, fe = self.backend, self.frontend
@@ -122,12 +131,18 @@ class CorrectionResult:
         dyaw = ((self.corrected_trajectory.rpy_deg[:, 2] - self.input_trajectory.rpy_deg[:, 2] + 180) % 360) - 180
         return {
             "input_checks": self.input_checks,
-            "survey": {"points": fe.points, "dbh_slice_points": fe.dbh_slice_points,
-                       "correction_slice_points": fe.correction_slice_points, "origin_m": fe.origin_m},
+            "survey": {
+                "points": fe.points,
+                "dbh_slice_points": fe.dbh_slice_points,
+                "correction_slice_points": fe.correction_slice_points,
+                "origin_m": fe.origin_m,
+            },
             "stems_detected": len(self.stems),
-            "observations": {"total": 0 if obs is None else len(obs),
-                             **(be.rounds[-1].association if be.rounds else {}),
-                             "per_band": [] if obs is None else obs.per_band(be.landmark_of_observation >= 0)},
+            "observations": {
+                "total": 0 if obs is None else len(obs),
+                **(be.rounds[-1].association if be.rounds else {}),
+                "per_band": [] if obs is None else obs.per_band(be.landmark_of_observation >= 0),
+            },
             "rounds": [dataclasses.asdict(r) for r in be.rounds],
             "motion_model": dataclasses.asdict(be.motion),
             "constrained_fraction": round(be.constrained_fraction, 4),
@@ -145,9 +160,14 @@ class CorrectionResult:
         }
 
 
-def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str | Path | None = None,
-            config: Config | None = None, progress: Progress | None = None,
-            control_path: str | Path | None = None) -> CorrectionResult:
+def correct(
+    survey_path: str | Path,
+    trajectory_path: str | Path,
+    out_dir: str | Path | None = None,
+    config: Config | None = None,
+    progress: Progress | None = None,
+    control_path: str | Path | None = None,
+) -> CorrectionResult:
     """Correct a survey's trajectory with its stems and write the corrected cloud and tables.
 
     Parameters
@@ -172,8 +192,11 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     trajectory = checked.trajectory
     if out_dir is not None:
         _check_room_for_outputs(Path(out_dir), checked.info.path, Path(trajectory_path))
-    control = (read_control_stems(control_path, trajectory.origin_m, checked.info, cfg.control.sigma_m)
-               if control_path is not None else None)
+    control = (
+        read_control_stems(control_path, trajectory.origin_m, checked.info, cfg.control.sigma_m)
+        if control_path is not None
+        else None
+    )
     clock.lap("validate")
     # 1-3. Front-end: DTM, slices, stems, one observation per pass and band over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory, progress=progress)
@@ -186,8 +209,13 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
     # 4-5. Back-end: associate, optimise, re-associate (control stems tied in the last round).
     tie = None
     if control is not None:
-        tie = control_tie(lambda field, xy, reach: refit_stems_near(fe, field, xy, reach, cfg), trajectory,
-                          control.table, control.sigma_m, cfg)
+        tie = control_tie(
+            lambda field, xy, reach: refit_stems_near(fe, field, xy, reach, cfg),
+            trajectory,
+            control.table,
+            control.sigma_m,
+            cfg,
+        )
     be = run_backend(obs, trajectory, cfg, progress, tie=tie)
     clock.lap("backend")
     # 6. The stems of the corrected cloud (its DBH slice moved with the correction, fitted again), while
@@ -200,13 +228,27 @@ def correct(survey_path: str | Path, trajectory_path: str | Path, out_dir: str |
         from .outputs import write_corrected_cloud
 
         with _beside(refit_stems_and_double_stems, fe, trajectory, be.trajectory, cfg) as refit:
-            reprojection = write_corrected_cloud(survey_path, Path(out_dir), trajectory, be.trajectory,
-                                                 cfg.io.chunk_points, progress, fe.points)
+            reprojection = write_corrected_cloud(
+                survey_path, Path(out_dir), trajectory, be.trajectory, cfg.io.chunk_points, progress, fe.points
+            )
             (stems, double_stems), clock.timings["stems_corrected"] = refit()
-    control_part = (control_report(be.control, control.table, control.sigma_m, control.path, stems, cfg)
-                    if control is not None else {})
-    result = CorrectionResult(trajectory, be.trajectory, stems, fe, be, cfg, clock.timings, reprojection=reprojection,
-                              input_checks=checked.to_dict(), control=control_part)
+    control_part = (
+        control_report(be.control, control.table, control.sigma_m, control.path, stems, cfg)
+        if control is not None
+        else {}
+    )
+    result = CorrectionResult(
+        trajectory,
+        be.trajectory,
+        stems,
+        fe,
+        be,
+        cfg,
+        clock.timings,
+        reprojection=reprojection,
+        input_checks=checked.to_dict(),
+        control=control_part,
+    )
     # 7. The tables and the report.
     if out_dir is not None:
         from .outputs import write_correction_outputs
@@ -242,8 +284,9 @@ def _check_room_for_outputs(out_dir: Path, survey: Path, trajectory: Path) -> No
     check_output_folder(out_dir, needed_bytes=needed)
 
 
-def _observations_to_correct(fe: FrontEnd, info, trajectory: Trajectory, trajectory_path: Path
-                             ) -> tuple[FrontEnd, str | None]:
+def _observations_to_correct(
+    fe: FrontEnd, info, trajectory: Trajectory, trajectory_path: Path
+) -> tuple[FrontEnd, str | None]:
     """The front-end with only the observations the trajectory spans (those outside it stay where they
     are, like their points), and a note counting the others; refused when none is left."""
     from .io.timebase import check_time_overlap
@@ -251,18 +294,26 @@ def _observations_to_correct(fe: FrontEnd, info, trajectory: Trajectory, traject
     obs = fe.observations
     if obs is None or len(obs) == 0:
         raise NothingToCorrectError(f"no stem observations were found in {info.path.name}: nothing to correct")
-    check_time_overlap((float(obs.t_start_s.min()), float(obs.t_end_s.max())), trajectory.span_s,
-                       cloud_time_type=info.gps_time_type, cloud_name=info.path.name,
-                       trajectory_name=trajectory_path.name)
+    check_time_overlap(
+        (float(obs.t_start_s.min()), float(obs.t_end_s.max())),
+        trajectory.span_s,
+        cloud_time_type=info.gps_time_type,
+        cloud_name=info.path.name,
+        trajectory_name=trajectory_path.name,
+    )
     t0, t1 = trajectory.span_s
     inside = (obs.t_start_s >= t0) & (obs.t_end_s <= t1)
     if inside.all():
         return fe, None
     if not inside.any():
-        raise NothingToCorrectError(f"none of the {len(obs)} stem observations of {info.path.name} lies within the "
-                                    f"trajectory span {t0:.3f}-{t1:.3f} s: nothing to correct")
-    note = (f"{info.path.name}: {int((~inside).sum())} of {len(obs)} stem observations lie (partly) outside the "
-            f"trajectory span {t0:.3f}-{t1:.3f} s and were left out; the overlapping part is corrected")
+        raise NothingToCorrectError(
+            f"none of the {len(obs)} stem observations of {info.path.name} lies within the "
+            f"trajectory span {t0:.3f}-{t1:.3f} s: nothing to correct"
+        )
+    note = (
+        f"{info.path.name}: {int((~inside).sum())} of {len(obs)} stem observations lie (partly) outside the "
+        f"trajectory span {t0:.3f}-{t1:.3f} s and were left out; the overlapping part is corrected"
+    )
     logger.warning("%s", note)
     return dataclasses.replace(fe, observations=obs.subset(inside)), note
 
@@ -286,8 +337,9 @@ def read_control_stems(path: str | Path, origin_m: F64, info, default_sigma_m: f
     from .io.stems_table import check_stems_in_extent, read_reference_stems, stem_sigmas
 
     table = read_reference_stems(path, origin_m=origin_m)
-    check_stems_in_extent(table, path, info.mins[:2], info.maxs[:2], margin_m=CONTROL_MARGIN_M,
-                          what=f"the extent of {info.path.name}")
+    check_stems_in_extent(
+        table, path, info.mins[:2], info.maxs[:2], margin_m=CONTROL_MARGIN_M, what=f"the extent of {info.path.name}"
+    )
     return ControlStems(table, stem_sigmas(table, path, default_sigma_m), Path(path))
 
 
@@ -328,8 +380,9 @@ def _beside(fn: Callable, *args):
         try:
             kind, payload = receive.recv()
         except EOFError:
-            raise RuntimeError(f"the stem refit process ended without a result "
-                               f"(exit code {process.exitcode})") from None
+            raise RuntimeError(
+                f"the stem refit process ended without a result (exit code {process.exitcode})"
+            ) from None
         process.join()
         if kind == "error":
             raise payload

@@ -21,9 +21,15 @@ def reproject_block(xyz_m: Points3, gps_time_s: Times, correction: CorrectionFie
     return correction.apply(xyz_m, gps_time_s), count_outside(gps_time_s, span_s)
 
 
-def reproject_cloud(src_path: str | Path, dst_path: str | Path, source: Trajectory, target: Trajectory, *,
-                    chunk_points: int = 2_000_000,
-                    progress: Callable[[int], None] | None = None) -> dict[str, int]:
+def reproject_cloud(
+    src_path: str | Path,
+    dst_path: str | Path,
+    source: Trajectory,
+    target: Trajectory,
+    *,
+    chunk_points: int = 2_000_000,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, int]:
     """Stream a LAS/LAZ through :func:`reproject_block`; the output differs from the input only in x, y, z.
 
     Both trajectories must already be in the cloud's time base (read with ``io.time_offset_s``) and
@@ -35,12 +41,13 @@ def reproject_cloud(src_path: str | Path, dst_path: str | Path, source: Trajecto
     def new_xyz(block: PointBlock) -> Points3:
         nonlocal left
         if block.gps_time_s is None:
-            raise InputFormatError(f"{src_path} has no gps_time (its LAS point format stores none): its points "
-                                   "cannot be placed on the trajectory")
+            raise InputFormatError(
+                f"{src_path} has no gps_time (its LAS point format stores none): its points "
+                "cannot be placed on the trajectory"
+            )
         xyz, n_out = reproject_block(block.xyz_m, block.gps_time_s, correction)
         left += n_out
         return xyz
 
-    n = rewrite_xyz(src_path, dst_path, new_xyz, origin_m=source.origin_m, chunk_points=chunk_points,
-                    progress=progress)
+    n = rewrite_xyz(src_path, dst_path, new_xyz, origin_m=source.origin_m, chunk_points=chunk_points, progress=progress)
     return {"points": n, "points_outside_trajectory": left}

@@ -36,9 +36,11 @@ def survey_summary(survey_path: str | Path, trajectory_path: str | Path | None, 
     ]
     if trajectory_path is not None:
         o = out["overlap"]
-        text.append(f"time overlap covers {100 * o['cloud_fraction_covered']:.1f} % of the cloud; "
-                    f"{out['survey']['points_outside_trajectory']:,} points lie outside the trajectory span"
-                    + ("" if scan.exact else " (estimated from windows spread over the file)"))
+        text.append(
+            f"time overlap covers {100 * o['cloud_fraction_covered']:.1f} % of the cloud; "
+            f"{out['survey']['points_outside_trajectory']:,} points lie outside the trajectory span"
+            + ("" if scan.exact else " (estimated from windows spread over the file)")
+        )
     else:
         text.append("no trajectory given: the cloud alone was checked (add --trajectory to check the pair)")
     return {**out, "text": text}

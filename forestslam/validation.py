@@ -43,8 +43,12 @@ logger = logging.getLogger(__name__)
 FAR_SHARE_WARNING = 0.02  # a larger share of the points beyond io.max_point_range_m is worth a warning
 GAP_WARNING_S = 1.0  # trajectory gaps longer than this are worth a warning
 LOW_RATE_WARNING_HZ = 10.0  # slower trajectories cannot follow a walking or driving scanner
-_TIME_LABEL = {"week_seconds": "GPS week seconds", "adjusted_standard": "adjusted standard GPS time",
-               "standard": "standard GPS time", "unknown": "an unrecognised time base"}
+_TIME_LABEL = {
+    "week_seconds": "GPS week seconds",
+    "adjusted_standard": "adjusted standard GPS time",
+    "standard": "standard GPS time",
+    "unknown": "an unrecognised time base",
+}
 
 
 @dataclass(frozen=True)
@@ -59,14 +63,22 @@ class CheckedCloud:
 
     def to_dict(self) -> dict[str, Any]:
         info, scan = self.info, self.scan
-        return {"survey": {
-            "path": str(self.survey_path), "points": info.point_count, "version": info.version,
-            "point_format": info.point_format_id, "gps_time_type": info.gps_time_type,
-            "mins_m": info.mins.tolist(), "maxs_m": info.maxs.tolist(),
-            "time_span_s": list(scan.time_span_s) if scan.time_span_s else None,
-            "times_read": "all" if scan.exact else "sampled", "points_read": scan.points_read,
-            "has_crs": info.crs_wkt is not None},
-            "notes": list(self.notes)}
+        return {
+            "survey": {
+                "path": str(self.survey_path),
+                "points": info.point_count,
+                "version": info.version,
+                "point_format": info.point_format_id,
+                "gps_time_type": info.gps_time_type,
+                "mins_m": info.mins.tolist(),
+                "maxs_m": info.maxs.tolist(),
+                "time_span_s": list(scan.time_span_s) if scan.time_span_s else None,
+                "times_read": "all" if scan.exact else "sampled",
+                "points_read": scan.points_read,
+                "has_crs": info.crs_wkt is not None,
+            },
+            "notes": list(self.notes),
+        }
 
 
 def validate_cloud(survey_path: str | Path, config: Config | None = None) -> CheckedCloud:
@@ -120,24 +132,34 @@ class CheckedInputs:
         info, scan, o = self.info, self.scan, self.overlap
         return {
             "survey": {
-                "path": str(self.survey_path), "points": info.point_count, "version": info.version,
-                "point_format": info.point_format_id, "gps_time_type": info.gps_time_type,
-                "mins_m": info.mins.tolist(), "maxs_m": info.maxs.tolist(),
+                "path": str(self.survey_path),
+                "points": info.point_count,
+                "version": info.version,
+                "point_format": info.point_format_id,
+                "gps_time_type": info.gps_time_type,
+                "mins_m": info.mins.tolist(),
+                "maxs_m": info.maxs.tolist(),
                 "time_span_s": list(scan.time_span_s) if scan.time_span_s else None,
-                "times_read": "all" if scan.exact else "sampled", "points_read": scan.points_read,
+                "times_read": "all" if scan.exact else "sampled",
+                "points_read": scan.points_read,
                 "points_outside_trajectory": self.n_points_outside,
                 "points_outside_exact": self.points_outside_exact,
             },
             "trajectory": {"path": str(self.trajectory_path), **trajectory_summary(self.trajectory)},
-            "overlap": {"overlap_span_s": list(o.overlap_span_s), "overlap_s": o.overlap_s,
-                        "cloud_fraction_covered": o.cloud_fraction_covered,
-                        "cloud_time_type": o.cloud_time_type, "trajectory_time_type": o.trajectory_time_type},
+            "overlap": {
+                "overlap_span_s": list(o.overlap_span_s),
+                "overlap_s": o.overlap_s,
+                "cloud_fraction_covered": o.cloud_fraction_covered,
+                "cloud_time_type": o.cloud_time_type,
+                "trajectory_time_type": o.trajectory_time_type,
+            },
             "notes": list(self.notes),
         }
 
 
-def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
-                    config: Config | None = None) -> CheckedInputs:
+def validate_inputs(
+    survey_path: str | Path, trajectory_path: str | Path, config: Config | None = None
+) -> CheckedInputs:
     """Read and check a survey and its trajectory before any long work; raise on the first problem.
 
     Parameters
@@ -166,8 +188,7 @@ def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
     info = read_las_info(survey_path)
     check_survey_header(info)
     # 2. The trajectory, around the cloud's origin and in its time base.
-    trajectory = read_trajectory(trajectory_path, origin_m=info.default_origin(),
-                                 time_offset_s=cfg.io.time_offset_s)
+    trajectory = read_trajectory(trajectory_path, origin_m=info.default_origin(), time_offset_s=cfg.io.time_offset_s)
     # 3. One look at the points: times finite, their span, points outside the trajectory's span.
     scan = scan_points(survey_path, span_s=trajectory.span_s, chunk_points=cfg.io.chunk_points)
     _check_point_times(scan)
@@ -176,24 +197,34 @@ def validate_inputs(survey_path: str | Path, trajectory_path: str | Path,
     # 4. The two time spans overlap.
     offset = cfg.io.time_offset_s
     shifted = f" (shifted by {offset:+.3f} s, io.time_offset_s)" if offset else ""
-    overlap = check_time_overlap(scan.time_span_s, trajectory.span_s, cloud_time_type=info.gps_time_type,
-                                 cloud_name=survey_path.name, trajectory_name=trajectory_path.name + shifted,
-                                 applied_offset_s=offset)
+    overlap = check_time_overlap(
+        scan.time_span_s,
+        trajectory.span_s,
+        cloud_time_type=info.gps_time_type,
+        cloud_name=survey_path.name,
+        trajectory_name=trajectory_path.name + shifted,
+        applied_offset_s=offset,
+    )
     # 5. The points lie near the trajectory: one coordinate system.
     far_share = _check_same_place(scan, trajectory, survey_path.name, trajectory_path.name, cfg.io.max_point_range_m)
 
-    n_outside = scan.n_outside_span if scan.exact else round(
-        scan.n_outside_span / max(scan.points_read, 1) * info.point_count)
+    n_outside = (
+        scan.n_outside_span if scan.exact else round(scan.n_outside_span / max(scan.points_read, 1) * info.point_count)
+    )
     notes: list[str] = []
     _note_cloud(notes, info, scan, survey_path.name)
     _note_trajectory(notes, trajectory, trajectory_path.name, offset)
     _note_outside(notes, overlap, n_outside, scan.exact, info.point_count, survey_path.name)
     if far_share > FAR_SHARE_WARNING:
-        _warn(notes, f"{survey_path.name}: {100 * far_share:.0f} % of the points looked at lie more than "
-                     f"{cfg.io.max_point_range_m:g} m from the scanner at their times (io.max_point_range_m); "
-                     "outliers, or parts of the cloud georeferenced with another trajectory")
-    return CheckedInputs(info, trajectory, scan, overlap, int(n_outside), scan.exact, tuple(notes),
-                         survey_path, trajectory_path)
+        _warn(
+            notes,
+            f"{survey_path.name}: {100 * far_share:.0f} % of the points looked at lie more than "
+            f"{cfg.io.max_point_range_m:g} m from the scanner at their times (io.max_point_range_m); "
+            "outliers, or parts of the cloud georeferenced with another trajectory",
+        )
+    return CheckedInputs(
+        info, trajectory, scan, overlap, int(n_outside), scan.exact, tuple(notes), survey_path, trajectory_path
+    )
 
 
 # --- checks --------------------------------------------------------------------------------------------
@@ -209,8 +240,9 @@ def _check_point_times(scan: PointScan) -> None:
         )
 
 
-def _check_same_place(scan: PointScan, trajectory: Trajectory, cloud_name: str, trajectory_name: str,
-                      max_range_m: float) -> float:
+def _check_same_place(
+    scan: PointScan, trajectory: Trajectory, cloud_name: str, trajectory_name: str, max_range_m: float
+) -> float:
     """InputFormatError when the points lie a median farther than ``max_range_m`` from the scanner at their
     times (another CRS, an offset, another survey); else the share of the sampled points beyond it."""
     t0, t1 = trajectory.span_s
@@ -240,48 +272,68 @@ def _note_cloud(notes: list[str], info: LasInfo, scan: PointScan, name: str) -> 
     assert scan.time_span_s is not None  # _check_point_times passed
     t0, t1 = scan.time_span_s
     how = "" if scan.exact else f" (from {scan.points_read:,} points in windows spread over the file)"
-    _note(notes, f"{name}: {info.point_count:,} points, LAS {info.version} point format {info.point_format_id}, "
-                 f"times {t0:.3f}–{t1:.3f} s ({t1 - t0:.1f} s){how}")
+    _note(
+        notes,
+        f"{name}: {info.point_count:,} points, LAS {info.version} point format {info.point_format_id}, "
+        f"times {t0:.3f}–{t1:.3f} s ({t1 - t0:.1f} s){how}",
+    )
     values_type = classify_time_values(t0, t1)
     if values_type not in ("unknown", info.gps_time_type):
-        _warn(notes, f"{name}: the header declares {_TIME_LABEL[info.gps_time_type]}, but the times look like "
-                     f"{_TIME_LABEL[values_type]}; the values were trusted")
+        _warn(
+            notes,
+            f"{name}: the header declares {_TIME_LABEL[info.gps_time_type]}, but the times look like "
+            f"{_TIME_LABEL[values_type]}; the values were trusted",
+        )
     stale = scan.stale_bounds(info)
     if stale:
-        _warn(notes, f"{name}: points lie outside the header's {', '.join(stale)} bounds by more than 1 m; the "
-                     f"header is stale (harmless here, but tools that trust it may clip the cloud)")
+        _warn(
+            notes,
+            f"{name}: points lie outside the header's {', '.join(stale)} bounds by more than 1 m; the "
+            f"header is stale (harmless here, but tools that trust it may clip the cloud)",
+        )
 
 
 def _note_trajectory(notes: list[str], trajectory: Trajectory, name: str, time_offset_s: float) -> None:
     s = trajectory_summary(trajectory)
     sigma = "with 1-sigma columns" if trajectory.sigma_xyz_m is not None else "without 1-sigma columns"
-    _note(notes, f"{name}: {s['n_samples']:,} poses at {s['rate_hz']:.1f} Hz over {s['duration_s']:.1f} s, "
-                 f"path {s['path_length_m']:.1f} m, {sigma}")
+    _note(
+        notes,
+        f"{name}: {s['n_samples']:,} poses at {s['rate_hz']:.1f} Hz over {s['duration_s']:.1f} s, "
+        f"path {s['path_length_m']:.1f} m, {sigma}",
+    )
     if time_offset_s:
         _note(notes, f"{name}: times shifted by {time_offset_s:+.3f} s (io.time_offset_s) to meet the cloud's")
     if s["rate_hz"] < LOW_RATE_WARNING_HZ:
-        _warn(notes, f"{name}: sampled at only {s['rate_hz']:.2f} Hz, too slow to follow the scanner's motion "
-                     f"between poses; export it at 50 Hz or more if the processing software allows")
+        _warn(
+            notes,
+            f"{name}: sampled at only {s['rate_hz']:.2f} Hz, too slow to follow the scanner's motion "
+            f"between poses; export it at 50 Hz or more if the processing software allows",
+        )
     gaps = s["gaps"]
     if gaps:
         longest = max(gaps, key=lambda g: g["length_s"])
-        text = (f"{name}: {len(gaps)} gap{'s' if len(gaps) > 1 else ''} longer than 5 sampling intervals, the "
-                f"longest {longest['length_s']:.3f} s from {longest['start_s']:.3f} s; poses across a gap are "
-                f"interpolated in a straight line")
+        text = (
+            f"{name}: {len(gaps)} gap{'s' if len(gaps) > 1 else ''} longer than 5 sampling intervals, the "
+            f"longest {longest['length_s']:.3f} s from {longest['start_s']:.3f} s; poses across a gap are "
+            f"interpolated in a straight line"
+        )
         if longest["length_s"] > GAP_WARNING_S:
             _warn(notes, text)
         else:
             _note(notes, text)
 
 
-def _note_outside(notes: list[str], overlap: TimeOverlap, n_outside: int, exact: bool, n_points: int,
-                  name: str) -> None:
+def _note_outside(
+    notes: list[str], overlap: TimeOverlap, n_outside: int, exact: bool, n_points: int, name: str
+) -> None:
     if n_outside == 0:
         return
     r0, r1 = overlap.trajectory_span_s
     about = "" if exact else "about "
-    text = (f"{name}: {about}{n_outside:,} points ({100 * n_outside / n_points:.1f} %) lie outside the trajectory "
-            f"span {r0:.3f}–{r1:.3f} s and will be left where they are")
+    text = (
+        f"{name}: {about}{n_outside:,} points ({100 * n_outside / n_points:.1f} %) lie outside the trajectory "
+        f"span {r0:.3f}–{r1:.3f} s and will be left where they are"
+    )
     cause = partial_overlap_cause(overlap)
     _warn(notes, f"{text}; {cause}" if cause else text)
 

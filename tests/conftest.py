@@ -32,29 +32,45 @@ SAMPLE_VARIANTS: dict[str, dict] = {
     # End-to-end correction (test_correction): two lanes over 24 x 22 m with the sample's own scanner.
     "small": dict(name="small", plot=dict(size_x_m=24.0, size_y_m=22.0), platform=dict(road_length_m=6.0)),
     # The same plot cut to 8 m deep and driven once (test_correction): no stem is seen on two passes.
-    "small_one_lane": dict(name="small", plot=dict(size_x_m=24.0, size_y_m=8.0),
-                           platform=dict(road_length_m=6.0, lane_count=1)),
+    "small_one_lane": dict(
+        name="small", plot=dict(size_x_m=24.0, size_y_m=8.0), platform=dict(road_length_m=6.0, lane_count=1)
+    ),
     # The simulator's physics (test_simulate): 22 x 18 m, 0.75° beams to 25 m; seconds to simulate.
-    "tiny": dict(name="tiny", plot=dict(size_x_m=22.0, size_y_m=18.0),
-                 scanner=dict(angular_step_deg=0.75, max_range_m=25.0), platform=dict(road_length_m=6.0)),
+    "tiny": dict(
+        name="tiny",
+        plot=dict(size_x_m=22.0, size_y_m=18.0),
+        scanner=dict(angular_step_deg=0.75, max_range_m=25.0),
+        platform=dict(road_length_m=6.0),
+    ),
     # A drifted survey for the front-end's observations (test_observations): 22 x 18 m, the sample's scanner
     # and name.
     "observations": dict(plot=dict(size_x_m=22.0, size_y_m=18.0), platform=dict(road_length_m=6.0)),
     # Accuracy reports (test_report): 20 x 18 m, two lanes, 1° beams, 50 Hz poses (~15 s to correct).
-    "report": dict(name="tiny_report", plot=dict(size_x_m=20.0, size_y_m=18.0),
-                   platform=dict(road_length_m=4.0, rate_hz=50.0), scanner=dict(angular_step_deg=1.0)),
+    "report": dict(
+        name="tiny_report",
+        plot=dict(size_x_m=20.0, size_y_m=18.0),
+        platform=dict(road_length_m=4.0, rate_hz=50.0),
+        scanner=dict(angular_step_deg=1.0),
+    ),
     # Batch campaigns (test_batch): the smallest, a ~60 s survey of a few trees seen on both lanes.
-    "batch": dict(name="tiny", plot=dict(size_x_m=10.0, size_y_m=14.0),
-                  platform=dict(road_length_m=2.0, rate_hz=50.0),
-                  scanner=dict(max_range_m=15.0, angular_step_deg=1.0)),
+    "batch": dict(
+        name="tiny",
+        plot=dict(size_x_m=10.0, size_y_m=14.0),
+        platform=dict(road_length_m=2.0, rate_hz=50.0),
+        scanner=dict(max_range_m=15.0, angular_step_deg=1.0),
+    ),
 }
 
 
 def shrink(scene: Scene, changes: dict) -> Scene:
     """``scene`` with ``changes``: a dict value replaces fields of that section, anything else the field."""
-    return dataclasses.replace(scene, **{
-        key: dataclasses.replace(getattr(scene, key), **value) if isinstance(value, dict) else value
-        for key, value in changes.items()})
+    return dataclasses.replace(
+        scene,
+        **{
+            key: dataclasses.replace(getattr(scene, key), **value) if isinstance(value, dict) else value
+            for key, value in changes.items()
+        },
+    )
 
 
 @pytest.fixture(scope="session")

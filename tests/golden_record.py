@@ -12,8 +12,21 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_clouds" / "boreal_sample"
 CLOUD_PICKS = 4_000
 # Keys of report.json that change from run to run or machine to machine without the method changing.
-VOLATILE = {"timings_s", "inputs", "outputs", "created", "date", "path", "paths", "version", "machine",
-            "elapsed_s", "build_s", "solve_s", "seconds"}
+VOLATILE = {
+    "timings_s",
+    "inputs",
+    "outputs",
+    "created",
+    "date",
+    "path",
+    "paths",
+    "version",
+    "machine",
+    "elapsed_s",
+    "build_s",
+    "solve_s",
+    "seconds",
+}
 
 
 def _numbers(obj):
@@ -56,7 +69,12 @@ def record(out_dir: Path) -> dict:
         "stems_input": _table(out_dir / "stems_input.csv"),
         "trajectory": {name: traj[name][::200].tolist() for name in traj.dtype.names},
         "trajectory_rows": int(len(traj)),
-        "cloud": {"points": int(len(xyz)), "picks": picks.tolist(), "xyz": xyz[picks].tolist(),
-                  "mean": xyz.mean(axis=0).tolist(), "std": xyz.std(axis=0).tolist()},
+        "cloud": {
+            "points": int(len(xyz)),
+            "picks": picks.tolist(),
+            "xyz": xyz[picks].tolist(),
+            "mean": xyz.mean(axis=0).tolist(),
+            "std": xyz.std(axis=0).tolist(),
+        },
         "files": sorted(p.name for p in out_dir.iterdir()),
     }

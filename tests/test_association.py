@@ -81,7 +81,7 @@ def test_pair_disagreeing_with_its_neighbours_offsets_is_left_out():
     rng = np.random.default_rng(2)
     trees = np.column_stack([np.arange(8) * 2.5, np.zeros(8)])
     c, r, t0, t1, truth = _two_passes(trees, np.full(8, 0.12), [0.0, 0.0], [0.3, 0.0], rng, noise=0.005)
-    t0[8:] = 50 + np.linspace(0, 4, 8)   # pass B over all eight trees within 4 s
+    t0[8:] = 50 + np.linspace(0, 4, 8)  # pass B over all eight trees within 4 s
     t0[:8] = np.linspace(0, 4, 8)
     t1 = t0 + 0.2
     c[8 + 3] += [0.0, 0.35]
@@ -95,15 +95,16 @@ def test_consensus_finds_drift_larger_than_the_spacing_of_neighbours():
     the offsets over each stretch finds the drift, and the association becomes right."""
     rng = np.random.default_rng(3)
     trees = _dense_stand(rng)
-    c, r, t0, t1, truth = _two_passes(trees, rng.uniform(0.08, 0.2, len(trees)), [0.0, 0.0], [0.9, -0.65], rng,
-                                      noise=0.01)
+    c, r, t0, t1, truth = _two_passes(
+        trees, rng.uniform(0.08, 0.2, len(trees)), [0.0, 0.0], [0.9, -0.65], rng, noise=0.01
+    )
     sigma = np.full(len(c), 0.5)
-    sigma[: len(trees)] = 0.02      # pass A on open road: good GNSS, pass B under canopy
+    sigma[: len(trees)] = 0.02  # pass A on open road: good GNSS, pass B under canopy
     cfg = AssociationConfig()
     shifts = consensus_shifts(c, r, 0.5 * (t0 + t1), sigma, cfg)
     # Pass A stays; pass B is shifted back by its drift.
     assert np.abs(shifts[: len(trees)]).max() < 0.05
-    np.testing.assert_allclose(np.median(shifts[len(trees):], axis=0), [-0.9, 0.65], atol=0.05)
+    np.testing.assert_allclose(np.median(shifts[len(trees) :], axis=0), [-0.9, 0.65], atol=0.05)
     a = associate(c + shifts, r, t0, t1, 0.8, cfg)
     _landmarks_are_pure(a.landmark, truth)
     assert a.counts()["used"] >= 0.8 * len(c)

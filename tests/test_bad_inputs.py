@@ -134,8 +134,9 @@ def ground_only(root: Path) -> tuple[Path, Path]:
     csv = write_trajectory(root / "ground_trajectory.csv", trajectory)
     n = 60_000
     pt = np.sort(rng.uniform(t[0], t[-1], n))
-    points = np.column_stack([pt - T0_S + rng.uniform(-8, 8, n), rng.uniform(-8, 8, n),
-                              rng.normal(0.0, 0.01, n)]) + ORIGIN_M
+    points = (
+        np.column_stack([pt - T0_S + rng.uniform(-8, 8, n), rng.uniform(-8, 8, n), rng.normal(0.0, 0.01, n)]) + ORIGIN_M
+    )
     laz = root / "ground.laz"
     write_points(laz, points, gps_time_s=pt)
     return laz, csv
@@ -178,8 +179,14 @@ def surveys(tmp_path_factory) -> Surveys:
             ground_only(root)
             (root / "fast.toml").write_text(FAST_CONFIG)
             (root / "complete").write_text("")
-    s = Surveys(root, root / "revisit", root / "single_pass", root / "ground.laz", root / "ground_trajectory.csv",
-                root / "fast.toml")
+    s = Surveys(
+        root,
+        root / "revisit",
+        root / "single_pass",
+        root / "ground.laz",
+        root / "ground_trajectory.csv",
+        root / "fast.toml",
+    )
     summary = json.loads((s.single_pass / "scene.json").read_text())["summary"]
     assert summary["trees_seen_on_2plus_passes"] == 0, "the single-pass scene must never revisit a stem"
     assert json.loads((s.revisit / "scene.json").read_text())["summary"]["trees_seen_on_2plus_passes"] >= 2
@@ -243,6 +250,7 @@ def _drop_column(name: str) -> Callable[[list[str]], list[str]]:
     def edit(lines: list[str]) -> list[str]:
         j = lines[0].split(",").index(name)
         return [",".join(f for k, f in enumerate(line.split(",")) if k != j) for line in lines]
+
     return edit
 
 
@@ -253,6 +261,7 @@ def _shift_times(shift: Callable[[float], float]) -> Callable[[list[str]], list[
             t, rest = line.split(",", 1)
             out.append(f"{shift(float(t)):.6f},{rest}")
         return out
+
     return edit
 
 
@@ -274,6 +283,7 @@ def _las_without_time(point_format: int) -> Callable[[Path, Surveys], Inputs]:
         xyz = ORIGIN_M + np.random.default_rng(0).uniform(0, 10, (500, 3))
         write_points(path, xyz, gps_time_s=None, point_format_id=point_format, version="1.2")
         return _good(tmp, s, survey=path)
+
     return build
 
 
@@ -328,9 +338,11 @@ def _trajectory_500_m_off(tmp: Path, s: Surveys) -> Inputs:
 
 def _tum_with_bad_quaternion(tmp: Path, s: Surveys) -> Inputs:
     path = tmp / "traj.tum"
-    path.write_text("# timestamp tx ty tz qx qy qz qw\n"
-                    f"{T0_S:.6f} 385000 6790000 100 0 0 0 1\n"
-                    f"{T0_S + 1:.6f} 385001 6790000 100 0 0 0.5 0.5\n")
+    path.write_text(
+        "# timestamp tx ty tz qx qy qz qw\n"
+        f"{T0_S:.6f} 385000 6790000 100 0 0 0 1\n"
+        f"{T0_S + 1:.6f} 385001 6790000 100 0 0 0.5 0.5\n"
+    )
     return _good(tmp, s, trajectory=path)
 
 
@@ -339,6 +351,7 @@ def _config(text: str) -> Callable[[Path, Surveys], Inputs]:
         path = tmp / "cfg.toml"
         path.write_text(text)
         return _good(tmp, s, config=path)
+
     return build
 
 
@@ -387,44 +400,102 @@ def _single_pass(tmp: Path, s: Surveys) -> Inputs:
 CASES = [
     # input files
     Case("truncated LAZ", _truncated_laz, 2, ("survey_cut.laz", "truncated", "copy or export the file again")),
-    Case("LAS point format 0, no gps_time", _las_without_time(0), 2,
-         ("no_time_pf0.las", "no gps_time", "point format 0")),
-    Case("LAS point format 2, no gps_time", _las_without_time(2), 2,
-         ("no_time_pf2.las", "no gps_time", "point format 2")),
+    Case(
+        "LAS point format 0, no gps_time", _las_without_time(0), 2, ("no_time_pf0.las", "no gps_time", "point format 0")
+    ),
+    Case(
+        "LAS point format 2, no gps_time", _las_without_time(2), 2, ("no_time_pf2.las", "no gps_time", "point format 2")
+    ),
     Case("empty cloud", _empty_cloud, 2, ("empty.laz", "no points")),
-    Case("NaN gps_time", _nan_gps_time, 2,
-         ("nan_times.laz", "NaN or infinite gps_time", "point 1,234"), validated=True),
+    Case(
+        "NaN gps_time", _nan_gps_time, 2, ("nan_times.laz", "NaN or infinite gps_time", "point 1,234"), validated=True
+    ),
     Case("NaN header bounds", _nan_header_bounds, 2, ("nan_bounds.laz", "x bounds", "not finite"), validated=True),
-    Case("trajectory missing", lambda tmp, s: _good(tmp, s, trajectory=tmp / "nowhere.csv"), 2,
-         ("nowhere.csv", "does not exist")),
-    Case("shuffled trajectory", lambda tmp, s: _edited_csv(tmp, s, "shuffled.csv", _swap_rows), 2,
-         ("shuffled.csv", "line 102", "goes back from line 101", "sort it")),
-    Case("duplicated trajectory time", lambda tmp, s: _edited_csv(tmp, s, "duplicated.csv", _duplicate_row), 2,
-         ("duplicated.csv", "line 51", "repeats line 50", "remove the duplicate rows")),
-    Case("NaN in trajectory", lambda tmp, s: _edited_csv(tmp, s, "nan.csv", _nan_row), 2,
-         ("nan.csv", "line 40", "column 'z'", "not a finite number")),
-    Case("trajectory without yaw", lambda tmp, s: _edited_csv(tmp, s, "no_yaw.csv", _drop_column("yaw")), 2,
-         ("no_yaw.csv", "lacks the required column(s) yaw")),
+    Case(
+        "trajectory missing",
+        lambda tmp, s: _good(tmp, s, trajectory=tmp / "nowhere.csv"),
+        2,
+        ("nowhere.csv", "does not exist"),
+    ),
+    Case(
+        "shuffled trajectory",
+        lambda tmp, s: _edited_csv(tmp, s, "shuffled.csv", _swap_rows),
+        2,
+        ("shuffled.csv", "line 102", "goes back from line 101", "sort it"),
+    ),
+    Case(
+        "duplicated trajectory time",
+        lambda tmp, s: _edited_csv(tmp, s, "duplicated.csv", _duplicate_row),
+        2,
+        ("duplicated.csv", "line 51", "repeats line 50", "remove the duplicate rows"),
+    ),
+    Case(
+        "NaN in trajectory",
+        lambda tmp, s: _edited_csv(tmp, s, "nan.csv", _nan_row),
+        2,
+        ("nan.csv", "line 40", "column 'z'", "not a finite number"),
+    ),
+    Case(
+        "trajectory without yaw",
+        lambda tmp, s: _edited_csv(tmp, s, "no_yaw.csv", _drop_column("yaw")),
+        2,
+        ("no_yaw.csv", "lacks the required column(s) yaw"),
+    ),
     Case("TUM quaternion not unit", _tum_with_bad_quaternion, 2, ("traj.tum", "line 3", "norm 0.7071", "column order")),
-    Case("trajectory in GPS week seconds",
-         lambda tmp, s: _edited_csv(tmp, s, "week.csv", _shift_times(_to_week_seconds)), 2,
-         ("survey.laz", "week.csv", "GPS week seconds", "adjusted standard GPS time", "do not overlap",
-          "io.time_offset_s"), validated=True),
-    Case("trajectory one hour off",
-         lambda tmp, s: _edited_csv(tmp, s, "hour_off.csv", _shift_times(lambda t: t + 3600.0)), 2,
-         ("survey.laz", "hour_off.csv", "do not overlap", "time-zone shift of -1 h", "io.time_offset_s) = -3600 s"),
-         validated=True),
-    Case("trajectory in degrees", _trajectory_in_degrees, 2,
-         ("survey.laz", "degrees.csv", "different coordinate systems"), validated=True),
-    Case("trajectory 500 m off the cloud", _trajectory_500_m_off, 2,
-         ("survey.laz", "shifted.csv", "lie a median 50", "io.max_point_range_m = 100 m", "offset"), validated=True),
+    Case(
+        "trajectory in GPS week seconds",
+        lambda tmp, s: _edited_csv(tmp, s, "week.csv", _shift_times(_to_week_seconds)),
+        2,
+        (
+            "survey.laz",
+            "week.csv",
+            "GPS week seconds",
+            "adjusted standard GPS time",
+            "do not overlap",
+            "io.time_offset_s",
+        ),
+        validated=True,
+    ),
+    Case(
+        "trajectory one hour off",
+        lambda tmp, s: _edited_csv(tmp, s, "hour_off.csv", _shift_times(lambda t: t + 3600.0)),
+        2,
+        ("survey.laz", "hour_off.csv", "do not overlap", "time-zone shift of -1 h", "io.time_offset_s) = -3600 s"),
+        validated=True,
+    ),
+    Case(
+        "trajectory in degrees",
+        _trajectory_in_degrees,
+        2,
+        ("survey.laz", "degrees.csv", "different coordinate systems"),
+        validated=True,
+    ),
+    Case(
+        "trajectory 500 m off the cloud",
+        _trajectory_500_m_off,
+        2,
+        ("survey.laz", "shifted.csv", "lie a median 50", "io.max_point_range_m = 100 m", "offset"),
+        validated=True,
+    ),
     # configuration
-    Case("config unknown key", _config("[io]\nchunk_point = 20000\n"), 2,
-         ("cfg.toml", "unknown key io.chunk_point", "did you mean chunk_points")),
-    Case("config out of range", _config("[io]\nchunk_points = 5\n"), 2,
-         ("cfg.toml", "io.chunk_points = 5", "out of range", "allowed 10000 to 100000000")),
-    Case("config not a number", _config("[io]\ntime_offset_s = nan\n"), 2,
-         ("cfg.toml", "io.time_offset_s = nan", "not a finite number")),
+    Case(
+        "config unknown key",
+        _config("[io]\nchunk_point = 20000\n"),
+        2,
+        ("cfg.toml", "unknown key io.chunk_point", "did you mean chunk_points"),
+    ),
+    Case(
+        "config out of range",
+        _config("[io]\nchunk_points = 5\n"),
+        2,
+        ("cfg.toml", "io.chunk_points = 5", "out of range", "allowed 10000 to 100000000"),
+    ),
+    Case(
+        "config not a number",
+        _config("[io]\ntime_offset_s = nan\n"),
+        2,
+        ("cfg.toml", "io.time_offset_s = nan", "not a finite number"),
+    ),
     # outputs
     Case("output is the input", _output_is_input, 2, ("survey.laz", "exists and is not a folder")),
     Case("output folder holds the input", _output_folder_holds_input, 2, ("survey_folder", "holds the input")),
@@ -492,8 +563,9 @@ def test_points_outside_a_short_trajectory_are_counted(surveys, tmp_path):
     t = read_points(surveys.laz).gps_time_s
     t1 = checked.trajectory.span_s[1]
     assert checked.n_points_outside == int(np.count_nonzero(t > t1)) > 0
-    assert any(f"{checked.n_points_outside:,} points" in n and "outside the trajectory span" in n
-               for n in checked.notes)
+    assert any(
+        f"{checked.n_points_outside:,} points" in n and "outside the trajectory span" in n for n in checked.notes
+    )
 
 
 def test_large_clouds_are_sampled_in_windows(surveys):
@@ -552,8 +624,13 @@ def test_disk_full_while_rewriting_leaves_no_file(surveys, tmp_path, monkeypatch
     _fill_disk_after(monkeypatch, 100_000)
     dst = tmp_path / f"corrected{suffix}"
     with pytest.raises(OutputError, match=rf"corrected\{suffix}.*no space left on the device.*free some space"):
-        rewrite_xyz(surveys.laz, dst, lambda block: block.xyz_m, origin_m=read_las_info(surveys.laz).default_origin(),
-                    chunk_points=20_000)
+        rewrite_xyz(
+            surveys.laz,
+            dst,
+            lambda block: block.xyz_m,
+            origin_m=read_las_info(surveys.laz).default_origin(),
+            chunk_points=20_000,
+        )
     assert list(tmp_path.iterdir()) == []
     assert sha(surveys.laz) == src_hash
 
@@ -563,8 +640,9 @@ def test_disk_full_while_writing_points_leaves_no_file(tmp_path, monkeypatch, su
     _fill_disk_after(monkeypatch, 50_000)
     xyz = ORIGIN_M + np.random.default_rng(0).uniform(0, 50, (100_000, 3))
     with pytest.raises(OutputError, match="no space left"):
-        write_points(tmp_path / f"cloud{suffix}", xyz, gps_time_s=np.linspace(T0_S, T0_S + 10, len(xyz)),
-                     chunk_points=10_000)
+        write_points(
+            tmp_path / f"cloud{suffix}", xyz, gps_time_s=np.linspace(T0_S, T0_S + 10, len(xyz)), chunk_points=10_000
+        )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -580,8 +658,9 @@ def test_interrupt_while_writing_points_leaves_no_file(tmp_path, monkeypatch):
     monkeypatch.setattr(las_write, "_write_record", interrupt_on_second_chunk)
     xyz = ORIGIN_M + np.random.default_rng(0).uniform(0, 50, (30_000, 3))
     with pytest.raises(KeyboardInterrupt):
-        write_points(tmp_path / "cloud.laz", xyz, gps_time_s=np.linspace(T0_S, T0_S + 10, len(xyz)),
-                     chunk_points=10_000)
+        write_points(
+            tmp_path / "cloud.laz", xyz, gps_time_s=np.linspace(T0_S, T0_S + 10, len(xyz)), chunk_points=10_000
+        )
     assert len(calls) == 2 and list(tmp_path.iterdir()) == []
 
 
@@ -598,8 +677,19 @@ def test_correct_interrupted_mid_write_exits_130_and_leaves_no_file(surveys, tmp
     monkeypatch.setattr(las_write, "_write_record", interrupt_after_first_chunk)
     before = sha(surveys.laz), sha(surveys.csv)
     out = tmp_path / "out"
-    code, err = run_cli(["correct", str(surveys.laz), "--trajectory", str(surveys.csv), "--out", str(out),
-                         "--config", str(surveys.fast_config)], capsys)
+    code, err = run_cli(
+        [
+            "correct",
+            str(surveys.laz),
+            "--trajectory",
+            str(surveys.csv),
+            "--out",
+            str(out),
+            "--config",
+            str(surveys.fast_config),
+        ],
+        capsys,
+    )
     assert code == 130, err
     assert calls == ["corrected.laz", "corrected.laz"]
     assert "interrupted" in err and "Traceback" not in err
@@ -622,8 +712,19 @@ def test_correct_terminated_mid_write_exits_143_and_leaves_no_file(surveys, tmp_
     before_handler = signal.getsignal(signal.SIGTERM)
     before = sha(surveys.laz), sha(surveys.csv)
     out = tmp_path / "out"
-    code, err = run_cli(["correct", str(surveys.laz), "--trajectory", str(surveys.csv), "--out", str(out),
-                         "--config", str(surveys.fast_config)], capsys)
+    code, err = run_cli(
+        [
+            "correct",
+            str(surveys.laz),
+            "--trajectory",
+            str(surveys.csv),
+            "--out",
+            str(out),
+            "--config",
+            str(surveys.fast_config),
+        ],
+        capsys,
+    )
     assert code == 143, err
     assert calls == ["corrected.laz", "corrected.laz"]
     assert err.strip().splitlines()[-1] == "terminated: no output was finished; partial files were removed"
@@ -637,8 +738,19 @@ def test_correct_on_a_full_disk_exits_2_and_leaves_no_file(surveys, tmp_path, mo
     _fill_disk_after(monkeypatch, 200_000)
     before = sha(surveys.laz), sha(surveys.csv)
     out = tmp_path / "out"
-    code, err = run_cli(["correct", str(surveys.laz), "--trajectory", str(surveys.csv), "--out", str(out),
-                         "--config", str(surveys.fast_config)], capsys)
+    code, err = run_cli(
+        [
+            "correct",
+            str(surveys.laz),
+            "--trajectory",
+            str(surveys.csv),
+            "--out",
+            str(out),
+            "--config",
+            str(surveys.fast_config),
+        ],
+        capsys,
+    )
     assert code == 2, err
     message = err.strip().splitlines()[-1]
     assert "corrected.laz" in message and "no space left on the device" in message and "free some space" in message

@@ -44,7 +44,8 @@ def make_campaign(root: Path, saved_survey) -> Path:
         "s1,s1/survey.laz,s1/trajectory.csv,\n"
         "broken,broken/survey.laz,broken/trajectory.csv,\n"
         "s2,s2/survey.laz,s2/trajectory.csv,\n"
-        "badcfg,s2/survey.laz,s2/trajectory.csv,bad.toml\n")
+        "badcfg,s2/survey.laz,s2/trajectory.csv,bad.toml\n"
+    )
     return root / "manifest.csv"
 
 
@@ -53,15 +54,23 @@ def make_campaign(root: Path, saved_survey) -> Path:
 def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
     manifest = make_campaign(tmp_path, saved_survey)
     calls = []
-    summary = run_batch(read_manifest(manifest), tmp_path / "out", Config(),
-                        progress=lambda row, done, total: calls.append((row.name, done, total)))
+    summary = run_batch(
+        read_manifest(manifest),
+        tmp_path / "out",
+        Config(),
+        progress=lambda row, done, total: calls.append((row.name, done, total)),
+    )
     serial_out = tmp_path / "serial_s1"
     serial_out.mkdir()
     serial = correct(tmp_path / "s1" / "survey.laz", tmp_path / "s1" / "trajectory.csv", serial_out, Config())
 
     # 1. A failing job does not stop the others; each failure keeps its kind and a one-line message.
-    assert [(r.name, r.status, r.exit_code) for r in summary.rows] == [   # manifest order
-        ("s1", STATUS_OK, 0), ("broken", STATUS_FAILED, 2), ("s2", STATUS_OK, 0), ("badcfg", STATUS_FAILED, 2)]
+    assert [(r.name, r.status, r.exit_code) for r in summary.rows] == [  # manifest order
+        ("s1", STATUS_OK, 0),
+        ("broken", STATUS_FAILED, 2),
+        ("s2", STATUS_OK, 0),
+        ("badcfg", STATUS_FAILED, 2),
+    ]
     broken = summary.rows[1]
     assert "broken/survey.laz is truncated" in broken.error and "\n" not in broken.error
     assert "no_such_key" in summary.rows[3].error
@@ -83,14 +92,15 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
     with open(tmp_path / "out" / "batch_summary.csv", newline="") as f:
         table = list(csv.DictReader(f))
     assert [(t["name"], t["status"], t["stems"]) for t in table] == [
-        (r.name, r.status, "" if r.stems is None else str(r.stems)) for r in summary.rows]
+        (r.name, r.status, "" if r.stems is None else str(r.stems)) for r in summary.rows
+    ]
     saved = json.loads((tmp_path / "out" / "batch_summary.json").read_text())
     assert saved["counts"] == {"ok": 2, "failed": 2, "nothing-to-correct": 0, "interrupted": 0}
     assert saved["jobs"][0]["trajectory_sha256"] == row.trajectory_sha256
     lines = summary.to_text().splitlines()
     assert len(lines) == 6 and lines[-1].startswith("4 surveys: 2 ok, 2 failed")
     col = lines[0].index("status")
-    assert all(line[col - 2:col] == "  " and line[col] != " " for line in lines[1:5])
+    assert all(line[col - 2 : col] == "  " and line[col] != " " for line in lines[1:5])
 
     # 3. On the cluster as in serial: the same corrected trajectory, to the last bit, and the same files.
     assert row.trajectory_sha256 == trajectory_digest(serial.corrected_trajectory)
@@ -113,6 +123,7 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
     def stop_after_first(row, done, total):
         if row.status == STATUS_OK:
             raise KeyboardInterrupt
+
     with pytest.raises(KeyboardInterrupt):
         run_batch(read_manifest(manifest), tmp_path / "out2", Config(), progress=stop_after_first)
     stopped = json.loads((tmp_path / "out2" / "batch_summary.json").read_text())
@@ -120,8 +131,9 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
     assert stopped["counts"]["ok"] >= 1  # a job may also end while the cluster closes: it is reported ok
     for name, status in statuses.items():
         if status == STATUS_OK:
-            assert sorted(p.name for p in (tmp_path / "out2" / name).iterdir()) == sorted([*OUTPUT_FILES,
-                                                                                            COMPLETE_MARKER])
+            assert sorted(p.name for p in (tmp_path / "out2" / name).iterdir()) == sorted(
+                [*OUTPUT_FILES, COMPLETE_MARKER]
+            )
         else:
             assert not (tmp_path / "out2" / name).exists(), name
     assert not [p for p in (tmp_path / "out2").iterdir() if p.name.startswith(".")]  # no staging left
@@ -131,12 +143,16 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
 
 def test_job_errors_become_rows(tmp_path, monkeypatch):
     job = BatchJob("j", tmp_path / "a.laz", tmp_path / "t.csv")
-    cases = [(NothingToCorrectError("no stem was seen\ntwice"), STATUS_NOTHING, 3, "no stem was seen twice"),
-             (TimeBaseError("times do not overlap"), STATUS_FAILED, 2, "times do not overlap"),
-             (ValueError("a bug"), STATUS_FAILED, 1, "ValueError: a bug")]
+    cases = [
+        (NothingToCorrectError("no stem was seen\ntwice"), STATUS_NOTHING, 3, "no stem was seen twice"),
+        (TimeBaseError("times do not overlap"), STATUS_FAILED, 2, "times do not overlap"),
+        (ValueError("a bug"), STATUS_FAILED, 1, "ValueError: a bug"),
+    ]
     for exc, status, code, message in cases:
+
         def fake(*args, exc=exc, **kwargs):
             raise exc
+
         monkeypatch.setattr("forestslam.pipeline.correct", fake)
         row = run_job(job, str(tmp_path / "out"), Config())
         assert (row.status, row.exit_code, row.error) == (status, code, message)
@@ -150,6 +166,7 @@ def test_overwrite_replaces_an_earlier_run_as_a_whole_and_a_failed_job_leaves_it
 
     def fail(*args, **kwargs):
         raise NothingToCorrectError("no stems")
+
     monkeypatch.setattr("forestslam.pipeline.correct", fail)
     run_job(job, str(tmp_path / "out"), Config(), overwrite=True)
     assert sorted(p.name for p in sub.iterdir()) == sorted([*OUTPUT_FILES, "notes.txt"])
@@ -157,6 +174,7 @@ def test_overwrite_replaces_an_earlier_run_as_a_whole_and_a_failed_job_leaves_it
     def succeed(survey, trajectory, out_dir, *args, **kwargs):
         (Path(out_dir) / "report.json").write_text("{}")
         raise KeyboardInterrupt  # interrupted after a first file: the earlier run stays whole
+
     monkeypatch.setattr("forestslam.pipeline.correct", succeed)
     with pytest.raises(KeyboardInterrupt):
         run_job(job, str(tmp_path / "out"), Config(), overwrite=True)
@@ -165,8 +183,13 @@ def test_overwrite_replaces_an_earlier_run_as_a_whole_and_a_failed_job_leaves_it
 
 
 def test_output_folders_are_checked_before_the_cluster_starts(tmp_path):
-    touch(tmp_path / "out/a/survey.laz", tmp_path / "out/a/trajectory.csv", tmp_path / "b/survey.laz",
-          tmp_path / "b/trajectory.csv", tmp_path / "out/b/old.txt")
+    touch(
+        tmp_path / "out/a/survey.laz",
+        tmp_path / "out/a/trajectory.csv",
+        tmp_path / "b/survey.laz",
+        tmp_path / "b/trajectory.csv",
+        tmp_path / "out/b/old.txt",
+    )
     inside = BatchJob("a", tmp_path / "out/a/survey.laz", tmp_path / "out/a/trajectory.csv")
     busy = BatchJob("b", tmp_path / "b/survey.laz", tmp_path / "b/trajectory.csv")
     with pytest.raises(OutputError, match=r"out/a holds the input survey.laz of job 'a'"):
@@ -181,19 +204,26 @@ def test_output_folders_are_checked_before_the_cluster_starts(tmp_path):
 
 
 def test_summary_table_is_aligned():
-    rows = (BatchRow("plot-001", STATUS_OK, 0, 12.34, 31, 12, 40, 0.1234, 0.5),
-            BatchRow("b", STATUS_FAILED, 2, None, error="survey.laz is truncated"))
+    rows = (
+        BatchRow("plot-001", STATUS_OK, 0, 12.34, 31, 12, 40, 0.1234, 0.5),
+        BatchRow("b", STATUS_FAILED, 2, None, error="survey.laz is truncated"),
+    )
     summary = BatchSummary(rows, 20.0, "local cluster", "/out")
     lines = summary.to_text().splitlines()
     assert lines[1].split() == ["plot-001", "ok", "31", "12", "40", "0.123", "0.500", "12.3"]
     assert lines[2].split()[:9] == ["b", "failed", "(2)", "-", "-", "-", "-", "-", "-"]
     assert lines[2].endswith("survey.laz is truncated")
     assert lines[0].index("time s") + len("time s") == lines[1].index("12.3") + len("12.3")
-    assert summary.exit_code == 4 and summary.to_dict()["counts"] == {"ok": 1, "failed": 1, "nothing-to-correct": 0,
-                                                                             "interrupted": 0}
+    assert summary.exit_code == 4 and summary.to_dict()["counts"] == {
+        "ok": 1,
+        "failed": 1,
+        "nothing-to-correct": 0,
+        "interrupted": 0,
+    }
 
 
 # Manifests: checked up front, every message naming its row.
+
 
 def touch(*paths: Path) -> None:
     for p in paths:
@@ -203,23 +233,34 @@ def touch(*paths: Path) -> None:
 
 def test_csv_manifest_paths_are_relative_to_its_folder(tmp_path, monkeypatch):
     touch(tmp_path / "c/a/survey.laz", tmp_path / "c/a/traj.csv", tmp_path / "c/ref.csv", tmp_path / "c/a/ctl.csv")
-    (tmp_path / "c/m.csv").write_text("# campaign 2024\nname,trajectory,survey,reference,control\n\n"
-                                      "plot-a,a/traj.csv,a/survey.laz,ref.csv,a/ctl.csv\n")
+    (tmp_path / "c/m.csv").write_text(
+        "# campaign 2024\nname,trajectory,survey,reference,control\n\n"
+        "plot-a,a/traj.csv,a/survey.laz,ref.csv,a/ctl.csv\n"
+    )
     monkeypatch.chdir(tmp_path)
     (job,) = read_manifest("c/m.csv")
-    assert job == BatchJob("plot-a", (tmp_path / "c/a/survey.laz").resolve(), (tmp_path / "c/a/traj.csv").resolve(),
-                           None, (tmp_path / "c/ref.csv").resolve(), (tmp_path / "c/a/ctl.csv").resolve())
+    assert job == BatchJob(
+        "plot-a",
+        (tmp_path / "c/a/survey.laz").resolve(),
+        (tmp_path / "c/a/traj.csv").resolve(),
+        None,
+        (tmp_path / "c/ref.csv").resolve(),
+        (tmp_path / "c/a/ctl.csv").resolve(),
+    )
 
 
-@pytest.mark.parametrize("rows, message", [
-    ("a,a.laz,t.csv\nb,a.laz,missing.csv\n", r"m.csv line 3 \(b\): trajectory .*missing.csv not found"),
-    ("a,a.laz,t.csv\nA,a.laz,t.csv\n", r"m.csv line 3 \(A\): name 'A' repeats m.csv line 2 \(a\)"),
-    ("../up,a.laz,t.csv\n", r"m.csv line 2 \(../up\): name '../up' cannot be an output folder"),
-    ("a b,a.laz,t.csv\n", r"name 'a b' cannot be an output folder"),
-    ("a,t.csv,t.csv\n", r"m.csv line 2 \(a\): survey t.csv is not a .las or .laz file"),
-    ("a,,t.csv\n", r"m.csv line 2 \(a\): empty survey field"),
-    ("a,a.laz\n", r"m.csv line 2: 2 fields, the header has 3"),
-])
+@pytest.mark.parametrize(
+    "rows, message",
+    [
+        ("a,a.laz,t.csv\nb,a.laz,missing.csv\n", r"m.csv line 3 \(b\): trajectory .*missing.csv not found"),
+        ("a,a.laz,t.csv\nA,a.laz,t.csv\n", r"m.csv line 3 \(A\): name 'A' repeats m.csv line 2 \(a\)"),
+        ("../up,a.laz,t.csv\n", r"m.csv line 2 \(../up\): name '../up' cannot be an output folder"),
+        ("a b,a.laz,t.csv\n", r"name 'a b' cannot be an output folder"),
+        ("a,t.csv,t.csv\n", r"m.csv line 2 \(a\): survey t.csv is not a .las or .laz file"),
+        ("a,,t.csv\n", r"m.csv line 2 \(a\): empty survey field"),
+        ("a,a.laz\n", r"m.csv line 2: 2 fields, the header has 3"),
+    ],
+)
 def test_csv_manifest_errors_name_the_row(tmp_path, rows, message):
     touch(tmp_path / "a.laz", tmp_path / "t.csv")
     (tmp_path / "m.csv").write_text("name,survey,trajectory\n" + rows)
@@ -237,23 +278,46 @@ def test_csv_manifest_header_is_checked(tmp_path):
 
 def test_folder_manifest_rule(tmp_path):
     # A simulated survey's folder: trajectory.csv wins over the other tables.
-    touch(*(tmp_path / "p1" / n for n in ("survey.laz", "trajectory.csv", "truth_trajectory.csv",
-                                           "reference_stems.csv", "scene.json")))
+    touch(
+        *(
+            tmp_path / "p1" / n
+            for n in ("survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "scene.json")
+        )
+    )
     # Any one other CSV/TXT is the trajectory; a config.toml is the job's config.
-    touch(*(tmp_path / "p2" / n for n in ("cloud.LAS", "sbet.txt", "reference_stems.csv", "control_stems.csv",
-                                           "config.toml")))
+    touch(
+        *(
+            tmp_path / "p2" / n
+            for n in ("cloud.LAS", "sbet.txt", "reference_stems.csv", "control_stems.csv", "config.toml")
+        )
+    )
     touch(tmp_path / ".hidden" / "x.laz", tmp_path / "README.md")
     j1, j2 = read_manifest(tmp_path)
-    assert (j1.name, j1.trajectory.name, j1.reference.name, j1.config_path) == \
-        ("p1", "trajectory.csv", "reference_stems.csv", None)
-    assert (j2.name, j2.survey.name, j2.trajectory.name, j2.config_path.name, j2.control.name) == \
-        ("p2", "cloud.LAS", "sbet.txt", "config.toml", "control_stems.csv")
+    assert (j1.name, j1.trajectory.name, j1.reference.name, j1.config_path) == (
+        "p1",
+        "trajectory.csv",
+        "reference_stems.csv",
+        None,
+    )
+    assert (j2.name, j2.survey.name, j2.trajectory.name, j2.config_path.name, j2.control.name) == (
+        "p2",
+        "cloud.LAS",
+        "sbet.txt",
+        "config.toml",
+        "control_stems.csv",
+    )
     assert j1.control is None
 
 
 def test_folder_manifest_ambiguity_is_an_error(tmp_path):
-    touch(tmp_path / "p1/survey.laz", tmp_path / "p1/nav_a.csv", tmp_path / "p1/nav_b.csv",
-          tmp_path / "p2/a.laz", tmp_path / "p2/b.laz", tmp_path / "p2/trajectory.csv")
+    touch(
+        tmp_path / "p1/survey.laz",
+        tmp_path / "p1/nav_a.csv",
+        tmp_path / "p1/nav_b.csv",
+        tmp_path / "p2/a.laz",
+        tmp_path / "p2/b.laz",
+        tmp_path / "p2/trajectory.csv",
+    )
     with pytest.raises(InputFormatError) as err:
         read_manifest(tmp_path)
     text = str(err.value)

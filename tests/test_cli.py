@@ -41,8 +41,9 @@ def tiny_survey(tmp_path_factory):
 
 def test_simulate_writes_every_file(tiny_survey):
     names = sorted(p.name for p in tiny_survey.iterdir())
-    assert names == sorted(["survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv",
-                            "scene.json"])
+    assert names == sorted(
+        ["survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "scene.json"]
+    )
 
 
 def test_summary_names_the_time_base_mismatch(tiny_survey, capsys):
@@ -72,20 +73,33 @@ def test_summary_with_offset_config_succeeds(tiny_survey, tmp_path, capsys):
 
     cfg = offset_config(tiny_survey, tmp_path)
     out = tmp_path / "report"
-    code = main(["summary", str(tiny_survey / "survey.laz"), "--trajectory", str(tiny_survey / "trajectory.csv"),
-                 "--config", str(cfg), "--out", str(out)])
+    code = main(
+        [
+            "summary",
+            str(tiny_survey / "survey.laz"),
+            "--trajectory",
+            str(tiny_survey / "trajectory.csv"),
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["survey"]["points_outside_trajectory"] == 0 and summary["overlap"]["cloud_fraction_covered"] == 1
     assert "100.0 %" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("argv, code, words", [
-    (["simulate", "{tmp}/x", "--scene", "no_such_scene"], 2, "unknown scene 'no_such_scene'"),
-    (["summary", "{tmp}/missing.laz", "--trajectory", "{tmp}/t.csv"], 2, "missing.laz"),
-    (["summary"], 2, "Missing argument"),
-    (["frobnicate"], 2, "No such command"),
-])
+@pytest.mark.parametrize(
+    "argv, code, words",
+    [
+        (["simulate", "{tmp}/x", "--scene", "no_such_scene"], 2, "unknown scene 'no_such_scene'"),
+        (["summary", "{tmp}/missing.laz", "--trajectory", "{tmp}/t.csv"], 2, "missing.laz"),
+        (["summary"], 2, "Missing argument"),
+        (["frobnicate"], 2, "No such command"),
+    ],
+)
 def test_bad_invocations_exit_with_a_message(argv, code, words, tmp_path, capsys):
     argv = [a.format(tmp=tmp_path) for a in argv]
     assert main(argv) == code
@@ -111,8 +125,18 @@ def test_help_is_instant_and_lists_commands(capsys):
 def test_correct_on_a_survey_without_revisits_exits_3(tiny_survey, tmp_path, capsys):
     cfg = offset_config(tiny_survey, tmp_path)
     out = tmp_path / "fixed"
-    code = main(["correct", str(tiny_survey / "survey.laz"), "--trajectory", str(tiny_survey / "trajectory.csv"),
-                 "--config", str(cfg), "--out", str(out)])
+    code = main(
+        [
+            "correct",
+            str(tiny_survey / "survey.laz"),
+            "--trajectory",
+            str(tiny_survey / "trajectory.csv"),
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 3, err
     assert "nothing" in err and "Traceback" not in err

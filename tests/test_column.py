@@ -13,9 +13,9 @@ from forestslam.errors import ConfigError
 from forestslam.frontend.ground import SlicePoints
 from forestslam.frontend.observations import _cut_long_pass, build_observations
 
-LEAN = np.array([0.06, -0.03])   # centre shift per metre of height (3.4°, 1.7°)
-TAPER = -0.008                   # radius change per metre of height
-BASE = np.array([4.0, 2.0])      # centre at 1.0 m above ground
+LEAN = np.array([0.06, -0.03])  # centre shift per metre of height (3.4°, 1.7°)
+TAPER = -0.008  # radius change per metre of height
+BASE = np.array([4.0, 2.0])  # centre at 1.0 m above ground
 R_BASE = 0.14
 
 
@@ -37,10 +37,12 @@ def column(parts) -> SlicePoints:
 
 def test_band_layout_follows_the_config():
     assert SliceConfig().correction_bands_m == ((1.0, 4.0),)
-    assert SliceConfig(correction_band_m=0.5).correction_bands_m == tuple((1.0 + 0.5 * i, 1.5 + 0.5 * i)
-                                                                          for i in range(6))
-    assert (SliceConfig(correction_min_m=3.0, correction_max_m=3.5, correction_band_m=0.5).correction_bands_m
-            == ((3.0, 3.5),))
+    assert SliceConfig(correction_band_m=0.5).correction_bands_m == tuple(
+        (1.0 + 0.5 * i, 1.5 + 0.5 * i) for i in range(6)
+    )
+    assert SliceConfig(correction_min_m=3.0, correction_max_m=3.5, correction_band_m=0.5).correction_bands_m == (
+        (3.0, 3.5),
+    )
     # A remainder under half a band joins the top band; from half a band on it is a band of its own.
     assert SliceConfig(correction_max_m=4.2, correction_band_m=0.5).correction_bands_m[-1] == (3.5, 4.2)
     assert SliceConfig(correction_max_m=4.3, correction_band_m=0.5).correction_bands_m[-1] == (4.0, 4.3)
@@ -58,7 +60,7 @@ def test_every_band_of_a_pass_is_one_observation_on_the_leaning_axis():
     assert [r["found"] for r in obs.per_band()] == [2] * 6
     for k in range(len(obs)):
         mid = np.mean(bands[obs.band[k]])
-        assert obs.z_m[k] == pytest.approx(mid, abs=0.02)   # ground 0 + the band's middle (median of the points)
+        assert obs.z_m[k] == pytest.approx(mid, abs=0.02)  # ground 0 + the band's middle (median of the points)
         shift = (0.3, 0.0) if obs.t_mid_s[k] > 150 else (0.0, 0.0)
         axis = BASE + (mid - 1.0) * LEAN + shift
         assert np.hypot(*(obs.centre_xy_m[k] - axis)) < 0.004
@@ -67,13 +69,25 @@ def test_every_band_of_a_pass_is_one_observation_on_the_leaning_axis():
 
 def test_bands_of_one_pass_stack_and_carry_their_lean_to_one_height():
     rng = np.random.default_rng(4)
-    parts = [stem_pass(-160, 10, 100.0, rng), stem_pass(170, 340, 200.0, rng, shift=(0.3, 0.0)),
-             stem_pass(-160, 10, 100.0, rng, shift=(3.0, 0.0))]   # a neighbour seen in the first pass
+    parts = [
+        stem_pass(-160, 10, 100.0, rng),
+        stem_pass(170, 340, 200.0, rng, shift=(0.3, 0.0)),
+        stem_pass(-160, 10, 100.0, rng, shift=(3.0, 0.0)),
+    ]  # a neighbour seen in the first pass
     bands = SliceConfig(correction_band_m=0.5).correction_bands_m
     obs = build_observations(column(parts), ObservationConfig(), StemConfig(), bands_m=bands)
     middles = np.mean(bands, axis=1)
-    st = stack_passes(obs.centre_xy_m, obs.z_m, obs.band, middles, obs.radius_m, obs.t_start_s, obs.t_end_s,
-                      AssociationConfig(), same_pass_gap_s=1.0)
+    st = stack_passes(
+        obs.centre_xy_m,
+        obs.z_m,
+        obs.band,
+        middles,
+        obs.radius_m,
+        obs.t_start_s,
+        obs.t_end_s,
+        AssociationConfig(),
+        same_pass_gap_s=1.0,
+    )
     assert len(st) == 3
     for s in range(3):
         members = np.flatnonzero(st.stack == s)
@@ -96,7 +110,7 @@ def test_landmark_with_lean_and_taper_fits_every_band_exactly():
     a = np.arctan2(xyz[:, 1] - c[:, 1], xyz[:, 0] - c[:, 0])
     r = R_BASE + TAPER * (h - 1.0)
     xyz_exact[:, :2] = c + r[:, None] * np.column_stack([np.cos(a), np.sin(a)])
-    z_ref = 2.5   # the landmark's reference height
+    z_ref = 2.5  # the landmark's reference height
     lm = np.array([*(BASE + 1.5 * LEAN), R_BASE + 1.5 * TAPER, *LEAN, TAPER])
     e, _, _ = circle_residuals(np.eye(3), np.zeros(3), lm, h - z_ref, xyz_exact, False)
     assert np.abs(e).max() < 1e-12
@@ -114,7 +128,7 @@ def test_a_pass_seen_for_seconds_is_cut_into_pieces_of_at_most_max_span():
     assert all(t[p].max() - t[p].min() <= 0.85 + 1e-9 for p in pieces)
     assert sum(len(p) for p in pieces) == 400
     assert len(_cut_long_pass(np.arange(400), t, 5.0, 10)) == 1
-    short = _cut_long_pass(np.arange(25), t[:25], 0.01, 10)   # at most 25 // 10 pieces, none under 10 points
+    short = _cut_long_pass(np.arange(25), t[:25], 0.01, 10)  # at most 25 // 10 pieces, none under 10 points
     assert 1 <= len(short) <= 2 and all(len(p) >= 10 for p in short)
 
 

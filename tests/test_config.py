@@ -20,15 +20,20 @@ def test_effective_config_round_trips_through_toml(tmp_path):
     assert load_config(p) == Config()
 
 
-@pytest.mark.parametrize("data, message", [
-    ({"nope": {}}, r"unknown key nope"),
-    ({"io": {"chunk": 3}}, r"unknown key io\.chunk"),
-    ({"io": {"chunk_points": 5}}, r"io\.chunk_points = 5 points is out of range; allowed 10000 to 100000000"),
-    ({"io": {"chunk_points": "many"}}, r"io\.chunk_points = 'many' must be of type int"),
-    ({"slices": {"correction_min_m": 4.0}},
-     r"slices\.correction_min_m = 4\.0 m must be below slices\.correction_max_m"),
-    ({"io": 3}, r"\[io\] must be a table"),
-])
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"nope": {}}, r"unknown key nope"),
+        ({"io": {"chunk": 3}}, r"unknown key io\.chunk"),
+        ({"io": {"chunk_points": 5}}, r"io\.chunk_points = 5 points is out of range; allowed 10000 to 100000000"),
+        ({"io": {"chunk_points": "many"}}, r"io\.chunk_points = 'many' must be of type int"),
+        (
+            {"slices": {"correction_min_m": 4.0}},
+            r"slices\.correction_min_m = 4\.0 m must be below slices\.correction_max_m",
+        ),
+        ({"io": 3}, r"\[io\] must be a table"),
+    ],
+)
 def test_bad_config_names_key_value_and_range(data, message):
     with pytest.raises(ConfigError, match=message):
         config_from_dict(data)

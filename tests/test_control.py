@@ -35,7 +35,7 @@ def _stand(rng, n=30, spacing=3.0):
 def test_control_stems_find_the_stands_offset_and_tie_one_to_one():
     rng = np.random.default_rng(3)
     stem_xy, dbh = _stand(rng)
-    offset = np.array([0.21, -0.13])            # the corrected block sits this far from the map
+    offset = np.array([0.21, -0.13])  # the corrected block sits this far from the map
     control = np.array([0, 7, 18, 29])
     m = match_control_stems(stem_xy[control] + offset, dbh[control], stem_xy, dbh, ControlConfig())
     np.testing.assert_array_equal(m.stem, control)
@@ -46,7 +46,7 @@ def test_control_stems_find_the_stands_offset_and_tie_one_to_one():
 def test_a_neighbour_within_the_match_gate_leaves_the_control_stem_out():
     rng = np.random.default_rng(4)
     stem_xy, dbh = _stand(rng)
-    stem_xy = np.vstack([stem_xy, stem_xy[7] + [0.10, 0.0]])   # a second stem 10 cm from tree 7, same size
+    stem_xy = np.vstack([stem_xy, stem_xy[7] + [0.10, 0.0]])  # a second stem 10 cm from tree 7, same size
     dbh = np.append(dbh, dbh[7])
     control = np.array([0, 7, 18, 29])
     m = match_control_stems(stem_xy[control] + [0.1, 0.1], dbh[control], stem_xy, dbh, ControlConfig())
@@ -100,10 +100,11 @@ def test_ties_to_surveyed_stems_remove_the_offset_the_stems_cannot_see():
         return result, np.hypot(*err.mean(axis=0))
 
     _, offset_free = solve(constraints)
-    tied = dataclasses.replace(constraints, control=ControlPriors(np.array([1, 6]), stems[[1, 6]],
-                                                                  np.full(2, 0.01), 2.0))
+    tied = dataclasses.replace(
+        constraints, control=ControlPriors(np.array([1, 6]), stems[[1, 6]], np.full(2, 0.01), 2.0)
+    )
     result, offset_tied = solve(tied)
-    assert offset_free > 0.15                       # the block's offset: stems alone cannot see it
+    assert offset_free > 0.15  # the block's offset: stems alone cannot see it
     assert offset_tied < 0.01
     assert result.stats["control_ties"] == 2
     np.testing.assert_allclose(result.landmarks[[1, 6], :2], stems[[1, 6]], atol=0.01)
@@ -206,18 +207,30 @@ def test_the_shipped_control_example_holds_four_reference_stems_within_a_few_cen
 # --- the command line -----------------------------------------------------------------------------------
 def _run(tmp_path, control: Path, capsys) -> tuple[int, str, str, Path]:
     out = tmp_path / "out"
-    code = main(["correct", str(SAMPLE / "survey.laz"), "--trajectory", str(SAMPLE / "trajectory.csv"),
-                 "--out", str(out), "--control", str(control)])
+    code = main(
+        [
+            "correct",
+            str(SAMPLE / "survey.laz"),
+            "--trajectory",
+            str(SAMPLE / "trajectory.csv"),
+            "--out",
+            str(out),
+            "--control",
+            str(control),
+        ]
+    )
     captured = capsys.readouterr()
     return code, captured.out, captured.err, out
 
 
-@pytest.mark.parametrize("case, content, expected", [
-    ("no dbh column", "id,x,y\nA,385010.0,6790010.0\n", "lacks the required column(s) dbh"),
-    ("far outside", "id,x,y,dbh\nA,385010.0,6790010.0,0.3\nB,395010.0,6790010.0,0.3\n",
-     "line 3: stem 'B'"),
-    ("negative sigma", "id,x,y,dbh,sigma_xy\nA,385010.0,6790010.0,0.3,-0.02\n", "line 2: sigma_xy '-0.02'"),
-])
+@pytest.mark.parametrize(
+    "case, content, expected",
+    [
+        ("no dbh column", "id,x,y\nA,385010.0,6790010.0\n", "lacks the required column(s) dbh"),
+        ("far outside", "id,x,y,dbh\nA,385010.0,6790010.0,0.3\nB,395010.0,6790010.0,0.3\n", "line 3: stem 'B'"),
+        ("negative sigma", "id,x,y,dbh,sigma_xy\nA,385010.0,6790010.0,0.3,-0.02\n", "line 2: sigma_xy '-0.02'"),
+    ],
+)
 def test_a_bad_control_file_is_refused_before_the_correction_starts(tmp_path, capsys, case, content, expected):
     control = tmp_path / "control.csv"
     control.write_text(content)

@@ -45,8 +45,12 @@ def test_outputs_are_complete(corrected):
 def test_corrected_cloud_differs_only_in_xyz(corrected):
     survey, result, root, out = corrected
     a, b = read_las_info(root / "survey.laz"), read_las_info(out / "corrected.laz")
-    assert ((a.point_count, a.point_format_id, a.version, a.crs_wkt)
-            == (b.point_count, b.point_format_id, b.version, b.crs_wkt))
+    assert (a.point_count, a.point_format_id, a.version, a.crs_wkt) == (
+        b.point_count,
+        b.point_format_id,
+        b.version,
+        b.crs_wkt,
+    )
     pa = read_points(root / "survey.laz", fields=("intensity", "truth_class"))
     pb = read_points(out / "corrected.laz", origin_m=a.default_origin(), fields=("intensity", "truth_class"))
     np.testing.assert_array_equal(pa.gps_time_s, pb.gps_time_s)
@@ -64,8 +68,13 @@ def test_double_stems_become_one_circle(corrected):
     multi = [(t, np.concatenate(v)) for t, v in trees.items() if len(v) >= 2]
     idx = np.concatenate([i for _, i in multi])
     tree_of = np.concatenate([np.full(len(i), t) for t, i in multi])
-    p_cor = reproject_points(survey.xyz_m[idx] - shift, survey.gps_time_s[idx], result.input_trajectory,
-                             result.corrected_trajectory) + shift
+    p_cor = (
+        reproject_points(
+            survey.xyz_m[idx] - shift, survey.gps_time_s[idx], result.input_trajectory, result.corrected_trajectory
+        )
+        + shift
+    )
+
     def rms(p):
         return np.sqrt(np.mean(stem_surface_residual_m(survey.stand, tree_of, p) ** 2))
 
@@ -84,9 +93,9 @@ def test_correction_reduces_trajectory_error_in_the_stand(corrected):
     truth = xyz - shift
     e_in = np.hypot(*(result.input_trajectory.xyz_m - truth)[inside, :2].T)
     e_out = np.hypot(*(result.corrected_trajectory.xyz_m - truth)[inside, :2].T)
-    assert np.sqrt(np.mean(e_out ** 2)) < np.sqrt(np.mean(e_in ** 2))
+    assert np.sqrt(np.mean(e_out**2)) < np.sqrt(np.mean(e_in**2))
     step = np.linalg.norm(np.diff(result.corrected_trajectory.xyz_m - result.input_trajectory.xyz_m, axis=0), axis=1)
-    assert step.max() < 0.01   # smooth at 200 Hz
+    assert step.max() < 0.01  # smooth at 200 Hz
 
 
 def test_survey_without_revisits_is_refused(saved_survey):
@@ -105,12 +114,12 @@ def test_verdict_names_unconstrained_stretches_and_corrections_beyond_the_report
     sigma = np.column_stack([np.full_like(t, 0.1)] * 3)
     source = Trajectory.from_rpy(t, xyz, rpy, sigma_xyz_m=sigma, sigma_rpy_deg=np.full((len(t), 3), 0.1))
     moved = xyz.copy()
-    moved[(t > 20) & (t < 30), 1] += 0.5          # 0.5 m against a 0.1 m 1-sigma: 5x
+    moved[(t > 20) & (t < 30), 1] += 0.5  # 0.5 m against a 0.1 m 1-sigma: 5x
     moved[(t >= 30) & (t < 40), 1] += 0.05
     target = Trajectory.from_rpy(t, moved, rpy)
-    used = np.concatenate([np.arange(0, 40, 2.0), [70.0]])   # stems until 38 s, then one at 70 s
+    used = np.concatenate([np.arange(0, 40, 2.0), [70.0]])  # stems until 38 s, then one at 70 s
     v = correction_verdict(source, target, used)
-    assert v["constrained_fraction"] == pytest.approx(0.53, abs=0.01)      # 0-43 s and 65-75 s
+    assert v["constrained_fraction"] == pytest.approx(0.53, abs=0.01)  # 0-43 s and 65-75 s
     assert v["unconstrained_stretches_s"] == [[43.0, 65.0], [75.0, 100.0]]
     assert len(v["beyond_3_sigma_stretches_s"]) == 1
     start, end = v["beyond_3_sigma_stretches_s"][0]
@@ -128,9 +137,10 @@ def test_verdict_counts_the_open_sky_gnss_that_holds_the_stand():
     t = np.arange(0, 100, 0.005)
     xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
     rpy = np.zeros((len(t), 3))
-    s = np.where((t < 20) | (t >= 90), 0.02, 0.3)     # open road 0-20 s and 90-100 s, canopy between
-    source = Trajectory.from_rpy(t, xyz, rpy, sigma_xyz_m=np.column_stack([s, s, s]),
-                                 sigma_rpy_deg=np.full((len(t), 3), 0.1))
+    s = np.where((t < 20) | (t >= 90), 0.02, 0.3)  # open road 0-20 s and 90-100 s, canopy between
+    source = Trajectory.from_rpy(
+        t, xyz, rpy, sigma_xyz_m=np.column_stack([s, s, s]), sigma_rpy_deg=np.full((len(t), 3), 0.1)
+    )
     a = correction_verdict(source, source, np.arange(30, 80, 2.0))["absolute_reference"]
     assert a["open_sky_before_s"] == pytest.approx(20.0, abs=0.01)
     assert a["open_sky_after_s"] == pytest.approx(10.0, abs=0.01)
@@ -148,11 +158,12 @@ def test_verdict_warns_when_open_sky_holds_only_one_end_of_the_stand():
 
     t = np.arange(0, 100, 0.005)
     xyz = np.column_stack([t, np.zeros_like(t), np.zeros_like(t)])
-    s = np.where(t < 20, 0.02, 0.3)                    # open road 0-20 s only, then 80 m into the canopy
-    source = Trajectory.from_rpy(t, xyz, np.zeros((len(t), 3)), sigma_xyz_m=np.column_stack([s, s, s]),
-                                 sigma_rpy_deg=np.full((len(t), 3), 0.1))
+    s = np.where(t < 20, 0.02, 0.3)  # open road 0-20 s only, then 80 m into the canopy
+    source = Trajectory.from_rpy(
+        t, xyz, np.zeros((len(t), 3)), sigma_xyz_m=np.column_stack([s, s, s]), sigma_rpy_deg=np.full((len(t), 3), 0.1)
+    )
     a = correction_verdict(source, source, np.arange(30, 100, 2.0))["absolute_reference"]
-    assert a["stand_reach_from_open_sky_m"] == pytest.approx(78.0, abs=0.1)   # last stem pose 98 m, open to 20 m
+    assert a["stand_reach_from_open_sky_m"] == pytest.approx(78.0, abs=0.1)  # last stem pose 98 m, open to 20 m
     assert "reaches 78 m from the nearest open-sky fix" in a["orientation"]
     assert "0.1 deg = 14 cm there" in a["orientation"]
 
@@ -200,7 +211,7 @@ def test_work_beside_the_cloud_rewrite_returns_its_value_or_its_error():
 
     with _beside(os.getpid) as wait:
         pid, seconds = wait()
-    assert pid != os.getpid() and seconds >= 0          # it ran in another process
+    assert pid != os.getpid() and seconds >= 0  # it ran in another process
     with pytest.raises(ValueError, match="bad slice"):
         with _beside(_fails, "bad slice") as wait:
             wait()
@@ -216,6 +227,7 @@ def test_work_beside_is_stopped_when_the_caller_fails_first():
             raise KeyboardInterrupt
     # Nothing of it is left running (the context kills and reaps it).
     import multiprocessing as mp
+
     assert not [p for p in mp.active_children() if p.is_alive()]
 
 
@@ -234,8 +246,10 @@ def test_a_trajectory_covering_part_of_the_cloud_corrects_that_part_and_says_so(
     t1 = result.input_trajectory.span_s[1]
     obs = result.frontend.observations
     assert len(obs) > 0 and obs.t_end_s.max() <= t1
-    a, b = read_points(root / "survey.laz"), read_points(out / "corrected.laz", origin_m=read_las_info(
-        root / "survey.laz").default_origin())
+    a, b = (
+        read_points(root / "survey.laz"),
+        read_points(out / "corrected.laz", origin_m=read_las_info(root / "survey.laz").default_origin()),
+    )
     after = a.gps_time_s > t1 + 1e-6
     assert after.any() and a.xyz_m.shape == b.xyz_m.shape
     np.testing.assert_allclose(b.xyz_m[after], a.xyz_m[after], atol=1e-3)  # outside the span: left where they are

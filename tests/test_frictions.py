@@ -29,6 +29,6 @@ def test_the_shortest_duration_asked_for_is_enough(duration_s):
     with pytest.raises(ConfigError, match=r"at least (\d+) s") as info:
         scene_for_duration(scene, duration_s)
     asked = int(re.search(r"at least (\d+) s", str(info.value)).group(1))
-    scene_for_duration(scene, asked)                 # what the message asks for is accepted
+    scene_for_duration(scene, asked)  # what the message asks for is accepted
     with pytest.raises(ConfigError):
         scene_for_duration(scene, math.floor(asked) - 1.0)

@@ -25,7 +25,7 @@ def test_circle_factor_jacobians_match_finite_differences(lean_taper):
     pose = _pose([2.0, -3.0, 40.0], [10.0, -4.0, 2.0])
     landmark = np.array([13.0, -1.0, 0.15, *lean_taper])
     p_body = rng.normal([2.0, 3.0, 1.2], 0.5, (25, 3))
-    dz = rng.uniform(-0.3, 0.3, 25)   # heights above the landmark's reference, fixed from the input
+    dz = rng.uniform(-0.3, 0.3, 25)  # heights above the landmark's reference, fixed from the input
     R, t = pose.rotation().matrix(), pose.translation()
     e0, J_pose, J_lm = circle_residuals(R, t, landmark, dz, p_body, True)
     h = 1e-6
@@ -41,8 +41,10 @@ def test_circle_factor_jacobians_match_finite_differences(lean_taper):
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
-        num_lm[:, k] = (circle_residuals(R, t, landmark + d, dz, p_body, False)[0]
-                        - circle_residuals(R, t, landmark - d, dz, p_body, False)[0]) / (2 * h)
+        num_lm[:, k] = (
+            circle_residuals(R, t, landmark + d, dz, p_body, False)[0]
+            - circle_residuals(R, t, landmark - d, dz, p_body, False)[0]
+        ) / (2 * h)
     np.testing.assert_allclose(J_pose, num_pose, atol=1e-7)
     np.testing.assert_allclose(J_lm, num_lm, atol=1e-7)
 
@@ -61,10 +63,12 @@ def test_centre_factor_jacobians_match_finite_differences():
         d[k] = h
         pp = [p.retract(d) for p in poses]
         pm = [p.retract(-d) for p in poses]
-        ep = centre_residuals(np.array([p.rotation().matrix() for p in pp]), np.array([p.translation() for p in pp]),
-                               lm, dz, c_body)[0]
-        em = centre_residuals(np.array([p.rotation().matrix() for p in pm]), np.array([p.translation() for p in pm]),
-                               lm, dz, c_body)[0]
+        ep = centre_residuals(
+            np.array([p.rotation().matrix() for p in pp]), np.array([p.translation() for p in pp]), lm, dz, c_body
+        )[0]
+        em = centre_residuals(
+            np.array([p.rotation().matrix() for p in pm]), np.array([p.translation() for p in pm]), lm, dz, c_body
+        )[0]
         np.testing.assert_allclose(J_pose[:, :, k], (ep - em) / (2 * h), atol=1e-6)
     for k in range(6):
         d = np.zeros(6)
@@ -108,8 +112,9 @@ def _synthetic_survey(rng):
     xyz_true = np.column_stack([x, y, np.full_like(t, 2.0)])
     rpy = np.column_stack([np.zeros_like(t), np.zeros_like(t), yaw])
     truth = Trajectory.from_rpy(t, xyz_true, rpy)
-    drift = np.column_stack([0.35 * np.sin(2 * np.pi * t / 80.0), 0.25 * np.sin(2 * np.pi * t / 80.0 + 1.0),
-                             np.zeros_like(t)])
+    drift = np.column_stack(
+        [0.35 * np.sin(2 * np.pi * t / 80.0), 0.25 * np.sin(2 * np.pi * t / 80.0 + 1.0), np.zeros_like(t)]
+    )
     sigma = np.column_stack([np.full_like(t, 0.3)] * 2 + [np.full_like(t, 0.1)])
     sig_rpy = np.column_stack([np.full_like(t, 0.03)] * 2 + [np.full_like(t, 0.2)])
     nav = Trajectory.from_rpy(t, xyz_true + drift, rpy, sigma_xyz_m=sigma, sigma_rpy_deg=sig_rpy)
@@ -124,7 +129,7 @@ def _synthetic_survey(rng):
             world = np.column_stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang), rng.uniform(3.0, 3.5, 60)])
             world[:, :2] += rng.normal(0, 0.005, (60, 2))
             Rt = truth.rotations[node].as_matrix()
-            p_body = (world - truth.xyz_m[node]) @ Rt   # what the scanner measured
+            p_body = (world - truth.xyz_m[node]) @ Rt  # what the scanner measured
             nodes.append(node)
             lms.append(j)
             pts.append(p_body)
@@ -142,8 +147,9 @@ def _synthetic_survey(rng):
     for o, p in enumerate(pts):
         cx, cy, _ = _fit_circle(p[:, :2] @ np.eye(2))  # body frame: circle fit in the body xy plane
         centres.append([cx, cy, p[:, 2].mean()])
-    constraints = StemConstraints(nodes, np.array(lms), np.array(offsets), np.concatenate(pts), init,
-                                  np.full(8, 3.25), np.array(centres))
+    constraints = StemConstraints(
+        nodes, np.array(lms), np.array(offsets), np.concatenate(pts), init, np.full(8, 3.25), np.array(centres)
+    )
     return truth, nav, constraints, stems, radius
 
 
@@ -196,7 +202,7 @@ def test_stand_placement_is_the_marginal_of_the_mean_pose_in_world_axes():
 
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     # Body x points north (heading 90°): a body-x sigma is a world-y sigma.
-    sig_body = np.array([0.01, 0.01, 0.004, 0.10, 0.20, 0.3])   # [ω (rad), v (m)]
+    sig_body = np.array([0.01, 0.01, 0.004, 0.10, 0.20, 0.3])  # [ω (rad), v (m)]
     for i in range(4):
         pose = _pose([0.0, 0.0, 90.0], [10.0 * i, 5.0, 1.0])
         values.insert(X(i), pose)

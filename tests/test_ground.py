@@ -25,8 +25,11 @@ SIZE_M = 24.0
 
 def terrain_m(x, y):
     """A 25° plane (rising to the east) with bumps of 10 cm over 3–6 m: the exact ground."""
-    return (np.tan(np.radians(SLOPE_DEG)) * x + 0.10 * np.sin(2 * np.pi * x / 6.0) * np.cos(2 * np.pi * y / 4.0)
-            + 0.05 * np.sin(2 * np.pi * (x + y) / 3.0))
+    return (
+        np.tan(np.radians(SLOPE_DEG)) * x
+        + 0.10 * np.sin(2 * np.pi * x / 6.0) * np.cos(2 * np.pi * y / 4.0)
+        + 0.05 * np.sin(2 * np.pi * (x + y) / 3.0)
+    )
 
 
 def cluttered_slope(seed: int = 3):
@@ -141,8 +144,9 @@ def test_height_at_is_bilinear_between_nodes_and_clamped_outside():
     h = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])
     m = GroundModel(10.0, 20.0, 0.5, h, np.ones_like(h, bool))
     # Nodes sit at cell centres: (10.25, 20.25) is node (0, 0).
-    np.testing.assert_allclose(m.height_at(np.array([10.25, 10.5, 10.75]), np.array([20.25, 20.5, 20.75])),
-                               [0.0, 2.0, 4.0])
+    np.testing.assert_allclose(
+        m.height_at(np.array([10.25, 10.5, 10.75]), np.array([20.25, 20.5, 20.75])), [0.0, 2.0, 4.0]
+    )
     np.testing.assert_allclose(m.height_at(np.array([0.0, 99.0]), np.array([0.0, 99.0])), [0.0, 5.0])
     xyz = np.array([[10.5, 20.5, 7.0]])
     np.testing.assert_allclose(m.height_above_ground(xyz), [5.0])
@@ -167,15 +171,18 @@ def test_extract_slice_selects_the_band_and_keeps_source_indices(slope, model):
         extract_slice(xyz, None, model, 2.0, 1.0)
 
 
-@pytest.mark.parametrize("section, values, message", [
-    ("ground", {"cell_m": 1.0, "coarse_cell_m": 0.5}, "coarse_cell_m"),
-    ("ground", {"final_window_m": 0.2}, "final_window_m"),
-    ("ground", {"tolerance_m": 0.0}, "ground.tolerance_m"),
-    ("ground", {"window_cells": 0}, "ground.window_cells"),
-    ("ground", {"refine_band_m": -0.1}, "ground.refine_band_m"),
-    ("slices", {"dbh_min_m": 1.4}, "breast height"),
-    ("slices", {"correction_min_m": 3.5}, "correction_min_m"),
-])
+@pytest.mark.parametrize(
+    "section, values, message",
+    [
+        ("ground", {"cell_m": 1.0, "coarse_cell_m": 0.5}, "coarse_cell_m"),
+        ("ground", {"final_window_m": 0.2}, "final_window_m"),
+        ("ground", {"tolerance_m": 0.0}, "ground.tolerance_m"),
+        ("ground", {"window_cells": 0}, "ground.window_cells"),
+        ("ground", {"refine_band_m": -0.1}, "ground.refine_band_m"),
+        ("slices", {"dbh_min_m": 1.4}, "breast height"),
+        ("slices", {"correction_min_m": 3.5}, "correction_min_m"),
+    ],
+)
 def test_config_rejects_bad_ground_and_slice_keys(section, values, message):
     with pytest.raises(ConfigError, match=message):
         config_from_dict({section: values})

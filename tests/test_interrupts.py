@@ -12,6 +12,7 @@ from forestslam.cli import main
 
 def _interrupt_wrapped_in(error_type):
     """What lazrs and numba do with a Ctrl-C that arrives inside them: another error on the way out."""
+
     def run(*args, **kwargs):
         try:
             os.kill(os.getpid(), signal.SIGINT)  # its handler runs at the next bytecode
@@ -20,12 +21,14 @@ def _interrupt_wrapped_in(error_type):
         except KeyboardInterrupt:
             raise error_type("CPUDispatcher(<function _cast>) returned a result with an exception set") from None
         pytest.fail("SIGINT did not arrive")
+
     return run
 
 
 @pytest.mark.parametrize("error_type", [SystemError, OSError])
-def test_an_interrupt_a_library_wraps_into_its_own_error_is_still_an_interrupt(tmp_path, monkeypatch, capsys,
-                                                                                error_type):
+def test_an_interrupt_a_library_wraps_into_its_own_error_is_still_an_interrupt(
+    tmp_path, monkeypatch, capsys, error_type
+):
     monkeypatch.setattr("forestslam.api.detect_stems", _interrupt_wrapped_in(error_type))
     (tmp_path / "cloud.laz").write_bytes(b"")
     code = main(["stems", str(tmp_path / "cloud.laz"), "--out", str(tmp_path / "stems.csv")])

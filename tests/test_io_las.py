@@ -26,8 +26,7 @@ WKT = (
     'PARAMETER["false_easting",500000],UNIT["metre",1],AUTHORITY["EPSG","3067"]]'
 )
 ORIGIN_M = np.array([385_000.0, 6_790_000.0, 0.0])
-GPS_TYPES = {"adjusted_standard": laspy.header.GpsTimeType.STANDARD,
-             "week_seconds": laspy.header.GpsTimeType.WEEK_TIME}
+GPS_TYPES = {"adjusted_standard": laspy.header.GpsTimeType.STANDARD, "week_seconds": laspy.header.GpsTimeType.WEEK_TIME}
 LASZIP_USER_ID = b"laszip encoded"
 # (point format, version): the legacy formats in 1.2, the 1.4 formats, and a legacy format in 1.4.
 FORMATS = [(0, "1.2"), (1, "1.2"), (3, "1.2"), (3, "1.4"), (6, "1.4"), (7, "1.4"), (8, "1.4")]
@@ -40,10 +39,12 @@ def _random_source(path: Path, pf: int, version: str, gps_time_type: str, n: int
     """A file with random bytes in every standard dimension, two extra-bytes dims, VLRs and an EVLR."""
     rng = np.random.default_rng(seed)
     header = laspy.LasHeader(point_format=pf, version=version)
-    header.add_extra_dims([
-        laspy.ExtraBytesParams("range_m", np.float64, description="range from the scanner"),
-        laspy.ExtraBytesParams("beam", np.uint8, description="laser beam id"),
-    ])
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams("range_m", np.float64, description="range from the scanner"),
+            laspy.ExtraBytesParams("beam", np.uint8, description="laser beam id"),
+        ]
+    )
     header.scales = np.array([0.001, 0.001, 0.001])
     header.offsets = np.array([385_000.0, 6_790_000.0, 0.0])
     header.global_encoding.gps_time_type = GPS_TYPES[gps_time_type]
@@ -77,20 +78,22 @@ def _random_source(path: Path, pf: int, version: str, gps_time_type: str, n: int
 def _raw_records(path: Path) -> list[tuple[bytes, int, bytes, bytes]]:
     """(user_id, record_id, description, payload) of every VLR and EVLR, parsed from the file's bytes."""
     data = path.read_bytes()
-    header_size, = struct.unpack_from("<H", data, 94)
-    count, = struct.unpack_from("<I", data, 100)
+    (header_size,) = struct.unpack_from("<H", data, 94)
+    (count,) = struct.unpack_from("<I", data, 100)
     records, pos = [], header_size
     for _ in range(count):
         user_id, record_id, length, description = struct.unpack_from("<16sHH32s", data, pos + 2)
-        records.append((user_id.rstrip(b"\0"), record_id, description.rstrip(b"\0"),
-                        data[pos + 54:pos + 54 + length]))
+        records.append(
+            (user_id.rstrip(b"\0"), record_id, description.rstrip(b"\0"), data[pos + 54 : pos + 54 + length])
+        )
         pos += 54 + length
     if data[25] >= 4:  # LAS 1.4: EVLRs after the points
         pos, n_evlrs = struct.unpack_from("<QI", data, 235)
         for _ in range(n_evlrs):
             user_id, record_id, length, description = struct.unpack_from("<16sHQ32s", data, pos + 2)
-            records.append((user_id.rstrip(b"\0"), record_id, description.rstrip(b"\0"),
-                            data[pos + 60:pos + 60 + length]))
+            records.append(
+                (user_id.rstrip(b"\0"), record_id, description.rstrip(b"\0"), data[pos + 60 : pos + 60 + length])
+            )
             pos += 60 + length
     # The LASzip VLR describes the compression, not the data; it is rebuilt by every writer.
     return [r for r in records if r[0] != LASZIP_USER_ID]
@@ -145,8 +148,7 @@ def test_identity_rewrite_keeps_everything(tmp_path, pf, version, suffix, gps_ti
     src = _random_source(tmp_path / f"src{suffix}", pf, version, gps_time_type, n=7_001)
     dst = tmp_path / f"dst{suffix}"
 
-    written = rewrite_xyz(src, dst, _identity, origin_m=ORIGIN_M, chunk_points=2_000,
-                          fields=("intensity", "range_m"))
+    written = rewrite_xyz(src, dst, _identity, origin_m=ORIGIN_M, chunk_points=2_000, fields=("intensity", "range_m"))
 
     assert written == 7_001
     _assert_same_file_content(src, dst)
@@ -213,8 +215,10 @@ def test_parallel_and_serial_laz_are_identical(tmp_path, monkeypatch):
     monkeypatch.undo()
     parallel_read = read_points(tmp_path / "parallel.laz", origin_m=ORIGIN_M)
 
-    assert laspy.read(tmp_path / "parallel.laz").points.array.tobytes() == \
-        laspy.read(tmp_path / "serial.laz").points.array.tobytes()
+    assert (
+        laspy.read(tmp_path / "parallel.laz").points.array.tobytes()
+        == laspy.read(tmp_path / "serial.laz").points.array.tobytes()
+    )
     np.testing.assert_array_equal(serial_read.xyz_m, parallel_read.xyz_m)
     np.testing.assert_array_equal(serial_read.gps_time_s, parallel_read.gps_time_s)
 
@@ -249,15 +253,23 @@ def test_default_origin_is_round_and_near_the_data(tmp_path):
     assert doctest.testmod(las_header).failed == 0 and doctest.testmod(las_read).failed == 0
 
 
-@pytest.mark.parametrize("scale, expected_x, expected_y", [
-    (0.001, 385_123.457, 6_791_234.568),     # millimetre grid: stored value is the rounded one
-    (0.0001, 385_123.4567, 6_791_234.5678),  # fine enough to hold the value itself
-])
+@pytest.mark.parametrize(
+    "scale, expected_x, expected_y",
+    [
+        (0.001, 385_123.457, 6_791_234.568),  # millimetre grid: stored value is the rounded one
+        (0.0001, 385_123.4567, 6_791_234.5678),  # fine enough to hold the value itself
+    ],
+)
 def test_local_coordinates_lose_no_precision(tmp_path, scale, expected_x, expected_y):
     origin = np.array([385_100.0, 6_791_200.0, 0.0])
     src = tmp_path / "p.laz"
-    write_points(src, np.array([[385_123.4567, 6_791_234.5678, 87.5]]), gps_time_s=np.array([0.0]),
-                 scales=(scale,) * 3, offsets=(385_000.0, 6_790_000.0, 0.0))
+    write_points(
+        src,
+        np.array([[385_123.4567, 6_791_234.5678, 87.5]]),
+        gps_time_s=np.array([0.0]),
+        scales=(scale,) * 3,
+        offsets=(385_000.0, 6_790_000.0, 0.0),
+    )
     xyz = read_points(src, origin_m=origin).xyz_m[0]
     assert abs(xyz[0] - (expected_x - origin[0])) < 1e-9
     assert abs(xyz[1] - (expected_y - origin[1])) < 1e-9
@@ -284,8 +296,7 @@ def test_shift_changes_only_x_and_bounds(tmp_path):
 def test_rewrite_reports_progress(tmp_path):
     src = _random_source(tmp_path / "src.las", 1, "1.2", "week_seconds", n=2_500)
     done = []
-    rewrite_xyz(src, tmp_path / "dst.las", _identity, origin_m=ORIGIN_M, chunk_points=1_000,
-                progress=done.append)
+    rewrite_xyz(src, tmp_path / "dst.las", _identity, origin_m=ORIGIN_M, chunk_points=1_000, progress=done.append)
     assert done == [1_000, 2_000, 2_500]
 
 
@@ -401,8 +412,7 @@ def test_rewrite_decompresses_every_field(tmp_path, monkeypatch):
 @pytest.mark.parametrize("gps_time_type", ["adjusted_standard", "week_seconds"])
 def test_gps_time_type_is_detected(tmp_path, gps_time_type):
     path = tmp_path / "t.las"
-    write_points(path, ORIGIN_M + np.ones((3, 3)), gps_time_s=np.array([1.0, 2.0, 3.0]),
-                 gps_time_type=gps_time_type)
+    write_points(path, ORIGIN_M + np.ones((3, 3)), gps_time_s=np.array([1.0, 2.0, 3.0]), gps_time_type=gps_time_type)
     assert read_las_info(path).gps_time_type == gps_time_type
     expected_bit = gps_time_type == "adjusted_standard"
     assert bool(laspy.read(path).header.global_encoding.value & 1) == expected_bit
@@ -419,8 +429,14 @@ def test_file_without_gps_time(tmp_path):
 
 def test_write_points_sets_header_strings_and_crs(tmp_path):
     path = tmp_path / "h.las"
-    write_points(path, ORIGIN_M + np.ones((2, 3)), gps_time_s=np.zeros(2), crs_wkt=WKT,
-                 system_identifier="sim", generating_software="forestslam 0.1")
+    write_points(
+        path,
+        ORIGIN_M + np.ones((2, 3)),
+        gps_time_s=np.zeros(2),
+        crs_wkt=WKT,
+        system_identifier="sim",
+        generating_software="forestslam 0.1",
+    )
     header = laspy.read(path).header
     assert (header.system_identifier, header.generating_software) == ("sim", "forestslam 0.1")
     assert header.global_encoding.wkt

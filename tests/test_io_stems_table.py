@@ -48,8 +48,13 @@ def test_round_trip_keeps_ids_positions_dbh_and_extra_columns(tmp_path):
 
 
 def test_world_coordinates_are_written_with_mm_precision(tmp_path):
-    columns = {"id": np.array(["a"]), "x": np.array([1.23449]), "y": np.array([2.0]), "z": np.array([0.5]),
-               "dbh": np.array([0.25])}
+    columns = {
+        "id": np.array(["a"]),
+        "x": np.array([1.23449]),
+        "y": np.array([2.0]),
+        "z": np.array([0.5]),
+        "dbh": np.array([0.25]),
+    }
     text = write_stem_table(tmp_path / "s.csv", columns, origin_m=ORIGIN_M).read_text()
     assert text == "id,x,y,z,dbh\na,385001.234,6790002.000,100.500,0.2500\n"
 
@@ -72,8 +77,11 @@ def test_round_trip_without_z(tmp_path):
 
 @pytest.mark.parametrize("separator", [",", ";", "\t", " "])
 def test_separators_case_and_column_order(tmp_path, separator):
-    rows = [["DBH", "Y", "Id", "X", "Z"], ["0.25", "6790001.5", "7", "385002.5", "121"],
-            ["0.3", "6790003.5", "8", "385004.5", "122"]]
+    rows = [
+        ["DBH", "Y", "Id", "X", "Z"],
+        ["0.25", "6790001.5", "7", "385002.5", "121"],
+        ["0.3", "6790003.5", "8", "385004.5", "122"],
+    ]
     path = _write(tmp_path / "s.txt", "\n".join(separator.join(r) for r in rows) + "\n")
     table = read_reference_stems(path, origin_m=ORIGIN_M)
     np.testing.assert_array_equal(table.id, ["7", "8"])

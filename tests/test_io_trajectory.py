@@ -61,10 +61,10 @@ def test_csv_header_lists_sigma_columns_only_when_asked(tmp_path):
     def first(p):
         return p.read_text().split("\n", 1)[0]
 
-    assert first(write_trajectory(tmp_path / "a.csv", _survey())) == \
-        "time,x,y,z,roll,pitch,yaw,sx,sy,sz,sroll,spitch,syaw"
-    assert first(write_trajectory(tmp_path / "b.csv", _survey(), include_sigmas=False)) == \
-        "time,x,y,z,roll,pitch,yaw"
+    assert (
+        first(write_trajectory(tmp_path / "a.csv", _survey())) == "time,x,y,z,roll,pitch,yaw,sx,sy,sz,sroll,spitch,syaw"
+    )
+    assert first(write_trajectory(tmp_path / "b.csv", _survey(), include_sigmas=False)) == "time,x,y,z,roll,pitch,yaw"
     assert first(write_trajectory(tmp_path / "c.csv", _survey(sigmas=False))) == "time,x,y,z,roll,pitch,yaw"
 
 
@@ -85,8 +85,10 @@ def test_world_coordinates_survive_to_a_micrometre(tmp_path):
 
 
 def test_default_origin_floors_the_first_pose_to_100_m(tmp_path):
-    path = _write_text(tmp_path / "t.csv", "time,x,y,z,roll,pitch,yaw\n"
-                       "1.0,385123.25,6790456.5,121.75,0,0,0\n2.0,385124.25,6790457.5,122.75,0,0,0\n")
+    path = _write_text(
+        tmp_path / "t.csv",
+        "time,x,y,z,roll,pitch,yaw\n1.0,385123.25,6790456.5,121.75,0,0,0\n2.0,385124.25,6790457.5,122.75,0,0,0\n",
+    )
     traj = read_trajectory(path)
     np.testing.assert_array_equal(traj.origin_m, [385100.0, 6790400.0, 100.0])
     np.testing.assert_allclose(traj.xyz_m[0], [23.25, 56.5, 21.75], atol=1e-9)
@@ -102,10 +104,12 @@ def test_explicit_origin_and_time_offset(tmp_path):
 
 
 def test_header_any_case_any_order_extra_columns_ignored(tmp_path):
-    path = _write_text(tmp_path / "t.csv",
-                       "Yaw, Status ,X,y,Z,TIME,roll,Pitch,quality\n"
-                       "90,FIX,385000.5,6790000.5,120,10.0,1,2,0.9\n"
-                       "91,FLOAT,385001.5,6790001.5,121,10.005,1,2,0.8\n")
+    path = _write_text(
+        tmp_path / "t.csv",
+        "Yaw, Status ,X,y,Z,TIME,roll,Pitch,quality\n"
+        "90,FIX,385000.5,6790000.5,120,10.0,1,2,0.9\n"
+        "91,FLOAT,385001.5,6790001.5,121,10.005,1,2,0.8\n",
+    )
     traj = read_trajectory(path)
     np.testing.assert_allclose(traj.time_s, [10.0, 10.005])
     np.testing.assert_allclose(traj.xyz_m + traj.origin_m, [[385000.5, 6790000.5, 120], [385001.5, 6790001.5, 121]])
@@ -113,15 +117,20 @@ def test_header_any_case_any_order_extra_columns_ignored(tmp_path):
 
 
 def test_comments_blank_lines_crlf_and_bom_are_accepted(tmp_path):
-    text = ("\ufeff# exported by SBET tool\r\n\r\ntime,x,y,z,roll,pitch,yaw\r\n# after the header\r\n"
-            "1.0,0,0,0,0,0,0\r\n\r\n2.0,1,0,0,0,0,0  # trailing note\r\n3.0,2,0,0,0,0,0\r\n")
+    text = (
+        "\ufeff# exported by SBET tool\r\n\r\ntime,x,y,z,roll,pitch,yaw\r\n# after the header\r\n"
+        "1.0,0,0,0,0,0,0\r\n\r\n2.0,1,0,0,0,0,0  # trailing note\r\n3.0,2,0,0,0,0,0\r\n"
+    )
     traj = read_trajectory(_write_text(tmp_path / "t.csv", text))
     np.testing.assert_allclose(traj.time_s, [1.0, 2.0, 3.0])
 
 
 def test_sigma_columns_are_read_as_given(tmp_path):
-    path = _write_text(tmp_path / "t.csv", "time x y z roll pitch yaw sx sy sz sroll spitch syaw\n"
-                       "1 0 0 0 0 0 0 0.01 0.02 0.03 0.1 0.2 0.3\n2 1 0 0 0 0 0 0.04 0.05 0.06 0.4 0.5 0.6\n")
+    path = _write_text(
+        tmp_path / "t.csv",
+        "time x y z roll pitch yaw sx sy sz sroll spitch syaw\n"
+        "1 0 0 0 0 0 0 0.01 0.02 0.03 0.1 0.2 0.3\n2 1 0 0 0 0 0 0.04 0.05 0.06 0.4 0.5 0.6\n",
+    )
     traj = read_trajectory(path)
     np.testing.assert_allclose(traj.sigma_xyz_m, [[0.01, 0.02, 0.03], [0.04, 0.05, 0.06]])
     np.testing.assert_allclose(traj.sigma_rpy_deg, [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
@@ -170,34 +179,74 @@ ERROR_CASES = [
     ("header only", "t.csv", HEADER, ["at least 2", "found 0"]),
     ("one row", "t.csv", HEADER + ROW1, ["at least 2", "found 1"]),
     ("missing columns", "t.csv", "time,x,y,z,yaw\n1,2,3,4,5\n", ["roll, pitch", "header found", "'time,x,y,z,yaw'"]),
-    ("partial sigma group", "t.csv", HEADER.strip() + ",sx,sy\n" + "1,0,0,0,0,0,0,1,1\n2,1,0,0,0,0,0,1,1\n",
-     ["lacks sz", "sx,sy,sz"]),
-    ("partial angle sigma group", "t.csv", HEADER.strip() + ",syaw\n1,0,0,0,0,0,0,1\n2,1,0,0,0,0,0,1\n",
-     ["lacks sroll, spitch"]),
+    (
+        "partial sigma group",
+        "t.csv",
+        HEADER.strip() + ",sx,sy\n" + "1,0,0,0,0,0,0,1,1\n2,1,0,0,0,0,0,1,1\n",
+        ["lacks sz", "sx,sy,sz"],
+    ),
+    (
+        "partial angle sigma group",
+        "t.csv",
+        HEADER.strip() + ",syaw\n1,0,0,0,0,0,0,1\n2,1,0,0,0,0,0,1\n",
+        ["lacks sroll, spitch"],
+    ),
     ("duplicate header column", "t.csv", "time,x,x,y,z,roll,pitch,yaw\n", ["'x' appears twice"]),
     ("non-numeric", "t.csv", HEADER + ROW1 + "2.0,385001,abc,120,0,0,0\n", ["line 3", "column 'y'", "'abc'"]),
     ("empty field", "t.csv", HEADER + ROW1 + "2.0,385001,,120,0,0,0\n", ["line 3", "column 'y'", "empty"]),
     ("NaN", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,nan,0,0,0\n", ["line 3", "column 'z'", "not a finite"]),
     ("inf", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,120,inf,0,0\n", ["line 3", "column 'roll'", "finite"]),
-    ("NaN after comments", "t.csv", "# c\n" + HEADER + "# c\n" + ROW1 + "\n" + "2.0,nan,6790000,120,0,0,0\n",
-     ["line 6", "column 'x'"]),
-    ("duplicate time", "t.csv", HEADER + ROW1 + ROW1.replace("385000", "385002"),
-     ["line 3", "repeats line 2", "1.000000 s", "increase strictly"]),
-    ("shuffled times", "t.csv", HEADER + ROW1 + ROW2 + "1.5,385001,6790000,120,0,0,0\n",
-     ["line 4", "(1.500000 s) goes back from line 3 (2.000000 s)"]),
-    ("roll out of range", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,120,181,0,0\n",
-     ["line 3", "column 'roll'", "181", "[-180, 180]"]),
-    ("pitch out of range", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,120,0,-90.5,0\n",
-     ["line 3", "column 'pitch'", "[-90, 90]"]),
-    ("yaw out of range", "t.csv", HEADER + "1.0,385000,6790000,120,0,0,400\n" + ROW2,
-     ["line 2", "column 'yaw'", "400", "[-360, 360]"]),
-    ("negative sigma", "t.csv", "time,x,y,z,roll,pitch,yaw,sx,sy,sz\n1,0,0,0,0,0,0,1,1,1\n2,1,0,0,0,0,0,1,-1,1\n",
-     ["line 3", "column 'sy'"]),
+    (
+        "NaN after comments",
+        "t.csv",
+        "# c\n" + HEADER + "# c\n" + ROW1 + "\n" + "2.0,nan,6790000,120,0,0,0\n",
+        ["line 6", "column 'x'"],
+    ),
+    (
+        "duplicate time",
+        "t.csv",
+        HEADER + ROW1 + ROW1.replace("385000", "385002"),
+        ["line 3", "repeats line 2", "1.000000 s", "increase strictly"],
+    ),
+    (
+        "shuffled times",
+        "t.csv",
+        HEADER + ROW1 + ROW2 + "1.5,385001,6790000,120,0,0,0\n",
+        ["line 4", "(1.500000 s) goes back from line 3 (2.000000 s)"],
+    ),
+    (
+        "roll out of range",
+        "t.csv",
+        HEADER + ROW1 + "2.0,385001,6790000,120,181,0,0\n",
+        ["line 3", "column 'roll'", "181", "[-180, 180]"],
+    ),
+    (
+        "pitch out of range",
+        "t.csv",
+        HEADER + ROW1 + "2.0,385001,6790000,120,0,-90.5,0\n",
+        ["line 3", "column 'pitch'", "[-90, 90]"],
+    ),
+    (
+        "yaw out of range",
+        "t.csv",
+        HEADER + "1.0,385000,6790000,120,0,0,400\n" + ROW2,
+        ["line 2", "column 'yaw'", "400", "[-360, 360]"],
+    ),
+    (
+        "negative sigma",
+        "t.csv",
+        "time,x,y,z,roll,pitch,yaw,sx,sy,sz\n1,0,0,0,0,0,0,1,1,1\n2,1,0,0,0,0,0,1,-1,1\n",
+        ["line 3", "column 'sy'"],
+    ),
     ("too few values", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,120,0,0\n", ["line 3", "6 values", "7 columns"]),
     ("too many values", "t.csv", HEADER + ROW1 + "2.0,385001,6790000,120,0,0,0,9\n", ["line 3", "8 values"]),
     ("numbers but no header", "t.csv", ROW1 + ROW2, ["line 1", "no header", "time,x,y,z,roll,pitch,yaw"]),
-    ("TUM zero quaternion", "t.tum", "# tum\n1 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 0\n",
-     ["line 3", "qx,qy,qz,qw", "zero norm"]),
+    (
+        "TUM zero quaternion",
+        "t.tum",
+        "# tum\n1 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 0\n",
+        ["line 3", "qx,qy,qz,qw", "zero norm"],
+    ),
     ("TUM short row", "t.tum", "1 0 0 0 0 0 0 1\n2 1 0 0 0 0 1\n", ["line 2", "7 values", "TUM format has 8"]),
     ("TUM text", "t.tum", "1 0 0 0 0 0 0 1\n2 1 0 0 0 0 x 1\n", ["line 2", "column 'qz'"]),
     ("TUM times back", "t.txt", "2 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n", ["line 2", "column 'timestamp'"]),
@@ -254,8 +303,11 @@ def world_trajectories(draw):
     steps = draw(st.lists(st.floats(1e-3, 100.0), min_size=n - 1, max_size=n - 1))
     t = draw(st.floats(0.0, 1e9)) + np.concatenate([[0.0], np.cumsum(steps)])
     local = np.array(draw(st.lists(st.tuples(*[st.floats(-2000, 2000)] * 3), min_size=n, max_size=n)))
-    rpy = np.array(draw(st.lists(st.tuples(st.floats(-180, 180), st.floats(-90, 90), st.floats(-360, 360)),
-                                 min_size=n, max_size=n)))
+    rpy = np.array(
+        draw(
+            st.lists(st.tuples(st.floats(-180, 180), st.floats(-90, 90), st.floats(-360, 360)), min_size=n, max_size=n)
+        )
+    )
     kw = {}
     if draw(st.booleans()):
         kw["sigma_xyz_m"] = np.array(draw(st.lists(st.tuples(*[st.floats(0, 10)] * 3), min_size=n, max_size=n)))
@@ -281,8 +333,10 @@ def test_any_valid_trajectory_round_trips(tmp_path, traj, fmt):
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=14, max_size=14),
-       st.sampled_from([",", " "]))
+@given(
+    st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=14, max_size=14),
+    st.sampled_from([",", " "]),
+)
 def test_any_numbers_either_load_or_raise_input_format_error(tmp_path, values, sep):
     header = sep.join(["time", "x", "y", "z", "roll", "pitch", "yaw"])
     rows = [sep.join(repr(v) for v in values[:7]), sep.join(repr(v) for v in values[7:])]

@@ -34,11 +34,22 @@ ROOT = "<root>"  # the part of forestslam/__init__.py: the public API, which imp
 BOTTOM, IO, METHOD, PRODUCTS, TOP = range(5)
 LAYER_NAMES = ("bottom", "io", "method", "products", "top")
 LAYER = {
-    "errors": BOTTOM, "config": BOTTOM, "geometry": BOTTOM,
+    "errors": BOTTOM,
+    "config": BOTTOM,
+    "geometry": BOTTOM,
     "io": IO,
-    "frontend": METHOD, "backend": METHOD,
-    "pipeline": PRODUCTS, "reproject": PRODUCTS, "outputs": PRODUCTS, "validation": PRODUCTS, "summary": PRODUCTS,
-    "report": TOP, "api": TOP, "cli": TOP, "batch": TOP, ROOT: TOP,
+    "frontend": METHOD,
+    "backend": METHOD,
+    "pipeline": PRODUCTS,
+    "reproject": PRODUCTS,
+    "outputs": PRODUCTS,
+    "validation": PRODUCTS,
+    "summary": PRODUCTS,
+    "report": TOP,
+    "api": TOP,
+    "cli": TOP,
+    "batch": TOP,
+    ROOT: TOP,
 }
 SIMULATE = "simulate"
 CORE = {part for part, layer in LAYER.items() if layer < TOP}
@@ -53,13 +64,13 @@ BACKEND_MAY_TAKE = {"StemFits", "Observations"}
 class Import:
     """One import of a forestslam module by a forestslam module."""
 
-    path: Path        # the importing file
+    path: Path  # the importing file
     line: int
-    statement: str    # as written
-    importer: str     # dotted module name of the importing file
-    target: str       # dotted module name imported (``from m import x``: m.x when that is a module, else m)
+    statement: str  # as written
+    importer: str  # dotted module name of the importing file
+    target: str  # dotted module name imported (``from m import x``: m.x when that is a module, else m)
     names: tuple[str, ...]  # the names taken (``from m import a, b``), () for ``import m``
-    where: str        # "module level", "in f()", "under TYPE_CHECKING"
+    where: str  # "module level", "in f()", "under TYPE_CHECKING"
 
     def __str__(self) -> str:
         return f"{self.path}:{self.line}: {self.statement}  [{self.where}; -> {self.target}]"
@@ -105,8 +116,9 @@ class _Collector(ast.NodeVisitor):
 
     def visit_If(self, node):
         test = node.test
-        if (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
-                (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"):
+        if (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+            isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+        ):
             self.where.append("under TYPE_CHECKING")
             for child in node.body:
                 self.visit(child)
@@ -117,8 +129,9 @@ class _Collector(ast.NodeVisitor):
             self.generic_visit(node)
 
     def _add(self, node, target: str, names: tuple[str, ...]) -> None:
-        self.found.append(Import(self.shown, node.lineno, ast.unparse(node), self.module, target, names,
-                                 self._context()))
+        self.found.append(
+            Import(self.shown, node.lineno, ast.unparse(node), self.module, target, names, self._context())
+        )
 
     def visit_Import(self, node):
         for alias in node.names:
@@ -166,22 +179,43 @@ def _layer_text(part: str) -> str:
 
 # Each rule: (id, what it says, broken(import, importer's part, target's part) -> bool).
 RULES = [
-    ("placed", "every module has a place in the layout (add a new part to LAYER in tests/test_layout.py)",
-     lambda imp, src, dst: src not in LAYER and src != SIMULATE or dst not in LAYER and dst != SIMULATE),
-    ("downward", "imports run downward: a module never imports one of a higher layer",
-     lambda imp, src, dst: src in LAYER and dst in LAYER and LAYER[dst] > LAYER[src] and not _only_version(imp)),
-    ("core-not-top", "the core never imports report, cli, batch, simulate or the package root",
-     lambda imp, src, dst: src in CORE and dst in NEVER_IN_CORE and not _only_version(imp)),
-    ("io-below-method", "io never imports frontend, backend or pipeline",
-     lambda imp, src, dst: src == "io" and dst in {"frontend", "backend", "pipeline"}),
-    ("frontend-not-backend", "the front-end never imports the back-end",
-     lambda imp, src, dst: src == "frontend" and dst == "backend"),
-    ("backend-takes-types", f"the back-end imports from the front-end only its data types "
-                            f"({', '.join(sorted(BACKEND_MAY_TAKE))})",
-     lambda imp, src, dst: src == "backend" and dst == "frontend"
-     and (not imp.names or not set(imp.names) <= BACKEND_MAY_TAKE)),
-    ("simulate-beside", "simulate imports only errors, config, geometry and io",
-     lambda imp, src, dst: src == SIMULATE and dst not in SIMULATE_MAY_IMPORT and not _only_version(imp)),
+    (
+        "placed",
+        "every module has a place in the layout (add a new part to LAYER in tests/test_layout.py)",
+        lambda imp, src, dst: src not in LAYER and src != SIMULATE or dst not in LAYER and dst != SIMULATE,
+    ),
+    (
+        "downward",
+        "imports run downward: a module never imports one of a higher layer",
+        lambda imp, src, dst: src in LAYER and dst in LAYER and LAYER[dst] > LAYER[src] and not _only_version(imp),
+    ),
+    (
+        "core-not-top",
+        "the core never imports report, cli, batch, simulate or the package root",
+        lambda imp, src, dst: src in CORE and dst in NEVER_IN_CORE and not _only_version(imp),
+    ),
+    (
+        "io-below-method",
+        "io never imports frontend, backend or pipeline",
+        lambda imp, src, dst: src == "io" and dst in {"frontend", "backend", "pipeline"},
+    ),
+    (
+        "frontend-not-backend",
+        "the front-end never imports the back-end",
+        lambda imp, src, dst: src == "frontend" and dst == "backend",
+    ),
+    (
+        "backend-takes-types",
+        f"the back-end imports from the front-end only its data types ({', '.join(sorted(BACKEND_MAY_TAKE))})",
+        lambda imp, src, dst: (
+            src == "backend" and dst == "frontend" and (not imp.names or not set(imp.names) <= BACKEND_MAY_TAKE)
+        ),
+    ),
+    (
+        "simulate-beside",
+        "simulate imports only errors, config, geometry and io",
+        lambda imp, src, dst: src == SIMULATE and dst not in SIMULATE_MAY_IMPORT and not _only_version(imp),
+    ),
 ]
 RULE_TEXT = {rule_id: text for rule_id, text, _ in RULES}
 
@@ -201,8 +235,7 @@ def offences(imports: list[Import]) -> dict[str, list[Import]]:
 
 def describe(rule_id: str, found: list[Import]) -> str:
     lines = [f"{len(found)} import(s) break the rule: {RULE_TEXT[rule_id]}"]
-    lines += [f"  {imp}  ({_layer_text(part_of(imp.importer))} -> {_layer_text(part_of(imp.target))})"
-              for imp in found]
+    lines += [f"  {imp}  ({_layer_text(part_of(imp.importer))} -> {_layer_text(part_of(imp.target))})" for imp in found]
     return "\n".join(lines)
 
 
@@ -222,22 +255,29 @@ def test_the_checker_reads_the_real_package(real_imports):
     # Not vacuous: it sees the known imports, relative, absolute, function-local and TYPE_CHECKING.
     assert len(real_imports) > 100
     seen = {(imp.importer, imp.target) for imp in real_imports}
-    assert ("forestslam.pipeline", "forestslam.backend.rounds") in seen               # from .backend.rounds import
-    assert ("forestslam.report.api", "forestslam.report.figures") in seen             # from . import figures as fig
-    assert ("forestslam", "forestslam.report") in seen                                 # the root's public API
+    assert ("forestslam.pipeline", "forestslam.backend.rounds") in seen  # from .backend.rounds import
+    assert ("forestslam.report.api", "forestslam.report.figures") in seen  # from . import figures as fig
+    assert ("forestslam", "forestslam.report") in seen  # the root's public API
     assert any(imp.where == "under TYPE_CHECKING" and imp.importer == "forestslam.pipeline" for imp in real_imports)
     assert any(imp.where.startswith("in ") for imp in real_imports)
 
 
 def test_every_module_has_a_place():
-    unplaced = sorted(str(path) for module, path in package_modules(PACKAGE_DIR).items()
-                      if part_of(module) not in LAYER and part_of(module) != SIMULATE)
+    unplaced = sorted(
+        str(path)
+        for module, path in package_modules(PACKAGE_DIR).items()
+        if part_of(module) not in LAYER and part_of(module) != SIMULATE
+    )
     assert not unplaced, f"not placed in the layout (add their part to LAYER in tests/test_layout.py): {unplaced}"
 
 
 def test_backend_may_take_only_classes_of_the_frontend():
-    classes = {node.name for path in (PACKAGE_DIR / "frontend").rglob("*.py")
-               for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))) if isinstance(node, ast.ClassDef)}
+    classes = {
+        node.name
+        for path in (PACKAGE_DIR / "frontend").rglob("*.py")
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8")))
+        if isinstance(node, ast.ClassDef)
+    }
     assert BACKEND_MAY_TAKE <= classes
 
 
@@ -248,32 +288,36 @@ SYNTHETIC = {
     "geometry/__init__.py": "",
     "geometry/pose.py": "from .. import __version__\nfrom ..errors import *\n",
     "io/__init__.py": "",
-    "io/las.py": ("from typing import TYPE_CHECKING\n"
-                  "import numpy\n"
-                  "from ..geometry.pose import *\n"
-                  "if TYPE_CHECKING:\n"
-                  "    from ..frontend.stems import StemFits\n"              # line 5: io -> frontend
-                  "def read():\n"
-                  "    from forestslam.pipeline import correct\n"             # line 7: io -> pipeline, absolute
-                  "    return correct\n"),
+    "io/las.py": (
+        "from typing import TYPE_CHECKING\n"
+        "import numpy\n"
+        "from ..geometry.pose import *\n"
+        "if TYPE_CHECKING:\n"
+        "    from ..frontend.stems import StemFits\n"  # line 5: io -> frontend
+        "def read():\n"
+        "    from forestslam.pipeline import correct\n"  # line 7: io -> pipeline, absolute
+        "    return correct\n"
+    ),
     "frontend/__init__.py": "from . import stems\n",
-    "frontend/stems.py": ("class StemFits:\n"
-                          "    def f(self):\n"
-                          "        import forestslam.backend.graph\n"),       # line 3: frontend -> backend
+    "frontend/stems.py": (
+        "class StemFits:\n    def f(self):\n        import forestslam.backend.graph\n"
+    ),  # line 3: frontend -> backend
     "frontend/observations.py": "class Observations:\n    pass\ndef observe():\n    pass\n",
     "backend/__init__.py": "",
-    "backend/graph.py": ("from ..frontend.stems import StemFits\n"            # a data type: fine
-                         "from ..frontend.observations import Observations, observe\n"   # line 2: a function
-                         "from ..frontend import stems\n"),                   # line 3: a module
+    "backend/graph.py": (
+        "from ..frontend.stems import StemFits\n"  # a data type: fine
+        "from ..frontend.observations import Observations, observe\n"  # line 2: a function
+        "from ..frontend import stems\n"
+    ),  # line 3: a module
     "pipeline.py": "from .backend.graph import *\n",
-    "outputs.py": "def write():\n    from .report.folder import write_report_data\n",   # line 2: core -> report
+    "outputs.py": "def write():\n    from .report.folder import write_report_data\n",  # line 2: core -> report
     "report/__init__.py": "from ..pipeline import *\nfrom .. import __version__\n",
     "report/folder.py": "",
     "cli.py": "from .simulate import survey\nfrom . import report, batch\n",
     "batch.py": "",
     "simulate/__init__.py": "",
     "simulate/survey.py": "from ..io.las import *\n\ndef real():\n    from ..backend.graph import optimize\n",
-    "summary.py": "import forestslam.simulate.survey as s\nimport forestslam\n",   # core -> simulate, root
+    "summary.py": "import forestslam.simulate.survey as s\nimport forestslam\n",  # core -> simulate, root
 }
 
 
@@ -303,7 +347,7 @@ def test_checker_catches_synthetic_offences(synthetic):
     assert by_line[p("io/las.py"), 5].where == "under TYPE_CHECKING"
     assert by_line[p("io/las.py"), 7].where == "in read()"
     assert by_line[p("io/las.py"), 7].target == "forestslam.pipeline"
-    assert by_line[p("report/__init__.py"), 2].target == PACKAGE          # from .. import __version__
+    assert by_line[p("report/__init__.py"), 2].target == PACKAGE  # from .. import __version__
     assert by_line[p("frontend/__init__.py"), 1].target == "forestslam.frontend.stems"
     text = describe("io-below-method", offences(imports)["io-below-method"])
     assert f"{p('io/las.py')}:7: from forestslam.pipeline import correct" in text
@@ -313,7 +357,8 @@ def test_checker_catches_synthetic_offences(synthetic):
 def test_checker_places_a_new_part_or_fails(synthetic):
     (synthetic / "plugins.py").write_text("from .errors import *\n")
     assert [str(imp.path) for imp in offences(collect_imports(synthetic))["placed"]] == [
-        str(Path(PACKAGE) / "plugins.py")]
+        str(Path(PACKAGE) / "plugins.py")
+    ]
 
 
 def test_checker_refuses_a_relative_import_beyond_the_package(synthetic):

@@ -67,9 +67,11 @@ def test_csr_layout_subsets_and_the_back_ends_body_frame_are_exact():
 
     rng = np.random.default_rng(2)
     traj = straight_trajectory()
-    parts = [pass_points(np.array([1.0, 5.0]), 0.15, 180, 360, 120.0, rng),
-             pass_points(np.array([-6.0, 4.0]), 0.10, 200, 340, 150.0, rng),
-             pass_points(np.array([1.2, 5.1]), 0.15, 0, 180, 210.0, rng)]
+    parts = [
+        pass_points(np.array([1.0, 5.0]), 0.15, 180, 360, 120.0, rng),
+        pass_points(np.array([-6.0, 4.0]), 0.10, 200, 340, 150.0, rng),
+        pass_points(np.array([1.2, 5.1]), 0.15, 0, 180, 210.0, rng),
+    ]
     sl = as_slice(parts)
     points_origin = traj.origin_m + np.array([-100.0, 200.0, -100.0])  # another local origin than the trajectory's
     obs = build_observations(dataclasses.replace(sl, xyz_m=sl.xyz_m), trajectory=traj, origin_m=points_origin)
@@ -95,7 +97,7 @@ def test_csr_layout_subsets_and_the_back_ends_body_frame_are_exact():
         rows = same.rows(k)
         p = same.xyz_m[rows][same.inlier[rows]]
         x, R = traj.xyz_m[att.node[k]], traj.rotations[att.node[k]].as_matrix()
-        np.testing.assert_allclose(att.points_body_m[att.offsets[k]:att.offsets[k + 1]], (p - x) @ R, atol=1e-9)
+        np.testing.assert_allclose(att.points_body_m[att.offsets[k] : att.offsets[k + 1]], (p - x) @ R, atol=1e-9)
 
 
 def test_a_sliver_of_a_pass_borrows_the_radius_of_the_better_pass():
@@ -114,8 +116,10 @@ def test_a_sliver_of_a_pass_borrows_the_radius_of_the_better_pass():
 
 def test_neighbouring_stems_in_one_candidate_are_both_observed():
     rng = np.random.default_rng(4)
-    parts = [pass_points(np.array([0.0, 0.0]), 0.10, 180, 330, 100.0, rng),
-             pass_points(np.array([0.38, 0.05]), 0.08, 180, 330, 100.05, rng)]
+    parts = [
+        pass_points(np.array([0.0, 0.0]), 0.10, 180, 330, 100.0, rng),
+        pass_points(np.array([0.38, 0.05]), 0.08, 180, 330, 100.05, rng),
+    ]
     obs = build_observations(as_slice(parts))
     assert len(obs) == 2 and len(set(obs.candidate_id.tolist())) == 1
     got = sorted(obs.centre_xy_m.tolist())
@@ -137,12 +141,15 @@ def test_split_by_time_gaps():
     assert [r.tolist() for r in split_by_time_gaps(t, 0.4)] == [[1], [2], [5], [0], [4], [3]]
 
 
-@pytest.mark.parametrize("values, message", [
-    ({"gap_s": 0.0}, "observations.gap_s"),
-    ({"min_diameter_m": 0.5, "max_diameter_m": 0.2}, "observations.min_diameter_m"),
-    ({"min_arc_fraction": 2.0}, "observations.min_arc_fraction"),
-    ({"unknown": 1}, "unknown key observations.unknown"),
-])
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ({"gap_s": 0.0}, "observations.gap_s"),
+        ({"min_diameter_m": 0.5, "max_diameter_m": 0.2}, "observations.min_diameter_m"),
+        ({"min_arc_fraction": 2.0}, "observations.min_arc_fraction"),
+        ({"unknown": 1}, "unknown key observations.unknown"),
+    ],
+)
 def test_config_rejects_bad_observation_keys(values, message):
     with pytest.raises(ConfigError, match=message):
         config_from_dict({"observations": values})
@@ -156,8 +163,9 @@ def test_simulated_drifted_survey_every_pass_of_every_tree_is_observed(simulated
     from forestslam.simulate import stem_passes
 
     survey = simulated("observations", 11)
-    fe = run_frontend_points(survey.xyz_m, survey.gps_time_s, Config(), trajectory=survey.navigation,
-                             origin_m=survey.origin_m)
+    fe = run_frontend_points(
+        survey.xyz_m, survey.gps_time_s, Config(), trajectory=survey.navigation, origin_m=survey.origin_m
+    )
     obs = fe.observations
     tree_of = np.where(survey.fields["truth_class"] == 2, survey.fields["truth_tree"], -1)
     by_tree: dict[int, list] = {}
@@ -172,8 +180,7 @@ def test_simulated_drifted_survey_every_pass_of_every_tree_is_observed(simulated
             for k in range(len(obs)):
                 rows = obs.rows(k)
                 owners = tree_of[obs.point_index[rows][obs.inlier[rows]]]
-                if (np.mean(owners == tree) > 0.5 and obs.t_start_s[k] <= t1 + 0.5
-                        and obs.t_end_s[k] >= t0 - 0.5):
+                if np.mean(owners == tree) > 0.5 and obs.t_start_s[k] <= t1 + 0.5 and obs.t_end_s[k] >= t0 - 0.5:
                     hit = True
                     break
             seen.append(hit)

@@ -53,12 +53,18 @@ def test_overwrite_replaces_the_folder_as_a_whole_and_a_failure_keeps_the_old_on
     assert _names(tmp_path) == ["out"]
 
 
-@pytest.mark.parametrize("setup, overwrite, message", [
-    (lambda out: (out.mkdir(), (out / "x").write_text("x")), False,
-     "is not empty; pass --overwrite (overwrite=True in Python) to replace it as a whole"),
-    (lambda out: out.write_text("a file"), True, "exists and is not a folder"),
-    (lambda out: (out.mkdir(), (out / "survey.laz").write_text("x")), True, "holds the input survey.laz"),
-])
+@pytest.mark.parametrize(
+    "setup, overwrite, message",
+    [
+        (
+            lambda out: (out.mkdir(), (out / "x").write_text("x")),
+            False,
+            "is not empty; pass --overwrite (overwrite=True in Python) to replace it as a whole",
+        ),
+        (lambda out: out.write_text("a file"), True, "exists and is not a folder"),
+        (lambda out: (out.mkdir(), (out / "survey.laz").write_text("x")), True, "holds the input survey.laz"),
+    ],
+)
 def test_folders_a_run_may_not_replace_are_refused_before_anything_is_written(tmp_path, setup, overwrite, message):
     out = tmp_path / "out"
     setup(out)

@@ -98,8 +98,9 @@ def test_interpolation_recovers_constant_velocity_and_yaw_rate():
     xyz, rot = traj.interpolate(times)
     xyz_true, yaw_true = truth(times)
     np.testing.assert_allclose(xyz, xyz_true, rtol=0, atol=1e-9)
-    expected = Rotation.from_euler("ZYX", np.column_stack([yaw_true, np.full_like(times, np.deg2rad(-1.5)),
-                                                           np.full_like(times, np.deg2rad(2.0))]))
+    expected = Rotation.from_euler(
+        "ZYX", np.column_stack([yaw_true, np.full_like(times, np.deg2rad(-1.5)), np.full_like(times, np.deg2rad(2.0))])
+    )
     assert np.max((rot.inv() * expected).magnitude()) < 1e-9
 
 
@@ -183,8 +184,9 @@ def test_reprojection_equals_georeferencing_with_the_target_directly():
     xyz_a = np.column_stack([np.sin(t), 0.5 * t, 0.1 * np.cos(t)])
     rpy_a = np.column_stack([3 * np.sin(t), 2 * np.cos(t), 20 * t])
     a = Trajectory.from_rpy(t, xyz_a, rpy_a, origin_m=[385000.0, 6790000.0, 100.0])
-    b = Trajectory.from_rpy(t, xyz_a + [0.3, -0.2, 0.05] + 0.02 * np.sin(3 * t)[:, None],
-                            rpy_a + [0.5, -0.3, 1.0], origin_m=a.origin_m)
+    b = Trajectory.from_rpy(
+        t, xyz_a + [0.3, -0.2, 0.05] + 0.02 * np.sin(3 * t)[:, None], rpy_a + [0.5, -0.3, 1.0], origin_m=a.origin_m
+    )
     times = rng.uniform(0.0, 9.99, 5000)
     body_points = rng.normal(scale=15.0, size=(5000, 3))
     with_a = transform_points(*a.interpolate(times), body_points)
@@ -206,8 +208,11 @@ def trajectories(draw):
     steps = draw(st.lists(st.floats(1e-3, 10.0), min_size=n - 1, max_size=n - 1))
     t = draw(st.floats(0.0, 6e8)) + np.concatenate([[0.0], np.cumsum(steps)])
     xyz = np.array(draw(st.lists(st.tuples(*[st.floats(-500, 500)] * 3), min_size=n, max_size=n)))
-    rpy = np.array(draw(st.lists(st.tuples(st.floats(-180, 180), st.floats(-90, 90), st.floats(-360, 360)),
-                                 min_size=n, max_size=n)))
+    rpy = np.array(
+        draw(
+            st.lists(st.tuples(st.floats(-180, 180), st.floats(-90, 90), st.floats(-360, 360)), min_size=n, max_size=n)
+        )
+    )
     return Trajectory.from_rpy(t, xyz, rpy)
 
 
@@ -237,8 +242,7 @@ def _drifted_pair(t, drift_scale=1.0):
     rpy = np.column_stack([2 * np.sin(t / 3), 3 * np.cos(t / 5), 40 * np.sin(t / 20)])
     drift = np.column_stack([0.4 * np.sin(t / 11), 0.3 * np.cos(t / 7), 0.1 * np.sin(t / 5)])
     drpy = np.column_stack([0.02 * np.sin(t / 4), 0.02 * np.cos(t / 6), 0.3 * np.sin(t / 13)])
-    return Trajectory.from_rpy(t, xyz, rpy), Trajectory.from_rpy(t, xyz + drift_scale * drift,
-                                                                 rpy + drift_scale * drpy)
+    return Trajectory.from_rpy(t, xyz, rpy), Trajectory.from_rpy(t, xyz + drift_scale * drift, rpy + drift_scale * drpy)
 
 
 def test_correction_field_matches_exact_reprojection():
@@ -252,7 +256,7 @@ def test_correction_field_matches_exact_reprojection():
     xyz = source.xyz_m
     times = rng.uniform(t[0], t[-1], 20000)
     pos, rot = source.interpolate(times)
-    points = pos + rot.apply(rng.normal(0, 25, (20000, 3)))      # scanned up to ~75 m away
+    points = pos + rot.apply(rng.normal(0, 25, (20000, 3)))  # scanned up to ~75 m away
     exact = reproject_points(points, times, source, target)
     fast = CorrectionField.between(source, target).apply(points, times)
     assert np.abs(fast - exact).max() < 1e-6
@@ -275,8 +279,9 @@ def test_correction_field_does_not_depend_on_the_order_of_the_points():
     order = rng.permutation(len(times))
     np.testing.assert_array_equal(field.apply(points[order], times[order]), moved[order])
     at_samples = np.isin(times, t)
-    np.testing.assert_allclose(moved[at_samples], reproject_points(points[at_samples], times[at_samples],
-                                                                   *_drifted_pair(t)), atol=1e-9)
+    np.testing.assert_allclose(
+        moved[at_samples], reproject_points(points[at_samples], times[at_samples], *_drifted_pair(t)), atol=1e-9
+    )
 
 
 def test_correction_field_leaves_points_outside_the_span_unchanged():
@@ -302,8 +307,7 @@ def test_correction_field_tiny_rotations_use_the_series():
     assert np.max(np.linalg.norm(field.rotvec, axis=1)) < 1e-4
     times = rng.uniform(t[0], t[-1], 5000)
     points = rng.normal(0, 30, (5000, 3))
-    np.testing.assert_allclose(field.apply(points, times), reproject_points(points, times, source, target),
-                               atol=1e-9)
+    np.testing.assert_allclose(field.apply(points, times), reproject_points(points, times, source, target), atol=1e-9)
 
 
 def test_correction_field_checks_shapes():

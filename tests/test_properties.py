@@ -50,8 +50,11 @@ def trajectory_tables(draw):
 def _format(values: dict, decimals: dict, order: list[str], sep: str, extra: bool, comments: bool) -> tuple[str, int]:
     """The CSV text, and the number of decimals each column was written with."""
     n = len(values["time"])
-    digits = {"time": decimals["time"], **{a: decimals["xyz"] for a in "xyz"},
-              **{a: decimals["angle"] for a in ANGLE_LIMITS_DEG}}
+    digits = {
+        "time": decimals["time"],
+        **{a: decimals["xyz"] for a in "xyz"},
+        **{a: decimals["angle"] for a in ANGLE_LIMITS_DEG},
+    }
     header = order + (["quality"] if extra else [])
     lines = ([("# exported by a test\n")] if comments else []) + [sep.join(header) + "\n"]
     for i in range(n):
@@ -64,14 +67,21 @@ def _format(values: dict, decimals: dict, order: list[str], sep: str, extra: boo
 
 garbage_lines = st.text(
     alphabet=st.characters(blacklist_categories=("Cc", "Cs", "Zl", "Zp"), blacklist_characters="\ufeff"),
-    min_size=0, max_size=40,
+    min_size=0,
+    max_size=40,
 )
 
 
 # --- parsing ---------------------------------------------------------------------------------------------
 @SETTINGS
-@given(trajectory_tables(), st.permutations(REQUIRED_COLUMNS), st.sampled_from([",", " ", "\t", ", "]),
-       st.booleans(), st.booleans(), st.booleans())
+@given(
+    trajectory_tables(),
+    st.permutations(REQUIRED_COLUMNS),
+    st.sampled_from([",", " ", "\t", ", "]),
+    st.booleans(),
+    st.booleans(),
+    st.booleans(),
+)
 def test_any_valid_trajectory_text_reads_back_as_written(tmp_path, table, order, sep, extra, comments, crlf):
     values, decimals = table
     text, digits = _format(values, decimals, list(order), sep, extra, comments)
@@ -83,8 +93,9 @@ def test_any_valid_trajectory_text_reads_back_as_written(tmp_path, table, order,
     world = traj.xyz_m + traj.origin_m
     for i, axis in enumerate("xyz"):
         np.testing.assert_allclose(world[:, i], values[axis], rtol=0, atol=half_ulp(axis) + 1e-6)
-    expected = Rotation.from_euler("ZYX", np.column_stack([values["yaw"], values["pitch"], values["roll"]]),
-                                   degrees=True)
+    expected = Rotation.from_euler(
+        "ZYX", np.column_stack([values["yaw"], values["pitch"], values["roll"]]), degrees=True
+    )
     assert np.rad2deg(np.max((traj.rotations.inv() * expected).magnitude())) < 1e-6
 
 
@@ -183,8 +194,11 @@ def test_interpolation_does_not_depend_on_the_order_of_the_times(traj, fractions
 
 
 @SETTINGS
-@given(trajectories(), st.one_of(st.floats(allow_nan=False, allow_infinity=False, min_value=1e-6, max_value=1e6),
-                                 st.just(float("nan"))), st.booleans())
+@given(
+    trajectories(),
+    st.one_of(st.floats(allow_nan=False, allow_infinity=False, min_value=1e-6, max_value=1e6), st.just(float("nan"))),
+    st.booleans(),
+)
 def test_interpolation_outside_the_span_is_refused(traj, beyond_s, before):
     t0, t1 = traj.span_s
     t = t0 - beyond_s if before else t1 + beyond_s

@@ -29,9 +29,20 @@ def run(saved_survey, tmp_path_factory):
     """One survey corrected through the CLI with a reference and a truth: (survey folder, output folder, stdout)."""
     root = saved_survey("report", 7)
     out = tmp_path_factory.mktemp("report") / "out"
-    code = main(["correct", str(root / "survey.laz"), "--trajectory", str(root / "trajectory.csv"), "--out", str(out),
-                 "--reference", str(root / "reference_stems.csv"),
-                 "--truth-trajectory", str(root / "truth_trajectory.csv")])
+    code = main(
+        [
+            "correct",
+            str(root / "survey.laz"),
+            "--trajectory",
+            str(root / "trajectory.csv"),
+            "--out",
+            str(out),
+            "--reference",
+            str(root / "reference_stems.csv"),
+            "--truth-trajectory",
+            str(root / "truth_trajectory.csv"),
+        ]
+    )
     assert code == 0
     return root, out
 
@@ -74,11 +85,17 @@ def expected_stats(stems_csv: Path, ref: dict) -> dict:
         "pairs": {det["id"][a]: ref["id"][b] for a, b in zip(i, j)},
         "completeness": np.count_nonzero(counted[j]) / np.count_nonzero(counted),
         "correctness": len(i) / len(det_xy),
-        "mean": e.mean(), "rmse": np.sqrt(np.mean(e ** 2)), "bias_dx": dxy[:, 0].mean(), "bias_dy": dxy[:, 1].mean(),
-        "dbh_rmse_m": np.sqrt(np.mean(de ** 2)), "dbh_bias_m": de.mean(),
-        "dbh_rmse_pct": 100 * np.sqrt(np.mean(de ** 2)) / ref_dbh[j].mean(),
-        "class_20_30_completeness": (np.count_nonzero((ref_dbh[j] >= 0.2) & (ref_dbh[j] < 0.3))
-                                     / np.count_nonzero((ref_dbh >= 0.2) & (ref_dbh < 0.3))),
+        "mean": e.mean(),
+        "rmse": np.sqrt(np.mean(e**2)),
+        "bias_dx": dxy[:, 0].mean(),
+        "bias_dy": dxy[:, 1].mean(),
+        "dbh_rmse_m": np.sqrt(np.mean(de**2)),
+        "dbh_bias_m": de.mean(),
+        "dbh_rmse_pct": 100 * np.sqrt(np.mean(de**2)) / ref_dbh[j].mean(),
+        "class_20_30_completeness": (
+            np.count_nonzero((ref_dbh[j] >= 0.2) & (ref_dbh[j] < 0.3))
+            / np.count_nonzero((ref_dbh >= 0.2) & (ref_dbh < 0.3))
+        ),
     }
 
 
@@ -137,20 +154,22 @@ def test_correction_improves_the_stems_on_the_simulated_survey(run):
 
 def test_trajectory_numbers_agree_with_an_independent_computation(run):
     root, out = run
-    nav, cor, truth = (read_traj(p) for p in (root / "trajectory.csv", out / "trajectory_corrected.csv",
-                                              root / "truth_trajectory.csv"))
-    np.testing.assert_allclose(nav["time"], truth["time"], rtol=0, atol=1e-6)   # the simulator's shared clock
+    nav, cor, truth = (
+        read_traj(p) for p in (root / "trajectory.csv", out / "trajectory_corrected.csv", root / "truth_trajectory.csv")
+    )
+    np.testing.assert_allclose(nav["time"], truth["time"], rtol=0, atol=1e-6)  # the simulator's shared clock
     np.testing.assert_allclose(nav["time"], cor["time"], rtol=0, atol=1e-6)
     acc = accuracy(out)["trajectory"]
     for name, t in (("before", nav), ("after", cor)):
         h = np.hypot(t["x"] - truth["x"], t["y"] - truth["y"])
         got = acc["error"]["all"][name]
         assert got["poses"] == len(h)
-        assert got["horizontal_m"]["rmse"] == pytest.approx(np.sqrt(np.mean(h ** 2)), abs=2e-6)
+        assert got["horizontal_m"]["rmse"] == pytest.approx(np.sqrt(np.mean(h**2)), abs=2e-6)
         assert got["horizontal_m"]["max"] == pytest.approx(h.max(), abs=2e-6)
         assert got["vertical_m"]["p95"] == pytest.approx(np.percentile(np.abs(t["z"] - truth["z"]), 95), abs=2e-6)
         assert got["heading_deg"]["rmse"] == pytest.approx(
-            np.sqrt(np.mean(wrap(t["yaw"] - truth["yaw"]) ** 2)), abs=1e-5)
+            np.sqrt(np.mean(wrap(t["yaw"] - truth["yaw"]) ** 2)), abs=1e-5
+        )
     shift = np.hypot(cor["x"] - nav["x"], cor["y"] - nav["y"])
     assert acc["correction"]["horizontal_m"]["mean"] == pytest.approx(shift.mean(), abs=2e-6)
     assert acc["correction"]["horizontal_m"]["p95"] == pytest.approx(np.percentile(shift, 95), abs=2e-6)
@@ -173,10 +192,10 @@ def test_report_html_is_self_contained(run):
     page = (out / "report.html").read_text(encoding="utf-8")
     links = _Links()
     links.feed(page)
-    assert links.images >= 5                          # stem map, histograms, slices, 3D, correction, error
+    assert links.images >= 5  # stem map, histograms, slices, 3D, correction, error
     assert links.urls and all(u.startswith("data:image/png;base64,") for u in links.urls)
     assert "@import" not in page and "url(" not in page and "<script" not in page
-    assert "Hungarian" in page and "numpy" in page and "gtsam" in page     # method and versions in plain sight
+    assert "Hungarian" in page and "numpy" in page and "gtsam" in page  # method and versions in plain sight
 
 
 # --- rebuilding from the folder ------------------------------------------------------------------------
@@ -195,14 +214,22 @@ def test_report_command_rebuilds_html_and_json(run, tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     del report["accuracy"]
     (out / "report.json").write_text(json.dumps(report))
-    code = main(["report", str(out), "--reference", str(root / "reference_stems.csv"),
-                 "--truth-trajectory", str(root / "truth_trajectory.csv")])
+    code = main(
+        [
+            "report",
+            str(out),
+            "--reference",
+            str(root / "reference_stems.csv"),
+            "--truth-trajectory",
+            str(root / "truth_trajectory.csv"),
+        ]
+    )
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert "completeness" in captured.out and (out / "report.html").is_file()
     after = accuracy(out)
     assert after["stems"] == before["stems"] and after["trajectory"] == before["trajectory"]
-    assert json.loads((out / "report.json").read_text())["rounds"]     # the correction's own report is kept
+    assert json.loads((out / "report.json").read_text())["rounds"]  # the correction's own report is kept
 
 
 def test_api_with_other_parameters_and_no_3d_renderer(run, tmp_path, monkeypatch):
@@ -284,8 +311,18 @@ def test_correct_checks_the_reference_before_the_long_work(run, tmp_path, capsys
     root, _ = run
     bad, words = _bad_reference(root, tmp_path, "far outside")
     out = tmp_path / "never"
-    code = main(["correct", str(root / "survey.laz"), "--trajectory", str(root / "trajectory.csv"), "--out", str(out),
-                 "--reference", str(bad)])
+    code = main(
+        [
+            "correct",
+            str(root / "survey.laz"),
+            "--trajectory",
+            str(root / "trajectory.csv"),
+            "--out",
+            str(out),
+            "--reference",
+            str(bad),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2 and words in err and "Traceback" not in err
     assert "m outside the extent of survey.laz" in err
@@ -312,7 +349,7 @@ def test_matching_prefers_more_pairs_then_shorter_ones():
 
 def test_stem_accuracy_on_a_known_layout():
     ref_xy = np.array([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0], [15.0, 0.0]])
-    ref_dbh = np.array([0.15, 0.25, 0.45, 0.05])                 # the last is below the detection limit
+    ref_dbh = np.array([0.15, 0.25, 0.45, 0.05])  # the last is below the detection limit
     det_xy = np.array([[0.24, 0.32], [5.0, -0.2], [15.1, 0.0], [30.0, 0.0]])
     det_dbh = np.array([0.16, 0.24, 0.06, 0.3])
     acc = stem_accuracy(det_xy, det_dbh, ref_xy, ref_dbh)
@@ -329,9 +366,14 @@ def test_stem_accuracy_on_a_known_layout():
     assert np.isnan(acc.dx_m[3]) and acc.dx_m[0] == pytest.approx(0.24)
 
 
-@pytest.mark.parametrize("kwargs, words", [({"gate_m": 0.0}, "gate_m = 0.0"),
-                                           ({"dbh_class_edges_m": (0.3, 0.2)}, "dbh_class_edges_m"),
-                                           ({"arrow_scale": -1.0}, "arrow_scale")])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"gate_m": 0.0}, "gate_m = 0.0"),
+        ({"dbh_class_edges_m": (0.3, 0.2)}, "dbh_class_edges_m"),
+        ({"arrow_scale": -1.0}, "arrow_scale"),
+    ],
+)
 def test_report_parameters_are_checked(kwargs, words):
     with pytest.raises(ConfigError, match=words.replace("(", r"\(")):
         ReportParams(**kwargs)
@@ -343,6 +385,7 @@ def test_stem_outside_the_extent_names_its_line(tmp_path):
     table = read_reference_stems(path)
     with pytest.raises(InputFormatError, match=r"line 4: stem 'c' at \(6790020.00, 385020.00\)"):
         check_stems_in_extent(table, path, [385000, 6790000], [385040, 6790030], margin_m=10.0)
-    first_two = dataclasses.replace(table, id=table.id[:2], xy_m=table.xy_m[:2], dbh_m=table.dbh_m[:2],
-                                    line=table.line[:2])
+    first_two = dataclasses.replace(
+        table, id=table.id[:2], xy_m=table.xy_m[:2], dbh_m=table.dbh_m[:2], line=table.line[:2]
+    )
     check_stems_in_extent(first_two, path, [385000, 6790000], [385040, 6790030], margin_m=10.0)  # no error

@@ -24,13 +24,19 @@ def survey(tmp_path):
     xyz = np.column_stack([1.2 * (t - 100.0), 0.5 * np.sin(t), np.full_like(t, 1.8)])
     rpy = np.column_stack([np.sin(t), np.cos(t), 30.0 + 5 * t])
     source = Trajectory.from_rpy(t, xyz, rpy, origin_m=ORIGIN_M)
-    target = Trajectory.from_rpy(t, xyz + [0.2, -0.1, 0.03] + 0.05 * np.sin(t / 2)[:, None],
-                                 rpy + [0.05, -0.02, 0.3], origin_m=ORIGIN_M)
+    target = Trajectory.from_rpy(
+        t, xyz + [0.2, -0.1, 0.03] + 0.05 * np.sin(t / 2)[:, None], rpy + [0.05, -0.02, 0.3], origin_m=ORIGIN_M
+    )
     times = np.sort(rng.uniform(99.0, 111.0, N_POINTS))  # about 1/6 outside 100…110 s
     local = rng.uniform([0, -20, 0], [20, 20, 15], (N_POINTS, 3))
     path = tmp_path / "survey.laz"
-    write_points(path, local + ORIGIN_M + 50.0, gps_time_s=times, offsets=ORIGIN_M,
-                 fields={"intensity": rng.integers(0, 65535, N_POINTS)})
+    write_points(
+        path,
+        local + ORIGIN_M + 50.0,
+        gps_time_s=times,
+        offsets=ORIGIN_M,
+        fields={"intensity": rng.integers(0, 65535, N_POINTS)},
+    )
     return path, source, target
 
 
@@ -48,8 +54,11 @@ def test_points_move_by_the_correction_and_nothing_else_changes(survey, tmp_path
     np.testing.assert_array_equal(after.fields["intensity"], before.fields["intensity"])
     a, b = read_las_info(path), read_las_info(tmp_path / "out.laz")
     np.testing.assert_allclose(b.mins, after.xyz_m.min(axis=0) + ORIGIN_M, atol=1e-9)
-    assert (a.point_count, a.scales.tolist(), a.offsets.tolist()) == (b.point_count, b.scales.tolist(),
-                                                                       b.offsets.tolist())
+    assert (a.point_count, a.scales.tolist(), a.offsets.tolist()) == (
+        b.point_count,
+        b.scales.tolist(),
+        b.offsets.tolist(),
+    )
 
 
 def test_chunk_size_does_not_change_a_byte(survey, tmp_path):

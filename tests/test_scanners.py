@@ -25,30 +25,33 @@ def spinning_scene(**scanner):
 
 def test_spinning_beams_have_the_elevations_and_azimuth_step_the_parameters_say():
     scene = spinning_scene()
-    t, dirs, ids = scanner_beams(scene, T0, T0 + 0.1, T0)   # one turn: 10 Hz
+    t, dirs, ids = scanner_beams(scene, T0, T0 + 0.1, T0)  # one turn: 10 Hz
     assert len(t) == 1800 * 16
     np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, atol=1e-12)
-    d = dirs.reshape(1800, 16, 3)                             # (firing, channel, xyz)
+    d = dirs.reshape(1800, 16, 3)  # (firing, channel, xyz)
     elevation_deg = np.degrees(np.arcsin(d[..., 2]))
     np.testing.assert_allclose(elevation_deg, np.broadcast_to(np.linspace(-15.0, 15.0, 16), (1800, 16)), atol=1e-9)
     np.testing.assert_allclose(np.diff(elevation_deg[0]), 2.0, atol=1e-9)
     azimuth_deg = np.degrees(np.unwrap(np.arctan2(d[:, 0, 1], d[:, 0, 0])))
     np.testing.assert_allclose(azimuth_deg, np.arange(1800) * 0.2, atol=1e-9)
-    np.testing.assert_allclose(np.degrees(np.arctan2(d[..., 1], d[..., 0])) % 360.0,
-                               np.broadcast_to((np.arange(1800) * 0.2)[:, None], (1800, 16)), atol=1e-9)
+    np.testing.assert_allclose(
+        np.degrees(np.arctan2(d[..., 1], d[..., 0])) % 360.0,
+        np.broadcast_to((np.arange(1800) * 0.2)[:, None], (1800, 16)),
+        atol=1e-9,
+    )
 
 
 def test_spinning_firing_times_ids_and_blind_sector():
     scene = spinning_scene(blind_sector_deg=60.0)
-    t, dirs, ids = scanner_beams(scene, T0, T0 + 0.5, T0)   # five turns
-    n_firings = 5 * 1500                                      # 1800 azimuths less 300 in the 60° sector
+    t, dirs, ids = scanner_beams(scene, T0, T0 + 0.5, T0)  # five turns
+    n_firings = 5 * 1500  # 1800 azimuths less 300 in the 60° sector
     assert len(t) == n_firings * 16
     assert len(np.unique(ids)) == len(ids) and np.all(np.diff(ids) > 0)
     tf = t.reshape(n_firings, 16)
-    assert np.all(tf == tf[:, :1])                            # all channels of a firing at its time
-    assert np.all(np.diff(tf[:, 0]) > 0)                      # firings in time order, within and across turns
+    assert np.all(tf == tf[:, :1])  # all channels of a firing at its time
+    assert np.all(np.diff(tf[:, 0]) > 0)  # firings in time order, within and across turns
     turn = tf[:1500, 0]
-    np.testing.assert_allclose(np.diff(turn[:100]), 0.1 / 1800, rtol=1e-6)   # 0.2° of a 0.1 s turn apart
+    np.testing.assert_allclose(np.diff(turn[:100]), 0.1 / 1800, rtol=1e-6)  # 0.2° of a 0.1 s turn apart
     azimuth_deg = np.degrees(np.arctan2(dirs[::16, 1], dirs[::16, 0])) % 360.0
     assert np.all((azimuth_deg < 150.0 - 1e-9) | (azimuth_deg >= 210.0 - 1e-9))
     turn_index = np.repeat(np.arange(5), 1500)
@@ -82,18 +85,19 @@ def test_profiler_default_is_unchanged(name):
     got = scanner_beams(scene, T0 + 2.0, T0 + 7.0, T0)
     for a, b in zip(got, expected):
         np.testing.assert_array_equal(a, b)
-    t, phi, ids = _beams(scene, T0 + 2.0, T0 + 7.0, T0)       # the profiler's own generator, untouched
+    t, phi, ids = _beams(scene, T0 + 2.0, T0 + 7.0, T0)  # the profiler's own generator, untouched
     np.testing.assert_array_equal(t, expected[0])
     np.testing.assert_array_equal(ids, expected[2])
     np.testing.assert_array_equal(np.column_stack([np.zeros_like(phi), np.cos(phi), np.sin(phi)]), expected[1])
-    assert len(got[0]) == 5 * 50 * 599      # 720 angles at 0.5°, less the closed 60° sector at nadir (121)
+    assert len(got[0]) == 5 * 50 * 599  # 720 angles at 0.5°, less the closed 60° sector at nadir (121)
     assert got[2][:3].tolist() == [100 * 720, 100 * 720 + 1, 100 * 720 + 2] and got[0][0] == T0 + 2.0
 
 
 def test_profiler_preset_is_the_default_scanner():
-    scene = load_scene("sparse_pine")                          # a scene without its own [scanner]
+    scene = load_scene("sparse_pine")  # a scene without its own [scanner]
     assert with_scanner(scene, "profiler") == dataclasses.replace(
-        scene, scanner=dataclasses.replace(scene.scanner, preset="profiler"))
+        scene, scanner=dataclasses.replace(scene.scanner, preset="profiler")
+    )
     assert dataclasses.replace(with_scanner(scene, "profiler").scanner, preset="") == ScannerSection()
 
 
@@ -101,8 +105,8 @@ def test_tilted_profiler_scan_plane_normal_is_what_the_mount_angles_say():
     scene = with_scanner(load_scene("sparse_pine"), "tilted_profiler")
     sc = scene.scanner
     assert (sc.mount_yaw_deg, sc.mount_pitch_deg) == (-25.0, 10.0)
-    _, dir_scanner, _ = scanner_beams(scene, T0, T0 + 0.5 / sc.profile_rate_hz, T0)   # one profile
-    assert len(dir_scanner) == 599                             # 300° at 0.5° (the sector edges both blind)
+    _, dir_scanner, _ = scanner_beams(scene, T0, T0 + 0.5 / sc.profile_rate_hz, T0)  # one profile
+    assert len(dir_scanner) == 599  # 300° at 0.5° (the sector edges both blind)
     dir_body = scanner_mount_rotation(sc).apply(dir_scanner)
     normal = np.linalg.svd(dir_body)[2][-1]
     normal *= np.sign(normal[0])
@@ -118,8 +122,9 @@ def test_tilted_profiler_scan_plane_normal_is_what_the_mount_angles_say():
 
 
 def test_unknown_scanner_is_a_config_error_listing_the_shipped_ones():
-    with pytest.raises(ConfigError, match="unknown scanner 'velodyne'; shipped scanners: "
-                                          "backpack_spinning, profiler, tilted_profiler"):
+    with pytest.raises(
+        ConfigError, match="unknown scanner 'velodyne'; shipped scanners: backpack_spinning, profiler, tilted_profiler"
+    ):
         with_scanner(load_scene("sample"), "velodyne")
 
 
@@ -146,7 +151,7 @@ def test_each_preset_loads_and_validates(name):
     for scene_name in ("sample", "sloped_mixed", "dense_spruce"):
         scene = with_scanner(load_scene(scene_name), name)
         assert scene.scanner.preset == name
-        assert scene.stand == load_scene(scene_name).stand      # the scanner changes, not the forest
+        assert scene.stand == load_scene(scene_name).stand  # the scanner changes, not the forest
     sc, pf = scene.scanner, scene.platform
     height_m = pf.sensor_height_m + sc.lever_arm_m[2]
     if name == "backpack_spinning":
@@ -163,15 +168,17 @@ def test_spinning_survey_points_carry_their_firing_times():
     """A tiny spinning survey (2° azimuth steps and 12 m range to stay fast): every point's time is one
     of its firing times, stems are hit from 1 to 4 m up, all within range of the scanner."""
     s = spinning_scene(azimuth_step_deg=2.0, max_range_m=12.0)
-    s = dataclasses.replace(s, plot=dataclasses.replace(s.plot, size_x_m=10.0, size_y_m=8.0),
-                            platform=dataclasses.replace(s.platform, lane_count=1, road_length_m=2.0,
-                                                         road_offset_m=2.0))
+    s = dataclasses.replace(
+        s,
+        plot=dataclasses.replace(s.plot, size_x_m=10.0, size_y_m=8.0),
+        platform=dataclasses.replace(s.platform, lane_count=1, road_length_m=2.0, road_offset_m=2.0),
+    )
     survey = simulate_survey(s, seed=3)
     t = survey.gps_time_s
     assert np.all(np.diff(t) >= 0)
     t0, t1 = survey.truth.span_s
     firing_times = np.unique(scanner_beams(survey.scene, t0, t1, t0)[0])
-    assert np.all(np.isin(t, firing_times))                  # exactly, not the turn's time
+    assert np.all(np.isin(t, firing_times))  # exactly, not the turn's time
     assert len(np.unique(t)) > 0.5 * len(firing_times)
     f = survey.fields
     stem = f["truth_class"] == STEM

@@ -74,24 +74,24 @@ def test_double_stem_offset_matches_injected_error(survey):
         t_mid = np.median(survey.gps_time_s[idx])
         injected = np.array([np.interp(t_mid, t_nav, dxyz[:, k]) for k in range(2)])
         by_tree.setdefault(tree, []).append((centre - true_centre, injected))
-    pairs = [(a[0] - b[0], a[1] - b[1]) for v in by_tree.values() for i, a in enumerate(v) for b in v[i + 1:]]
+    pairs = [(a[0] - b[0], a[1] - b[1]) for v in by_tree.values() for i, a in enumerate(v) for b in v[i + 1 :]]
     assert len(pairs) >= 5
     observed = np.array([p[0] for p in pairs])
     injected = np.array([p[1] for p in pairs])
     # Heading and attitude errors add a few cm at 5-15 m range; position error dominates.
     assert np.median(np.hypot(*(observed - injected).T)) < 0.03
-    assert np.median(np.hypot(*observed.T)) > 0.02   # the passes really disagree
+    assert np.median(np.hypot(*observed.T)) > 0.02  # the passes really disagree
 
 
 def test_error_is_small_on_road_and_decimetres_under_canopy(survey):
     err = np.hypot(*survey.injected_error["dxyz_m"][:, :2].T)
     env = survey.injected_error["envelope"]
-    assert err[:200].max() < 0.08                      # the first second, on the open road
+    assert err[:200].max() < 0.08  # the first second, on the open road
     assert env.max() > 0.5 and err.max() > 0.1
     sig = survey.navigation.sigma_xyz_m[:, 0]
     true_sig = 0.02 + (survey.scene.gnss.canopy_sigma_xy_m - 0.02) * env
     ratio = np.median(sig / true_sig)
-    assert 0.5 < ratio < 2.0                            # reported 1-sigma right in trend
+    assert 0.5 < ratio < 2.0  # reported 1-sigma right in trend
 
 
 def test_points_have_times_inside_trajectory_and_returns_are_consistent(survey):

@@ -80,7 +80,7 @@ def test_a_stem_hides_its_far_side_and_the_wall_behind_it(one_lane):
     p, s = survey.true_xyz_m[on_wall, :2], scanner[on_wall, :2]
     ray = (p - s) / np.linalg.norm(p - s, axis=1)[:, None]
     to_axis = centre - s
-    miss = np.abs(ray[:, 0] * to_axis[:, 1] - ray[:, 1] * to_axis[:, 0])   # distance of the stem axis from each ray
+    miss = np.abs(ray[:, 0] * to_axis[:, 1] - ray[:, 1] * to_axis[:, 0])  # distance of the stem axis from each ray
     assert np.count_nonzero(miss < radius - 0.01) == 0
     assert np.count_nonzero(miss > radius + 0.05) > 2000
 
@@ -118,7 +118,7 @@ def test_every_lane_sees_the_plot_and_no_point_beyond_range(survey, pine):
     s = survey.summary
     assert s["lanes"] == 3 and min(s["points_per_lane"]) > 20_000
     assert s["points"] == len(survey.gps_time_s) == sum(s["points_per_lane"])
-    assert s["real_points_seen"] < len(pine)   # occlusion and the profiler's pattern leave points unseen
+    assert s["real_points_seen"] < len(pine)  # occlusion and the profiler's pattern leave points unseen
     assert s["reference_stems_dbh_ge_10cm"] >= 12  # measured 13 of the plot's 15-17 stems (SOURCE.md)
     rng, beam, _ = beam_geometry(survey)
     assert rng.max() <= SHORT.max_range_m
@@ -142,7 +142,7 @@ def test_same_seed_same_survey_other_seed_other_error(survey, pine):
     np.testing.assert_array_equal(again.gps_time_s, survey.gps_time_s)
     np.testing.assert_array_equal(again.navigation.xyz_m, survey.navigation.xyz_m)
     other = resimulate(pine, SEED + 1, SHORT, with_reference=False)
-    np.testing.assert_array_equal(other.real_index, survey.real_index)   # scanning has no randomness
+    np.testing.assert_array_equal(other.real_index, survey.real_index)  # scanning has no randomness
     assert np.abs(other.navigation.xyz_m - survey.navigation.xyz_m).max() > 0.05
     assert not np.allclose(other.xyz_m, survey.xyz_m)
 
@@ -156,7 +156,7 @@ def test_saved_files_read_back_in_one_time_base(survey, saved):
     block = read_points(paths["survey.laz"], origin_m=survey.origin_m, fields=("lane",))
     np.testing.assert_array_equal(block.gps_time_s, survey.gps_time_s)
     np.testing.assert_array_equal(block.fields["lane"], survey.lane)
-    assert np.abs(block.xyz_m - survey.xyz_m).max() <= 0.0005 + 1e-9   # mm integers
+    assert np.abs(block.xyz_m - survey.xyz_m).max() <= 0.0005 + 1e-9  # mm integers
     nav = read_trajectory(paths["trajectory.csv"])
     truth = read_trajectory(paths["truth_trajectory.csv"])
     assert nav.sigma_xyz_m is not None and truth.sigma_xyz_m is None
@@ -190,4 +190,4 @@ def test_correction_recovers_the_truth_trajectory_on_real_stems(survey, saved, t
     assert after < 0.5 * before
     assert after < 0.15
     step = np.linalg.norm(np.diff(res.corrected_trajectory.xyz_m - res.input_trajectory.xyz_m, axis=0), axis=1)
-    assert step.max() < 0.01   # smooth at 200 Hz
+    assert step.max() < 0.01  # smooth at 200 Hz

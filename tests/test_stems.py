@@ -32,8 +32,13 @@ def arc(centre, radius, fraction, n, noise_m=0.0, start_rad=0.3, seed=0):
 
 
 def flat_ground(size_m: float = 40.0) -> GroundModel:
-    return GroundModel(-size_m, -size_m, 1.0, np.zeros((int(2 * size_m), int(2 * size_m))),
-                       np.ones((int(2 * size_m), int(2 * size_m)), bool))
+    return GroundModel(
+        -size_m,
+        -size_m,
+        1.0,
+        np.zeros((int(2 * size_m), int(2 * size_m))),
+        np.ones((int(2 * size_m), int(2 * size_m)), bool),
+    )
 
 
 def slice_points(xyz: np.ndarray, times: np.ndarray | None = None) -> SlicePoints:
@@ -74,7 +79,7 @@ def test_noisy_arcs_with_outliers_give_centre_and_radius_to_millimetres(fraction
     fit = fit_circle(np.concatenate([xy, outliers]), threshold_m=0.01, rng=np.random.default_rng(2))
     assert np.hypot(*(fit.centre_xy_m - CENTRE)) < tol_m
     assert abs(fit.radius_m - 0.11) < tol_m
-    assert fit.inliers[:len(xy)].mean() > 0.98 and fit.inliers[len(xy):].mean() < 0.1
+    assert fit.inliers[: len(xy)].mean() > 0.98 and fit.inliers[len(xy) :].mean() < 0.1
     assert 0.002 < fit.rmse_m < 0.004
 
 
@@ -99,15 +104,19 @@ def test_arc_fraction_bridges_small_gaps_only():
 def synthetic_plot():
     """Three stems (full, 40 % and 30 % arcs, one leaning 6°) among a line, a wall, a blob and a thin sapling."""
     rng = np.random.default_rng(11)
-    truth = [(2.0, 3.0, 0.15, 1.0, (0.0, 0.0)), (-4.0, 1.0, 0.09, 0.45, (0.1, 0.02)),
-             (5.0, -4.0, 0.20, 0.36, (0.0, 0.0))]
+    truth = [
+        (2.0, 3.0, 0.15, 1.0, (0.0, 0.0)),
+        (-4.0, 1.0, 0.09, 0.45, (0.1, 0.02)),
+        (5.0, -4.0, 0.20, 0.36, (0.0, 0.0)),
+    ]
     parts = [stem_points(cx, cy, r, f, rng, lean=lean) for cx, cy, r, f, lean in truth]
     s = rng.uniform(0, 1.5, 400)
-    parts.append(np.column_stack([-6 + s, -6 + 0.2 * s, rng.uniform(1.0, 1.6, 400)]))   # a rail / fallen log face
+    parts.append(np.column_stack([-6 + s, -6 + 0.2 * s, rng.uniform(1.0, 1.6, 400)]))  # a rail / fallen log face
     u, v = rng.uniform(0, 1.2, 600), rng.uniform(1.0, 1.6, 600)
     parts.append(np.column_stack([8 + 0 * u, 6 + u, v]) + rng.normal(0, 0.003, (600, 3)))  # a wall (plane patch)
-    parts.append(np.column_stack([-3 + rng.normal(0, 0.15, 800), 7 + rng.normal(0, 0.15, 800),
-                                  rng.uniform(1.0, 1.6, 800)]))  # a blob of foliage
+    parts.append(
+        np.column_stack([-3 + rng.normal(0, 0.15, 800), 7 + rng.normal(0, 0.15, 800), rng.uniform(1.0, 1.6, 800)])
+    )  # a blob of foliage
     parts.append(stem_points(0.0, -8.0, 0.03, 1.0, rng, n=200))  # a sapling, 6 cm: below the DBH limit
     xyz = np.concatenate(parts)
     times = np.arange(len(xyz)) * 1e-4
@@ -153,14 +162,17 @@ def test_stem_fits_validate_shapes_and_are_read_only():
         e.dbh_m[:] = 1.0
 
 
-@pytest.mark.parametrize("values, message", [
-    ({"min_diameter_m": 0.5, "max_diameter_m": 0.4}, "stems.min_diameter_m"),
-    ({"min_arc_fraction": 1.5}, "stems.min_arc_fraction"),
-    ({"max_normal_z": -0.1}, "stems.max_normal_z"),
-    ({"ransac_iterations": 0}, "stems.ransac_iterations"),
-    ({"cluster_eps_m": "0.1"}, "stems.cluster_eps_m"),
-    ({"min_inlier_fraction": 0.5}, "unknown key stems.min_inlier_fraction"),
-])
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ({"min_diameter_m": 0.5, "max_diameter_m": 0.4}, "stems.min_diameter_m"),
+        ({"min_arc_fraction": 1.5}, "stems.min_arc_fraction"),
+        ({"max_normal_z": -0.1}, "stems.max_normal_z"),
+        ({"ransac_iterations": 0}, "stems.ransac_iterations"),
+        ({"cluster_eps_m": "0.1"}, "stems.cluster_eps_m"),
+        ({"min_inlier_fraction": 0.5}, "unknown key stems.min_inlier_fraction"),
+    ],
+)
 def test_config_rejects_bad_stem_keys(values, message):
     with pytest.raises(ConfigError, match=message):
         config_from_dict({"stems": values})
@@ -170,8 +182,14 @@ def _write_cloud(path: Path, xyz_local: np.ndarray, origin: np.ndarray, times=No
     from forestslam.io.crs import EPSG_3067_WKT
     from forestslam.io.las_write import write_points
 
-    write_points(path, xyz_local + origin, gps_time_s=times, point_format_id=6 if times is not None else 0,
-                 version="1.4" if times is not None else "1.2", crs_wkt=EPSG_3067_WKT)
+    write_points(
+        path,
+        xyz_local + origin,
+        gps_time_s=times,
+        point_format_id=6 if times is not None else 0,
+        version="1.4" if times is not None else "1.2",
+        crs_wkt=EPSG_3067_WKT,
+    )
 
 
 def test_cli_stems_writes_table_and_geojson(tmp_path, synthetic_plot):
@@ -251,8 +269,9 @@ def test_geojson_writer_names_the_crs_and_writes_nan_as_null(tmp_path):
 
     assert doctest.testmod(geojson_module).failed == 0
     assert epsg_from_wkt(EPSG_3067_WKT) == 3067 and epsg_from_wkt(None) is None and epsg_from_wkt("LOCAL_CS[]") is None
-    path = write_point_geojson(tmp_path / "s.geojson", [385_000.5], [6_790_000.25], {"dbh": np.array([np.nan]),
-                               "id": np.array([7])}, epsg=3067)
+    path = write_point_geojson(
+        tmp_path / "s.geojson", [385_000.5], [6_790_000.25], {"dbh": np.array([np.nan]), "id": np.array([7])}, epsg=3067
+    )
     doc = json.loads(path.read_text())
     assert doc["features"][0]["properties"] == {"dbh": None, "id": 7}
     assert doc["features"][0]["geometry"]["coordinates"] == [385000.5, 6790000.25]
@@ -263,14 +282,16 @@ def test_geojson_writer_names_the_crs_and_writes_nan_as_null(tmp_path):
 LEANING = dict(centre=(3.0, -2.0), radius=0.12, lean=(0.08, -0.04), taper=-0.008)  # r(h) = 0.12 - 0.008 (h - 1.3)
 
 
-def tapered_stem(rng, n, z, fraction, start_rad=0.4, noise_m=0.003, centre=(3.0, -2.0), radius=0.12,
-                 lean=(0.08, -0.04), taper=-0.008):
+def tapered_stem(
+    rng, n, z, fraction, start_rad=0.4, noise_m=0.003, centre=(3.0, -2.0), radius=0.12, lean=(0.08, -0.04), taper=-0.008
+):
     """n points on the visible arc of a leaning, linearly tapering stem between heights z."""
     a = start_rad + rng.uniform(0, 2 * np.pi * fraction, n)
     h = rng.uniform(*z, n)
     r = radius + taper * (h - 1.3) + rng.normal(0, noise_m, n)
-    return np.column_stack([centre[0] + lean[0] * (h - 1.3) + r * np.cos(a),
-                            centre[1] + lean[1] * (h - 1.3) + r * np.sin(a), h])
+    return np.column_stack(
+        [centre[0] + lean[0] * (h - 1.3) + r * np.cos(a), centre[1] + lean[1] * (h - 1.3) + r * np.sin(a), h]
+    )
 
 
 def cut(xyz: np.ndarray, lo: float, hi: float) -> SlicePoints:
@@ -289,8 +310,7 @@ def hidden_stem():
     """A leaning (5°), tapering stem: 25 hits on a quarter of its circle at breast height (a shrub hides
     the rest), 1200 on 60 % of it from 1.6 to 4 m."""
     rng = np.random.default_rng(21)
-    return np.concatenate([tapered_stem(rng, 25, (1.0, 1.6), 0.25),
-                           tapered_stem(rng, 1200, (1.6, 4.0), 0.6)])
+    return np.concatenate([tapered_stem(rng, 25, (1.0, 1.6), 0.25), tapered_stem(rng, 1200, (1.6, 4.0), 0.6)])
 
 
 def test_a_stem_hidden_at_breast_height_is_found_on_the_column(hidden_stem):
@@ -338,15 +358,20 @@ def _clutter(kind: str, rng) -> np.ndarray:
 @pytest.mark.parametrize("kind", ["blob", "shell", "branch"])
 def test_shrubs_and_branches_in_the_column_do_not_become_stems(kind):
     xyz = _clutter(kind, np.random.default_rng(8))
-    found = fit_stems(*slice_and_column(xyz)[:1], flat_ground(), StemConfig(), SliceConfig(),
-                      column=slice_and_column(xyz)[1])
+    found = fit_stems(
+        *slice_and_column(xyz)[:1], flat_ground(), StemConfig(), SliceConfig(), column=slice_and_column(xyz)[1]
+    )
     assert len(found) == 0
 
 
 def test_column_stems_follow_the_breast_height_stems_unchanged(synthetic_plot, hidden_stem):
     _, pts = synthetic_plot
-    clutter = np.concatenate([_clutter(k, np.random.default_rng(8)) + shift for k, shift in
-                              (("blob", (-6, 0, 0)), ("shell", (0, 6, 0)), ("branch", (0, 0, 0)))])
+    clutter = np.concatenate(
+        [
+            _clutter(k, np.random.default_rng(8)) + shift
+            for k, shift in (("blob", (-6, 0, 0)), ("shell", (0, 6, 0)), ("branch", (0, 0, 0)))
+        ]
+    )
     xyz = np.concatenate([pts.xyz_m, hidden_stem, clutter])
     dbh_slice, column = slice_and_column(xyz)
     before = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig())
@@ -368,5 +393,6 @@ def test_a_stem_found_at_breast_height_is_not_found_again_on_the_column():
     found = fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column)
     assert len(without) == 1 and len(found) == 1 and found.quality[0] == without.quality[0]
     with pytest.raises(ValueError, match="column_surface_mask"):
-        fit_stems(dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column,
-                  column_surface_mask=np.ones(3, bool))
+        fit_stems(
+            dbh_slice, flat_ground(), StemConfig(), SliceConfig(), column=column, column_surface_mask=np.ones(3, bool)
+        )

@@ -106,28 +106,76 @@ def _suggested_offset(message):
 
 CAUSES = [
     # (id, cloud span, trajectory span, cloud header type, words, offset that fixes it or None)
-    ("cloud week seconds, trajectory adjusted", (SOW_S, SOW_S + 3600), (ADJ_S - 60, ADJ_S + 3700), "week_seconds",
-     ["GPS week seconds", "adjusted standard GPS time", "GPS week 2417", "no constant offset",
-      "week_seconds_to_adjusted_standard", "io.time_offset_s"], -WEEK_START_ADJ_S),
-    ("cloud adjusted, trajectory week seconds", (ADJ_S, ADJ_S + 3600), (SOW_S - 60, SOW_S + 3700), "adjusted_standard",
-     ["trajectory is in GPS week seconds", "cloud in adjusted standard", "GPS week 2417"], WEEK_START_ADJ_S),
-    ("cloud standard, trajectory adjusted", (ADJ_S + 1e9, ADJ_S + 1e9 + 3600), (ADJ_S - 60, ADJ_S + 3700), None,
-     ["standard GPS time", "exactly 1e9 s", "+1000000000 s"], 1e9),
-    ("cloud adjusted, trajectory standard", (ADJ_S, ADJ_S + 3600), (ADJ_S + 1e9 - 60, ADJ_S + 1e9 + 3700), None,
-     ["trajectory is in standard GPS time", "-1000000000 s"], -1e9),
-    ("two hours of time zone", (ADJ_S, ADJ_S + 3600), (ADJ_S + 7200 - 60, ADJ_S + 7200 + 3700), None,
-     ["time-zone shift of -2 h", "-7200 s", "±18 s"], -7200.0),
-    ("leap seconds", (ADJ_S, ADJ_S + 10), (ADJ_S + 18, ADJ_S + 100), None,
-     ["18 leap seconds", "-18 s"], -18.0),
-    ("unrelated", (ADJ_S, ADJ_S + 3600), (ADJ_S + 86_400 * 3 + 11, ADJ_S + 86_400 * 3 + 500), None,
-     ["apart", "same survey", "io.time_offset_s"], None),
-    ("week seconds of another week", (SOW_S + 300_000, SOW_S + 303_600), (ADJ_S, ADJ_S + 3600), "week_seconds",
-     ["GPS week 2417", "even within that week", "same survey"], None),
+    (
+        "cloud week seconds, trajectory adjusted",
+        (SOW_S, SOW_S + 3600),
+        (ADJ_S - 60, ADJ_S + 3700),
+        "week_seconds",
+        [
+            "GPS week seconds",
+            "adjusted standard GPS time",
+            "GPS week 2417",
+            "no constant offset",
+            "week_seconds_to_adjusted_standard",
+            "io.time_offset_s",
+        ],
+        -WEEK_START_ADJ_S,
+    ),
+    (
+        "cloud adjusted, trajectory week seconds",
+        (ADJ_S, ADJ_S + 3600),
+        (SOW_S - 60, SOW_S + 3700),
+        "adjusted_standard",
+        ["trajectory is in GPS week seconds", "cloud in adjusted standard", "GPS week 2417"],
+        WEEK_START_ADJ_S,
+    ),
+    (
+        "cloud standard, trajectory adjusted",
+        (ADJ_S + 1e9, ADJ_S + 1e9 + 3600),
+        (ADJ_S - 60, ADJ_S + 3700),
+        None,
+        ["standard GPS time", "exactly 1e9 s", "+1000000000 s"],
+        1e9,
+    ),
+    (
+        "cloud adjusted, trajectory standard",
+        (ADJ_S, ADJ_S + 3600),
+        (ADJ_S + 1e9 - 60, ADJ_S + 1e9 + 3700),
+        None,
+        ["trajectory is in standard GPS time", "-1000000000 s"],
+        -1e9,
+    ),
+    (
+        "two hours of time zone",
+        (ADJ_S, ADJ_S + 3600),
+        (ADJ_S + 7200 - 60, ADJ_S + 7200 + 3700),
+        None,
+        ["time-zone shift of -2 h", "-7200 s", "±18 s"],
+        -7200.0,
+    ),
+    ("leap seconds", (ADJ_S, ADJ_S + 10), (ADJ_S + 18, ADJ_S + 100), None, ["18 leap seconds", "-18 s"], -18.0),
+    (
+        "unrelated",
+        (ADJ_S, ADJ_S + 3600),
+        (ADJ_S + 86_400 * 3 + 11, ADJ_S + 86_400 * 3 + 500),
+        None,
+        ["apart", "same survey", "io.time_offset_s"],
+        None,
+    ),
+    (
+        "week seconds of another week",
+        (SOW_S + 300_000, SOW_S + 303_600),
+        (ADJ_S, ADJ_S + 3600),
+        "week_seconds",
+        ["GPS week 2417", "even within that week", "same survey"],
+        None,
+    ),
 ]
 
 
-@pytest.mark.parametrize("cloud, trajectory, cloud_type, words, offset",
-                         [c[1:] for c in CAUSES], ids=[c[0] for c in CAUSES])
+@pytest.mark.parametrize(
+    "cloud, trajectory, cloud_type, words, offset", [c[1:] for c in CAUSES], ids=[c[0] for c in CAUSES]
+)
 def test_each_cause_of_disjoint_spans_is_named_with_its_fix(cloud, trajectory, cloud_type, words, offset):
     message = _message(cloud, trajectory, cloud_time_type=cloud_type)
     assert "scan.laz times" in message and "sbet.csv times" in message

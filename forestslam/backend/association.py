@@ -39,9 +39,13 @@ class Association:
 
     def counts(self) -> dict[str, int]:
         used = self.landmark >= 0
-        return {"used": int(used.sum()), "unmatched": int(np.sum(self.landmark == UNMATCHED)),
-                "ambiguous": int(np.sum(self.landmark == AMBIGUOUS)),
-                "inconsistent": int(np.sum(self.landmark == INCONSISTENT)), "landmarks": self.n_landmarks}
+        return {
+            "used": int(used.sum()),
+            "unmatched": int(np.sum(self.landmark == UNMATCHED)),
+            "ambiguous": int(np.sum(self.landmark == AMBIGUOUS)),
+            "inconsistent": int(np.sum(self.landmark == INCONSISTENT)),
+            "landmarks": self.n_landmarks,
+        }
 
 
 class _Clusters:
@@ -97,8 +101,17 @@ class PassStacks:
         return np.column_stack([np.bincount(self.stack, moved[:, k], len(self)) for k in (0, 1)]) / count[:, None]
 
 
-def stack_passes(centre_xy_m: F64, z_m: F64, band: I64, band_middle_m: F64, radius_m: F64, t_start_s: F64,
-                 t_end_s: F64, cfg: AssociationConfig, same_pass_gap_s: float = 0.0) -> PassStacks:
+def stack_passes(
+    centre_xy_m: F64,
+    z_m: F64,
+    band: I64,
+    band_middle_m: F64,
+    radius_m: F64,
+    t_start_s: F64,
+    t_end_s: F64,
+    cfg: AssociationConfig,
+    same_pass_gap_s: float = 0.0,
+) -> PassStacks:
     """Stack the observations of one pass over one stem across the bands of the column.
 
     Two observations of one pass (seen less than ``same_pass_gap_s`` apart: a tilted or multi-beam
@@ -123,9 +136,14 @@ def stack_passes(centre_xy_m: F64, z_m: F64, band: I64, band_middle_m: F64, radi
         d = np.hypot(*(centre_xy_m[a] - centre_xy_m[b]).T)
         dz = np.abs(z_m[a] - z_m[b])
         tol = np.maximum(cfg.radius_tolerance_m, cfg.radius_tolerance_fraction * 0.5 * (radius_m[a] + radius_m[b]))
-        ok = ((np.abs(band[a] - band[b]) <= 2) & (band[a] != band[b])
-              & (t_start_s[a] <= t_end_s[b] + same_pass_gap_s) & (t_start_s[b] <= t_end_s[a] + same_pass_gap_s)
-              & (d <= cfg.stack_gate_m + cfg.stack_lean_max * dz) & (np.abs(radius_m[a] - radius_m[b]) <= tol))
+        ok = (
+            (np.abs(band[a] - band[b]) <= 2)
+            & (band[a] != band[b])
+            & (t_start_s[a] <= t_end_s[b] + same_pass_gap_s)
+            & (t_start_s[b] <= t_end_s[a] + same_pass_gap_s)
+            & (d <= cfg.stack_gate_m + cfg.stack_lean_max * dz)
+            & (np.abs(radius_m[a] - radius_m[b]) <= tol)
+        )
         order = np.argsort(d[ok], kind="stable")
         for i, j in pairs[ok][order]:
             ri, rj = clusters.find(int(i)), clusters.find(int(j))
@@ -157,8 +175,9 @@ def _overlap_in_time(t0: F64, t1: F64, a: list[int], b: list[int]) -> bool:
     return bool(np.any((ta0 <= tb1) & (tb0 <= ta1)))
 
 
-def associate(centre_xy_m: F64, radius_m: F64, t_start_s: F64, t_end_s: F64, gate_m: float,
-              cfg: AssociationConfig) -> Association:
+def associate(
+    centre_xy_m: F64, radius_m: F64, t_start_s: F64, t_end_s: F64, gate_m: float, cfg: AssociationConfig
+) -> Association:
     """Group observations into trees.
 
     Parameters
@@ -206,15 +225,16 @@ def associate(centre_xy_m: F64, radius_m: F64, t_start_s: F64, t_end_s: F64, gat
 
 def _drop_ambiguous(centre_xy_m, t0, t1, label, tree, gate_m, cfg) -> I64:
     """Leave out observations whose partner is not clearly closer than another tree's observation."""
-    decided = label          # judge every observation against the clustering as it was formed
+    decided = label  # judge every observation against the clustering as it was formed
     label = label.copy()
     for o in np.flatnonzero(decided >= 0):
         k = decided[o]
         mates = np.flatnonzero((decided == k) & (np.arange(len(decided)) != o))
         d_own = np.min(np.hypot(*(centre_xy_m[mates] - centre_xy_m[o]).T))
         near = tree.query_ball_point(centre_xy_m[o], gate_m)
-        rivals = [j for j in near if decided[j] != k and j != o
-                  and not (t0[j] <= t1[o] and t0[o] <= t1[j])]   # another pass, another tree
+        rivals = [
+            j for j in near if decided[j] != k and j != o and not (t0[j] <= t1[o] and t0[o] <= t1[j])
+        ]  # another pass, another tree
         if not rivals:
             continue
         d_rival = np.min(np.hypot(*(centre_xy_m[rivals] - centre_xy_m[o]).T))
@@ -249,14 +269,14 @@ def _drop_inconsistent(centre_xy_m: F64, t_mid_s: F64, label: I64, cfg: Associat
         b_list.append(members[ib])
     if not a_list:
         return label
-    a, b = np.concatenate(a_list), np.concatenate(b_list)      # t_mid[a] <= t_mid[b]
+    a, b = np.concatenate(a_list), np.concatenate(b_list)  # t_mid[a] <= t_mid[b]
     offset = centre_xy_m[b] - centre_xy_m[a]
     times = np.column_stack([t_mid_s[a], t_mid_s[b]])
     near = cKDTree(times).query_ball_point(times, cfg.consistency_window_s, p=np.inf)
     bad = np.zeros(len(a), bool)
     judged = np.zeros(len(a), bool)
     for i, nb in enumerate(near):
-        others = [j for j in nb if j != i and label[a[j]] != label[a[i]]]   # other trees only
+        others = [j for j in nb if j != i and label[a[j]] != label[a[i]]]  # other trees only
         if len(others) < 2:
             continue
         judged[i] = True
@@ -275,8 +295,7 @@ def _drop_inconsistent(centre_xy_m: F64, t_mid_s: F64, label: I64, cfg: Associat
     return label
 
 
-def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: F64,
-                     cfg: AssociationConfig) -> F64:
+def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: F64, cfg: AssociationConfig) -> F64:
     """Per-observation shifts (m, 2) that undo most of the drift before the first association.
 
     The drift is coherent over seconds: over a stretch of ``consensus_segment_s``, every tree of a
@@ -322,7 +341,7 @@ def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: 
         if len(rival) and rival.max() >= 0.6 * votes[best]:
             continue  # two piles of comparable size: a lattice-like stand, no consensus
         rows.append((int(k // n_seg), int(k % n_seg)))
-        rhs.append(-delta[close].mean(axis=0))    # shift_b - shift_a undoes the relative drift
+        rhs.append(-delta[close].mean(axis=0))  # shift_b - shift_a undoes the relative drift
         weights.append(float(support))
     if not rows:
         return shifts
@@ -343,8 +362,12 @@ def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: 
 
 # --- control stems: surveyed stem positions tied to the corrected stand --------------------------------
 NO_STEM, AMBIGUOUS_STEM, OTHER_SIZE, NO_CONSENSUS = -1, -2, -4, -5
-CONTROL_STATUS = {NO_STEM: "no stem", AMBIGUOUS_STEM: "ambiguous", OTHER_SIZE: "other size",
-                  NO_CONSENSUS: "no consensus"}
+CONTROL_STATUS = {
+    NO_STEM: "no stem",
+    AMBIGUOUS_STEM: "ambiguous",
+    OTHER_SIZE: "other size",
+    NO_CONSENSUS: "no consensus",
+}
 
 
 @dataclass(frozen=True)
@@ -369,8 +392,9 @@ class ControlMatch:
         return out
 
 
-def match_control_stems(control_xy_m: F64, control_dbh_m: F64, stem_xy_m: F64, stem_dbh_m: F64,
-                        cfg: ControlConfig) -> ControlMatch:
+def match_control_stems(
+    control_xy_m: F64, control_dbh_m: F64, stem_xy_m: F64, stem_dbh_m: F64, cfg: ControlConfig
+) -> ControlMatch:
     """Tie surveyed stems to the stems of the corrected cloud, one to one, or leave them out.
 
     The corrected stand is one sharp block with a common offset of centimetres to decimetres, so the
@@ -403,8 +427,10 @@ def match_control_stems(control_xy_m: F64, control_dbh_m: F64, stem_xy_m: F64, s
         return ControlMatch(np.full(c, NO_CONSENSUS, np.int64), np.full(2, np.nan), int(votes[best]))
     # The offset: per agreeing control stem its pairing nearest the pile's centre, then their median.
     agree = np.flatnonzero(close[best])
-    own = [agree[ctrl[agree] == i][np.argmin(np.hypot(*(delta[agree[ctrl[agree] == i]] - delta[best]).T))]
-           for i in np.unique(ctrl[agree])]
+    own = [
+        agree[ctrl[agree] == i][np.argmin(np.hypot(*(delta[agree[ctrl[agree] == i]] - delta[best]).T))]
+        for i in np.unique(ctrl[agree])
+    ]
     offset = np.median(delta[own], axis=0)
     # Ties: exactly one stem of the right size within match_m of where the offset puts each control stem.
     for i, ks in enumerate(cKDTree(stem_xy_m).query_ball_point(control_xy_m - offset, cfg.match_m)):

@@ -34,8 +34,9 @@ CONTROL_LEFT_OUT = (*CONTROL_STATUS.values(), "no landmark", "ambiguous landmark
 StemsNear = Callable[[CorrectionField, F64, float], StemFits]
 
 
-def control_tie(stems_near: StemsNear, trajectory: Trajectory, control: "StemTable", sigma: F64, cfg: Config
-                ) -> ControlTie:
+def control_tie(
+    stems_near: StemsNear, trajectory: Trajectory, control: "StemTable", sigma: F64, cfg: Config
+) -> ControlTie:
     """The ``tie`` of :func:`~forestslam.backend.rounds.run_backend` for surveyed control stems
     (``control`` around the survey's local origin, ``sigma`` their horizontal 1-σ).
 
@@ -48,13 +49,19 @@ def control_tie(stems_near: StemsNear, trajectory: Trajectory, control: "StemTab
     # Stems are refitted only this far around the control stems: whatever a control stem can match.
     reach = cfg.control.search_m + cfg.stems.max_diameter_m
 
-    def tie(current: Trajectory, landmarks: F64, att: AttachedObservations, landmark: I64
-            ) -> tuple[ControlPriors | None, dict, I64]:
+    def tie(
+        current: Trajectory, landmarks: F64, att: AttachedObservations, landmark: I64
+    ) -> tuple[ControlPriors | None, dict, I64]:
         stems = stems_near(CorrectionField.between(trajectory, current), control.xy_m, reach)
         match = match_control_stems(control.xy_m, control.dbh_m, stems.xy_m, np.asarray(stems.dbh_m), cfg.control)
         status = {str(control.id[i]): CONTROL_STATUS[int(c)] for i, c in enumerate(match.stem) if c < 0}
-        report = {"control_stems": len(control), "offset_before_m": None if not np.all(np.isfinite(match.offset_m))
-                  else np.round(match.offset_m, 4).tolist(), "support": match.support}
+        report = {
+            "control_stems": len(control),
+            "offset_before_m": None
+            if not np.all(np.isfinite(match.offset_m))
+            else np.round(match.offset_m, 4).tolist(),
+            "support": match.support,
+        }
         tied = np.flatnonzero(match.stem >= 0)
         stem_xy = stems.xy_m[match.stem[tied]]
         # Each tied tree's landmark (its circle 3-3.5 m up): the nearest to its 1.3 m centre within the
@@ -77,13 +84,23 @@ def control_tie(stems_near: StemsNear, trajectory: Trajectory, control: "StemTab
                 j = int(near[0])
                 lean = landmarks[j, :2] - xy
             else:
-                alone = np.flatnonzero((landmark == UNMATCHED_OBSERVATION) & (np.hypot(*(centres - xy).T) <= gate)
-                                       & (np.abs(att.radius_m - dbh / 2) <= np.maximum(
-                                           cfg.association.radius_tolerance_m,
-                                           cfg.association.radius_tolerance_fraction * att.radius_m)))
+                alone = np.flatnonzero(
+                    (landmark == UNMATCHED_OBSERVATION)
+                    & (np.hypot(*(centres - xy).T) <= gate)
+                    & (
+                        np.abs(att.radius_m - dbh / 2)
+                        <= np.maximum(
+                            cfg.association.radius_tolerance_m, cfg.association.radius_tolerance_fraction * att.radius_m
+                        )
+                    )
+                )
                 # One pass's observations: its bands (one stack), not two stems'.
-                lone = len(alone) > 0 and (att.stack is None and len(alone) == 1
-                                           or att.stack is not None and len(np.unique(att.stack[alone])) == 1)
+                lone = len(alone) > 0 and (
+                    att.stack is None
+                    and len(alone) == 1
+                    or att.stack is not None
+                    and len(np.unique(att.stack[alone])) == 1
+                )
                 if not lone:
                     status[str(control.id[i])] = "no landmark" if len(alone) == 0 else "ambiguous landmark"
                     continue
@@ -105,12 +122,16 @@ def control_tie(stems_near: StemsNear, trajectory: Trajectory, control: "StemTab
             for k in keep:
                 status[str(control.id[rows[k]])] = "too few ties"
             report.update(tied=0, ties_found=len(keep))
-            logger.warning("control stems: %d tie(s) found, fewer than control.min_ties = %d; the GNSS alone "
-                           "holds the stand", len(keep), cfg.control.min_ties)
+            logger.warning(
+                "control stems: %d tie(s) found, fewer than control.min_ties = %d; the GNSS alone holds the stand",
+                len(keep),
+                cfg.control.min_ties,
+            )
             return None, report, landmark
         rows_kept = np.asarray(rows)[keep]
-        priors = ControlPriors(np.asarray(lm_of, np.int64)[keep], np.asarray(targets)[keep], sigma[rows_kept],
-                               cfg.control.huber_k)
+        priors = ControlPriors(
+            np.asarray(lm_of, np.int64)[keep], np.asarray(targets)[keep], sigma[rows_kept], cfg.control.huber_k
+        )
         return priors, report, landmark
 
     return tie
@@ -128,14 +149,17 @@ def control_residuals(control: "StemTable", stems: StemFits, match_m: float) -> 
     out: dict = {"matched": int(ok.sum())}
     if ok.any():
         err = np.hypot(*d.T)
-        out.update(mean_m=round(float(err.mean()), 4), rms_m=round(float(np.sqrt(np.mean(err ** 2))), 4),
-                   max_m=round(float(err.max()), 4), mean_offset_m=np.round(d.mean(axis=0), 4).tolist(),
-                   by_stem={str(i): round(float(e), 4) for i, e in zip(control.id[ok], err)})
+        out.update(
+            mean_m=round(float(err.mean()), 4),
+            rms_m=round(float(np.sqrt(np.mean(err**2))), 4),
+            max_m=round(float(err.max()), 4),
+            mean_offset_m=np.round(d.mean(axis=0), 4).tolist(),
+            by_stem={str(i): round(float(e), 4) for i, e in zip(control.id[ok], err)},
+        )
     return out
 
 
-def control_report(ties: dict, control: "StemTable | None", sigma: F64, path, stems: StemFits,
-                   cfg: Config) -> dict:
+def control_report(ties: dict, control: "StemTable | None", sigma: F64, path, stems: StemFits, cfg: Config) -> dict:
     """The control stems' part of report.json, with a plain-words ``summary`` line; ``ties`` is what the
     tie did (:attr:`~forestslam.backend.rounds.BackEnd.control`)."""
     if control is None:
@@ -143,8 +167,11 @@ def control_report(ties: dict, control: "StemTable | None", sigma: F64, path, st
     residual = control_residuals(control, stems, cfg.control.match_m)
     # A tied stem far off after the fit disagrees with the others: a blunder in its survey or its tree.
     sigma_of = dict(zip((str(i) for i in control.id), sigma))
-    suspect = sorted(k for k, e in residual.get("by_stem", {}).items()
-                     if (ties.get("status") or {}).get(k) == "tied" and e > 3 * sigma_of[k])
+    suspect = sorted(
+        k
+        for k, e in residual.get("by_stem", {}).items()
+        if (ties.get("status") or {}).get(k) == "tied" and e > 3 * sigma_of[k]
+    )
     residual["beyond_3_sigma"] = suspect
     out = {"file": str(path), **ties, "residual_at_1_3m_after": residual}
     n, tied = len(control), out.get("tied", 0)
@@ -152,16 +179,30 @@ def control_report(ties: dict, control: "StemTable | None", sigma: F64, path, st
     if tied:
         off = out.get("offset_before_m")
         res = out["residual_at_1_3m_after"]
-        out["summary"] = (f"control stems: {tied} of {n} tied" + (f" ({why} left out)" if why else "")
-                          + (f"; before the tie the stand lay {100 * np.hypot(*off):.1f} cm off them" if off else "")
-                          + (f"; now the corrected stems lie {100 * res['mean_m']:.1f} cm (mean) from them at 1.3 m"
-                             if res.get("matched") else "")
-                          + (f"; {', '.join(suspect)} still more than 3 sigma off: check "
-                             f"{'its' if len(suspect) == 1 else 'their'} survey" if suspect else ""))
+        out["summary"] = (
+            f"control stems: {tied} of {n} tied"
+            + (f" ({why} left out)" if why else "")
+            + (f"; before the tie the stand lay {100 * np.hypot(*off):.1f} cm off them" if off else "")
+            + (
+                f"; now the corrected stems lie {100 * res['mean_m']:.1f} cm (mean) from them at 1.3 m"
+                if res.get("matched")
+                else ""
+            )
+            + (
+                f"; {', '.join(suspect)} still more than 3 sigma off: check "
+                f"{'its' if len(suspect) == 1 else 'their'} survey"
+                if suspect
+                else ""
+            )
+        )
     elif out.get("ties_found"):
-        out["summary"] = (f"control stems: only {out['ties_found']} of {n} could be tied ({why}), fewer than "
-                          f"control.min_ties = {cfg.control.min_ties}: none applied, the GNSS alone holds the stand")
+        out["summary"] = (
+            f"control stems: only {out['ties_found']} of {n} could be tied ({why}), fewer than "
+            f"control.min_ties = {cfg.control.min_ties}: none applied, the GNSS alone holds the stand"
+        )
     else:
-        out["summary"] = (f"control stems: none of {n} tied ({why or 'no stems'}): the GNSS alone holds the stand; "
-                          "check their coordinates (the cloud's CRS, at 1.3 m) and DBH")
+        out["summary"] = (
+            f"control stems: none of {n} tied ({why or 'no stems'}): the GNSS alone holds the stand; "
+            "check their coordinates (the cloud's CRS, at 1.3 m) and DBH"
+        )
     return out

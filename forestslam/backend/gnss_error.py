@@ -42,9 +42,13 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
     σ / √τ; σ is taken as a high percentile of the reported 1-σ, which is what the canopy costs.
     """
     if cfg.position_random_walk_m_per_sqrt_s > 0:
-        return MotionModel(cfg.position_random_walk_m_per_sqrt_s, cfg.vertical_random_walk_m_per_sqrt_s,
-                           cfg.heading_random_walk_deg_per_sqrt_s, cfg.roll_pitch_random_walk_deg_per_sqrt_s,
-                           "configured")
+        return MotionModel(
+            cfg.position_random_walk_m_per_sqrt_s,
+            cfg.vertical_random_walk_m_per_sqrt_s,
+            cfg.heading_random_walk_deg_per_sqrt_s,
+            cfg.roll_pitch_random_walk_deg_per_sqrt_s,
+            "configured",
+        )
     if trajectory.sigma_xyz_m is not None and trajectory.sigma_rpy_deg is not None:
         sig_xy = float(np.percentile(np.hypot(*trajectory.sigma_xyz_m[:, :2].T) / np.sqrt(2), 90))
         sig_z = float(np.percentile(trajectory.sigma_xyz_m[:, 2], 90))
@@ -52,12 +56,21 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
         sig_rp = float(np.percentile(trajectory.sigma_rpy_deg[:, :2], 90))
         source = "trajectory 1-sigma columns (90th percentile) over drift_time_s"
     else:
-        sig_xy, sig_z, sig_yaw, sig_rp = (cfg.default_sigma_xy_m, cfg.default_sigma_z_m,
-                                          cfg.default_sigma_yaw_deg, cfg.default_sigma_roll_pitch_deg)
+        sig_xy, sig_z, sig_yaw, sig_rp = (
+            cfg.default_sigma_xy_m,
+            cfg.default_sigma_z_m,
+            cfg.default_sigma_yaw_deg,
+            cfg.default_sigma_roll_pitch_deg,
+        )
         source = "graph.default_sigma_* (the trajectory has no 1-sigma columns) over drift_time_s"
     root_tau = np.sqrt(cfg.drift_time_s) * cfg.motion_stiffness  # stiffer: a smaller density
-    return MotionModel(max(sig_xy, 0.01) / root_tau, max(sig_z, 0.005) / root_tau,
-                       max(sig_yaw, 0.005) / root_tau, max(sig_rp, 0.001) / root_tau, source)
+    return MotionModel(
+        max(sig_xy, 0.01) / root_tau,
+        max(sig_z, 0.005) / root_tau,
+        max(sig_yaw, 0.005) / root_tau,
+        max(sig_rp, 0.001) / root_tau,
+        source,
+    )
 
 
 def edge_densities(trajectory: Trajectory, motion: MotionModel, cfg: GraphConfig) -> F64:
@@ -69,12 +82,19 @@ def edge_densities(trajectory: Trajectory, motion: MotionModel, cfg: GraphConfig
     GNSS says, and the canopy as loose as it costs. Otherwise every edge takes :func:`motion_model`'s.
     """
     n = len(trajectory)
-    global_dens = np.array([np.radians(motion.roll_pitch_deg_per_sqrt_s)] * 2
-                           + [np.radians(motion.heading_deg_per_sqrt_s)]
-                           + [motion.position_m_per_sqrt_s] * 2 + [motion.vertical_m_per_sqrt_s])
+    global_dens = np.array(
+        [np.radians(motion.roll_pitch_deg_per_sqrt_s)] * 2
+        + [np.radians(motion.heading_deg_per_sqrt_s)]
+        + [motion.position_m_per_sqrt_s] * 2
+        + [motion.vertical_m_per_sqrt_s]
+    )
     sigma_xyz, sigma_rpy = trajectory.sigma_xyz_m, trajectory.sigma_rpy_deg
-    if not (cfg.motion_from_local_sigma and motion.source != "configured"
-            and sigma_xyz is not None and sigma_rpy is not None):
+    if not (
+        cfg.motion_from_local_sigma
+        and motion.source != "configured"
+        and sigma_xyz is not None
+        and sigma_rpy is not None
+    ):
         return np.tile(global_dens, (max(n - 1, 0), 1))
     sx = np.maximum(np.hypot(*sigma_xyz[:, :2].T) / np.sqrt(2), 0.01)
     sz = np.maximum(sigma_xyz[:, 2], 0.005)
@@ -93,9 +113,9 @@ def smooth_error_transition(h_s: float, tau_s: float) -> tuple[F64, F64]:
     """
     from scipy.linalg import expm, solve_continuous_lyapunov
 
-    A = np.array([[0.0, 1.0], [-1.0 / tau_s ** 2, -2.0 / tau_s]])
+    A = np.array([[0.0, 1.0], [-1.0 / tau_s**2, -2.0 / tau_s]])
     BBt = np.array([[0.0, 0.0], [0.0, 1.0]])
-    scale = 1.0 / solve_continuous_lyapunov(A, -BBt)[0, 0]   # noise density giving Var(u) = 1
+    scale = 1.0 / solve_continuous_lyapunov(A, -BBt)[0, 0]  # noise density giving Var(u) = 1
     M = np.zeros((4, 4))
     M[:2, :2] = -A
     M[:2, 2:] = scale * BBt
@@ -108,7 +128,7 @@ def smooth_error_transition(h_s: float, tau_s: float) -> tuple[F64, F64]:
 def stationary_covariance(tau_s: float) -> F64:
     from scipy.linalg import solve_continuous_lyapunov
 
-    A = np.array([[0.0, 1.0], [-1.0 / tau_s ** 2, -2.0 / tau_s]])
+    A = np.array([[0.0, 1.0], [-1.0 / tau_s**2, -2.0 / tau_s]])
     P = solve_continuous_lyapunov(A, -np.array([[0.0, 0.0], [0.0, 1.0]]))
     return P / P[0, 0]
 
@@ -136,8 +156,9 @@ def error_knots(n_poses: int, time_s: F64, extra_nodes: I64, interval_s: float) 
     return np.union1d(np.union1d(np.arange(0, n_poses, step), extra_nodes), [n_poses - 1]).astype(np.int64)
 
 
-def add_smooth_error_prior(gtsam, graph, values, trajectory: Trajectory, input_poses, start_poses, knots: I64,
-                            cfg: GraphConfig) -> "ErrorTransitions":
+def add_smooth_error_prior(
+    gtsam, graph, values, trajectory: Trajectory, input_poses, start_poses, knots: I64, cfg: GraphConfig
+) -> "ErrorTransitions":
     """The GNSS-IMU error as a smooth process: e(t) = σ(t)·u(t), u a unit second-order Gauss–Markov process.
 
     σ(t) is the trajectory's own 1-σ (centimetres on open road, decimetres under canopy), so the road
@@ -165,9 +186,12 @@ def add_smooth_error_prior(gtsam, graph, values, trajectory: Trajectory, input_p
         D = np.kron(np.eye(2), rot[j]) / sig[j][:, None]
         u0[j] = -D @ xi
         # u_j = −(D/σ)·ξ_j  →  (D/σ)·ξ_j + [I 0]·S_j = 0
-        graph.add(gtsam.LinearContainerFactor(
-            gtsam.JacobianFactor(X(int(k)), D, S(j), np.hstack([np.eye(6), np.zeros((6, 6))]), np.zeros(6), tie),
-            lin_point))
+        graph.add(
+            gtsam.LinearContainerFactor(
+                gtsam.JacobianFactor(X(int(k)), D, S(j), np.hstack([np.eye(6), np.zeros((6, 6))]), np.zeros(6), tie),
+                lin_point,
+            )
+        )
     rate0 = np.gradient(u0, t, axis=0) if len(knots) > 1 else np.zeros_like(u0)
     for j in range(len(knots)):
         values.insert(S(j), np.concatenate([u0[j], rate0[j]]))
@@ -208,9 +232,13 @@ class ErrorTransitions:
         lin_point = gtsam.Values()
         for j in range(len(states)):
             lin_point.insert(S(j), np.zeros(12))
-        out = [gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(j), w[j] * self.A_a[j], S(j + 1), w[j] * self.A_b[j],
-                                                                np.zeros(12), unit), lin_point)
-               for j in range(len(w))]
+        out = [
+            gtsam.LinearContainerFactor(
+                gtsam.JacobianFactor(S(j), w[j] * self.A_a[j], S(j + 1), w[j] * self.A_b[j], np.zeros(12), unit),
+                lin_point,
+            )
+            for j in range(len(w))
+        ]
         return out, int(np.count_nonzero(w < 1.0))
 
 

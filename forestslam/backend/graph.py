@@ -62,7 +62,7 @@ class GraphResult:
     """The optimised trajectory and landmarks, with the optimizer's statistics."""
 
     trajectory: Trajectory
-    landmarks: F64              # (k, 6)
+    landmarks: F64  # (k, 6)
     motion: MotionModel
     stats: dict = field(default_factory=dict)
 
@@ -79,8 +79,13 @@ def _poses_from_trajectory(gtsam, trajectory: Trajectory):
     return [gtsam.Pose3(gtsam.Rot3(R[i]), trajectory.xyz_m[i]) for i in range(len(trajectory))]
 
 
-def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphConfig,
-                initial_poses=None, initial_landmarks: F64 | None = None):
+def build_graph(
+    trajectory: Trajectory,
+    constraints: StemConstraints,
+    cfg: GraphConfig,
+    initial_poses=None,
+    initial_landmarks: F64 | None = None,
+):
     """Steps 1-4: the graph without its stem factors, initial values (``initial_poses`` warm-starts a
     re-association round), the motion model, and the smooth prior's transitions (None for independent
     anchors). Every factor is evaluated in C++."""
@@ -121,9 +126,11 @@ def build_graph(trajectory: Trajectory, constraints: StemConstraints, cfg: Graph
     #    along the line of sight fit a bigger circle just as well), the lean the passes show, and a
     #    taper of a few millimetres per metre at most.
     lms = constraints.landmark_init if initial_landmarks is None else initial_landmarks
-    lean_prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e3, cfg.radius_prior_sigma_m,
-                                                            cfg.lean_prior_sigma, cfg.lean_prior_sigma,
-                                                            cfg.taper_prior_sigma]))
+    lean_prior = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array(
+            [1e3, 1e3, cfg.radius_prior_sigma_m, cfg.lean_prior_sigma, cfg.lean_prior_sigma, cfg.taper_prior_sigma]
+        )
+    )
     for j in range(constraints.n_landmarks):
         values.insert(L(j), np.asarray(lms[j], dtype=np.float64))
         graph.add(gtsam.PriorFactorVector(L(j), np.asarray(constraints.landmark_init[j], dtype=np.float64), lean_prior))
@@ -149,13 +156,16 @@ def stand_placement(gtsam, graph, values, nodes: I64) -> dict:
     A = np.zeros((3, 6 * len(nodes)))
     for k, i in enumerate(nodes):
         R = values.atPose3(X(int(i))).rotation().matrix()
-        A[:2, 6 * k + 3:6 * k + 6] = R[:2] / len(nodes)
-        A[2, 6 * k:6 * k + 3] = R[2] / len(nodes)
+        A[:2, 6 * k + 3 : 6 * k + 6] = R[:2] / len(nodes)
+        A[2, 6 * k : 6 * k + 3] = R[2] / len(nodes)
     cov = A @ joint @ A.T
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return {"shift_sigma_m": [round(float(sig[0]), 4), round(float(sig[1]), 4)],
-            "turn_sigma_deg": round(float(np.degrees(sig[2])), 4), "poses": int(len(nodes)),
-            "seconds": round(time.perf_counter() - t0, 2)}
+    return {
+        "shift_sigma_m": [round(float(sig[0]), 4), round(float(sig[1]), 4)],
+        "turn_sigma_deg": round(float(np.degrees(sig[2])), 4),
+        "poses": int(len(nodes)),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
 
 
 def _run_with_big_stack(fn, stack_mb: int = 512):
@@ -187,10 +197,16 @@ def _pose_arrays(gtsam, values) -> tuple[F64, F64]:
     return m[:, :9].reshape(-1, 3, 3), m[:, 9:]
 
 
-def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphConfig,
-             initial_poses=None, initial_landmarks: F64 | None = None,
-             kernel_m: float | None = None, coarse: bool = False,
-             placement_nodes: I64 | None = None) -> GraphResult:
+def optimize(
+    trajectory: Trajectory,
+    constraints: StemConstraints,
+    cfg: GraphConfig,
+    initial_poses=None,
+    initial_landmarks: F64 | None = None,
+    kernel_m: float | None = None,
+    coarse: bool = False,
+    placement_nodes: I64 | None = None,
+) -> GraphResult:
     """Build the graph and solve it: the poses and landmarks that make every stem one circle.
 
     An outer loop of iteratively reweighted least squares: the stem terms (nonlinear and robust) are
@@ -233,8 +249,7 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
     heights = stem_heights(trajectory, constraints)
     for outer in range(1, cfg.max_iterations + 1):
         landmarks = np.array([values.atVector(L(j)) for j in range(constraints.n_landmarks)]).reshape(-1, LANDMARK_DIM)
-        terms = linearize_stem_terms(R_all[nodes], t_all[nodes], landmarks, constraints, heights, cfg, kernel_m,
-                                     coarse)
+        terms = linearize_stem_terms(R_all[nodes], t_all[nodes], landmarks, constraints, heights, cfg, kernel_m, coarse)
         graph = base.clone()
         for f in stem_factors(gtsam, terms, constraints, values):
             graph.add(f)
@@ -273,37 +288,66 @@ def optimize(trajectory: Trajectory, constraints: StemConstraints, cfg: GraphCon
         inner += int(iterations)
         final_error = float(final_error)
         if not np.isfinite(final_error):
-            raise OptimizationError(f"the optimization diverged (error {final_error}); "
-                                    "check the trajectory's 1-sigma columns and the [graph] section")
+            raise OptimizationError(
+                f"the optimization diverged (error {final_error}); "
+                "check the trajectory's 1-sigma columns and the [graph] section"
+            )
         R_new, t_new = _pose_arrays(gtsam, values)
         step = float(np.max(np.linalg.norm(t_new - t_all, axis=1)))
         R_all, t_all = R_new, t_new
-        logger.debug("relinearisation %d: %d LM iterations, error %.4g, largest pose update %.2e m",
-                     outer, iterations, final_error, step)
+        logger.debug(
+            "relinearisation %d: %d LM iterations, error %.4g, largest pose update %.2e m",
+            outer,
+            iterations,
+            final_error,
+            step,
+        )
         # The coarse round only has to bring the passes within the next, tighter gate.
         if step < cfg.convergence_m * (COARSE_CONVERGENCE_FACTOR if coarse else 1.0):
             break
     t_solve = time.perf_counter() - t1
-    placement = (_run_with_big_stack(lambda: stand_placement(gtsam, graph, values, placement_nodes))
-                 if placement_nodes is not None and len(placement_nodes) else None)
+    placement = (
+        _run_with_big_stack(lambda: stand_placement(gtsam, graph, values, placement_nodes))
+        if placement_nodes is not None and len(placement_nodes)
+        else None
+    )
     n = len(trajectory)
     from scipy.spatial.transform import Rotation
 
     quat = Rotation.from_matrix(R_all).as_quat()
     landmarks = np.array([values.atVector(L(j)) for j in range(constraints.n_landmarks)]).reshape(-1, LANDMARK_DIM)
-    stats = {"poses": n, "landmarks": constraints.n_landmarks, "observations": constraints.n_observations,
-             "factors": int(graph.size()), "initial_error": initial_error, "final_error": final_error,
-             "relinearisations": outer, "iterations": inner, "last_update_m": step,
-             "observation_rms_m": {"median": float(np.median(terms.rms_m)) if len(terms.rms_m) else None,
-                                   "p90": float(np.percentile(terms.rms_m, 90)) if len(terms.rms_m) else None},
-             "observations_downweighted": int(np.count_nonzero(terms.weight < 0.5)),
-             "error_transitions_downweighted": jumps if transitions is not None else None,
-             "control_ties": len(constraints.control.landmark) if constraints.control is not None else 0,
-             "build_s": round(t_build, 3), "solve_s": round(t_solve, 3)}
+    stats = {
+        "poses": n,
+        "landmarks": constraints.n_landmarks,
+        "observations": constraints.n_observations,
+        "factors": int(graph.size()),
+        "initial_error": initial_error,
+        "final_error": final_error,
+        "relinearisations": outer,
+        "iterations": inner,
+        "last_update_m": step,
+        "observation_rms_m": {
+            "median": float(np.median(terms.rms_m)) if len(terms.rms_m) else None,
+            "p90": float(np.percentile(terms.rms_m, 90)) if len(terms.rms_m) else None,
+        },
+        "observations_downweighted": int(np.count_nonzero(terms.weight < 0.5)),
+        "error_transitions_downweighted": jumps if transitions is not None else None,
+        "control_ties": len(constraints.control.landmark) if constraints.control is not None else 0,
+        "build_s": round(t_build, 3),
+        "solve_s": round(t_solve, 3),
+    }
     if placement is not None:
         stats["stand_placement"] = placement
-    logger.info("graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
-                n, stats["factors"], initial_error, final_error, outer, inner, t_solve)
+    logger.info(
+        "graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
+        n,
+        stats["factors"],
+        initial_error,
+        final_error,
+        outer,
+        inner,
+        t_solve,
+    )
     return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats)
 
 

@@ -98,8 +98,11 @@ class ControlPriors:
         for j, target, s, wi in zip(self.landmark, self.xy_m, self.sigma_m, w):
             lin_point = gtsam.Values()
             lin_point.insert(L(int(j)), np.zeros(LANDMARK_DIM))  # linear in the landmark: exact anywhere
-            out.append(gtsam.LinearContainerFactor(
-                gtsam.JacobianFactor(L(int(j)), (wi / s) * select, (wi / s) * target, unit), lin_point))
+            out.append(
+                gtsam.LinearContainerFactor(
+                    gtsam.JacobianFactor(L(int(j)), (wi / s) * select, (wi / s) * target, unit), lin_point
+                )
+            )
         return out
 
 
@@ -123,10 +126,10 @@ def circle_residuals(pose_R: F64, pose_t: F64, lm: F64, dz_m, p_body: F64, want_
         return e, None, None
     u = d / np.maximum(dist, 1e-12)[:, None]
     # de/dq = [u_x, u_y, 0]; dq/dω = -R [p]x, dq/dv = R (GTSAM's right perturbation T·Exp(ξ)).
-    gR = np.einsum("ni,nij->nj", u, R[:, :2, :])     # (n, 3) = de/dv
+    gR = np.einsum("ni,nij->nj", u, R[:, :2, :])  # (n, 3) = de/dv
     J_pose = np.empty((len(e), 6))
     J_pose[:, 3:] = gR
-    J_pose[:, :3] = np.cross(p_body, gR)             # de/dω = -gR·[p]x = p × gR
+    J_pose[:, :3] = np.cross(p_body, gR)  # de/dω = -gR·[p]x = p × gR
     J_lm = np.empty((len(e), LANDMARK_DIM))
     J_lm[:, :2] = -u
     J_lm[:, 2] = -1.0
@@ -142,16 +145,12 @@ def centre_residuals(pose_R: F64, pose_t: F64, lm: F64, dz_m: F64, c_body: F64):
     lean = lm[:, 3:5]
     e = q[:, :2] - lm[:, :2] - dz_m[:, None] * lean
     m = len(e)
-    gR = pose_R[:, :2, :]                                          # de/dv: the horizontal rows of R
-    J_pose = np.concatenate([np.cross(c_body[:, None, :], gR), gR], axis=2)   # rows: c × (g_k R), g_k R
+    gR = pose_R[:, :2, :]  # de/dv: the horizontal rows of R
+    J_pose = np.concatenate([np.cross(c_body[:, None, :], gR), gR], axis=2)  # rows: c × (g_k R), g_k R
     J_lm = np.zeros((m, 2, LANDMARK_DIM))
     J_lm[:, 0, 0] = J_lm[:, 1, 1] = -1.0
     J_lm[:, 0, 3] = J_lm[:, 1, 4] = -dz_m
     return e, J_pose, J_lm
-
-
-
-
 
 
 @dataclass(frozen=True)
@@ -184,8 +183,16 @@ def stem_heights(trajectory: Trajectory, constraints: StemConstraints) -> tuple[
     return z_pts - z_ref[obs], z_ctr - z_ref
 
 
-def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: StemConstraints,
-                         heights: tuple[F64, F64], cfg: GraphConfig, kernel_m: float, coarse: bool) -> StemTerms:
+def linearize_stem_terms(
+    pose_R: F64,
+    pose_t: F64,
+    landmarks: F64,
+    constraints: StemConstraints,
+    heights: tuple[F64, F64],
+    cfg: GraphConfig,
+    kernel_m: float,
+    coarse: bool,
+) -> StemTerms:
     """Linearise every observation at once (numpy; no per-factor Python in the optimizer).
 
     ``pose_R`` (m, 3, 3), ``pose_t`` (m, 3): the current poses of the observations' nodes;
@@ -200,7 +207,7 @@ def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: 
     dz_points, dz_centres = heights
     if coarse:
         e, Jp, Jl = centre_residuals(pose_R, pose_t, lm, dz_centres, c.centre_body_m)
-        A = np.concatenate([Jp, Jl], axis=2) / cfg.centre_sigma_m           # (m, 2, 12)
+        A = np.concatenate([Jp, Jl], axis=2) / cfg.centre_sigma_m  # (m, 2, 12)
         r = e / cfg.centre_sigma_m
         norm = np.sqrt(np.einsum("mk,mk->m", r, r))
         w = huber_sqrt_weights(norm, kernel_m / cfg.centre_sigma_m) ** 2  # Huber on the centre
@@ -210,8 +217,9 @@ def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: 
         return StemTerms(info, vec, const, np.sqrt(np.einsum("mk,mk->m", e, e)), w)
     counts = np.diff(c.offsets)
     obs_of_point = np.repeat(np.arange(m), counts)
-    e, Jp, Jl = circle_residuals(pose_R[obs_of_point], pose_t[obs_of_point], lm[obs_of_point], dz_points,
-                                  c.points_body_m, True)
+    e, Jp, Jl = circle_residuals(
+        pose_R[obs_of_point], pose_t[obs_of_point], lm[obs_of_point], dz_points, c.points_body_m, True
+    )
     n_eff = np.minimum(counts, cfg.max_points_per_observation)
     sigma = cfg.point_sigma_m * np.sqrt(counts / np.maximum(n_eff, 1))
     hub = huber_sqrt_weights(e, cfg.point_huber_m) / sigma[obs_of_point]
@@ -219,11 +227,11 @@ def linearize_stem_terms(pose_R: F64, pose_t: F64, landmarks: F64, constraints: 
     whitened = np.sqrt(np.bincount(obs_of_point, rw * rw, minlength=m))
     weight = cauchy_weights(whitened, np.sqrt(n_eff) * kernel_m / cfg.point_sigma_m)
     scale = hub * np.sqrt(weight[obs_of_point])
-    A = np.concatenate([Jp, Jl], axis=1) * scale[:, None]                    # (N, 12)
+    A = np.concatenate([Jp, Jl], axis=1) * scale[:, None]  # (N, 12)
     b = -e * scale
     info = np.empty((m, BLOCK_DIM, BLOCK_DIM))
     vec = np.empty((m, BLOCK_DIM))
-    for o in range(m):                                                       # one 12×12 block each
+    for o in range(m):  # one 12×12 block each
         sl = slice(c.offsets[o], c.offsets[o + 1])
         info[o] = A[sl].T @ A[sl]
         vec[o] = A[sl].T @ b[sl]

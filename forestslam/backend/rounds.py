@@ -46,7 +46,7 @@ class BackEnd:
 
     trajectory: Trajectory
     landmarks: F64
-    landmark_of_observation: I64     # final round, -1 / -2 for unused / ambiguous
+    landmark_of_observation: I64  # final round, -1 / -2 for unused / ambiguous
     motion: MotionModel
     rounds: tuple[RoundReport, ...]
     constrained_fraction: float
@@ -65,14 +65,14 @@ class AttachedObservations:
     """Observations held in the body frame of the trajectory sample nearest their mid-time."""
 
     node: I64
-    centre_body_m: F64           # (m, 3)
-    offsets: I64                 # CSR over inlier points
+    centre_body_m: F64  # (m, 3)
+    offsets: I64  # CSR over inlier points
     points_body_m: F64
     radius_m: F64
     t_start_s: F64
     t_end_s: F64
-    stack: I64 | None = None     # (m,) pass stack of every observation (association.stack_passes)
-    lean_xy: F64 | None = None   # (m, 2) its stack's lean
+    stack: I64 | None = None  # (m,) pass stack of every observation (association.stack_passes)
+    lean_xy: F64 | None = None  # (m, 2) its stack's lean
 
 
 def attach_observations(obs: Observations, trajectory: Trajectory) -> AttachedObservations:
@@ -88,16 +88,24 @@ def attach_observations(obs: Observations, trajectory: Trajectory) -> AttachedOb
     pts_body = inverse_transform_points(xyz_n[po], rot_n[po], pts) if len(pts) else np.empty((0, 3))
     counts = np.bincount(po, minlength=len(obs))
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return AttachedObservations(node, centre_body, offsets, pts_body, np.asarray(obs.radius_m),
-                                np.asarray(obs.t_start_s), np.asarray(obs.t_end_s))
+    return AttachedObservations(
+        node,
+        centre_body,
+        offsets,
+        pts_body,
+        np.asarray(obs.radius_m),
+        np.asarray(obs.t_start_s),
+        np.asarray(obs.t_end_s),
+    )
 
 
 def world_centres(att: AttachedObservations, trajectory: Trajectory) -> F64:
     return trajectory.rotations[att.node].apply(att.centre_body_m) + trajectory.xyz_m[att.node]
 
 
-def _constraints(att: AttachedObservations, landmark: I64, centres_world: F64,
-                 control: ControlPriors | None = None) -> StemConstraints:
+def _constraints(
+    att: AttachedObservations, landmark: I64, centres_world: F64, control: ControlPriors | None = None
+) -> StemConstraints:
     use = np.flatnonzero(landmark >= 0)
     lm = landmark[use]
     k = int(lm.max()) + 1 if len(lm) else 0
@@ -168,8 +176,9 @@ class _Solved:
     control: dict | None  # the tie's report, when this round tied the control stems
 
 
-def _solve_round(ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float, coarse: bool, warm: bool,
-                 last: bool) -> _Solved:
+def _solve_round(
+    ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float, coarse: bool, warm: bool, last: bool
+) -> _Solved:
     """One round's solve: on the thinned chain (if any), then, in the ``last`` round, on every sample.
     With control stems the last round ties them between the two: the thinned solve has made the stand
     one sharp block already, and the full-rate solve moves it into place at no extra cost."""
@@ -178,38 +187,64 @@ def _solve_round(ctx: _Rounds, current: Trajectory, landmark: I64, kernel: float
     if ctx.thin_chain is not None:
         assert ctx.att_thin is not None
         thin_now = current.thinned(ctx.rate_hz)  # the same samples as thin_chain
-        thinned = optimize(ctx.thin_chain, _constraints(ctx.att_thin, landmark, world_centres(ctx.att_thin, thin_now)),
-                           cfg.graph, initial_poses=gtsam_poses(thin_now) if warm else None, kernel_m=kernel,
-                           coarse=coarse,
-                           placement_nodes=_stand_nodes(ctx.thin_chain, ctx.obs, landmark) if last else None)
+        thinned = optimize(
+            ctx.thin_chain,
+            _constraints(ctx.att_thin, landmark, world_centres(ctx.att_thin, thin_now)),
+            cfg.graph,
+            initial_poses=gtsam_poses(thin_now) if warm else None,
+            kernel_m=kernel,
+            coarse=coarse,
+            placement_nodes=_stand_nodes(ctx.thin_chain, ctx.obs, landmark) if last else None,
+        )
         current = CorrectionField.between(ctx.thin_chain, thinned.trajectory).apply_to_trajectory(trajectory)
         if not last:
             return _Solved(thinned, current, landmark, None)
     priors, control = None, None
     if last and ctx.tie is not None and thinned is not None:
         priors, control, landmark = ctx.tie(current, thinned.landmarks, att, landmark)
-    result = optimize(trajectory, _constraints(att, landmark, world_centres(att, current), priors), cfg.graph,
-                      initial_poses=gtsam_poses(current) if warm else None, kernel_m=kernel, coarse=coarse,
-                      placement_nodes=_stand_nodes(trajectory, ctx.obs, landmark) if last and thinned is None else None)
+    result = optimize(
+        trajectory,
+        _constraints(att, landmark, world_centres(att, current), priors),
+        cfg.graph,
+        initial_poses=gtsam_poses(current) if warm else None,
+        kernel_m=kernel,
+        coarse=coarse,
+        placement_nodes=_stand_nodes(trajectory, ctx.obs, landmark) if last and thinned is None else None,
+    )
     current = result.trajectory
     if last and ctx.tie is not None and thinned is None:
         # No thinned chain: tie the solved stand, then solve every sample once more with the ties.
         priors, control, landmark = ctx.tie(current, result.landmarks, att, landmark)
         if priors is not None:
-            result = optimize(trajectory, _constraints(att, landmark, world_centres(att, current), priors), cfg.graph,
-                                 initial_poses=gtsam_poses(current), kernel_m=kernel)
+            result = optimize(
+                trajectory,
+                _constraints(att, landmark, world_centres(att, current), priors),
+                cfg.graph,
+                initial_poses=gtsam_poses(current),
+                kernel_m=kernel,
+            )
             current = result.trajectory
     if priors is not None and control is not None:
         control["landmark_residual_after_m"] = np.round(priors.residuals_m(result.landmarks), 4).tolist()
     if thinned is not None:
-        result = dataclasses.replace(result, stats={**result.stats, "thinned_start": {
-            k: thinned.stats[k] for k in ("poses", "relinearisations", "build_s", "solve_s")},
-            **({"stand_placement": thinned.stats["stand_placement"]} if "stand_placement" in thinned.stats else {})})
+        result = dataclasses.replace(
+            result,
+            stats={
+                **result.stats,
+                "thinned_start": {k: thinned.stats[k] for k in ("poses", "relinearisations", "build_s", "solve_s")},
+                **({"stand_placement": thinned.stats["stand_placement"]} if "stand_placement" in thinned.stats else {}),
+            },
+        )
     return _Solved(result, current, landmark, control)
 
 
-def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
-                progress: Progress | None = None, tie: ControlTie | None = None) -> BackEnd:
+def run_backend(
+    obs: Observations,
+    trajectory: Trajectory,
+    cfg: Config,
+    progress: Progress | None = None,
+    tie: ControlTie | None = None,
+) -> BackEnd:
     """Associate, optimise, re-associate with tighter gates, as many rounds as ``association.gates_m``.
 
     ``tie`` (control stems, :func:`forestslam.backend.control.control_tie`) is asked in the last round,
@@ -221,8 +256,17 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     # The bands of one pass over one stem are stacked first (as the input places them: within a pass
     # the drift barely moves); passes are then associated stack to stack, at one height.
     centres_in = world_centres(att, trajectory)
-    stacks = stack_passes(centres_in[:, :2], centres_in[:, 2], obs.band, obs.bands_m.mean(axis=1), att.radius_m,
-                          att.t_start_s, att.t_end_s, a_cfg, same_pass_gap_s=cfg.observations.gap_s)
+    stacks = stack_passes(
+        centres_in[:, :2],
+        centres_in[:, 2],
+        obs.band,
+        obs.bands_m.mean(axis=1),
+        att.radius_m,
+        att.t_start_s,
+        att.t_end_s,
+        a_cfg,
+        same_pass_gap_s=cfg.observations.gap_s,
+    )
     att = dataclasses.replace(att, stack=stacks.stack, lean_xy=stacks.lean_xy[stacks.stack])
     stack_node = nearest_sample(trajectory, 0.5 * (stacks.t_start_s + stacks.t_end_s))
     # The drift is smooth over seconds: every round is solved first on the trajectory thinned to
@@ -230,8 +274,11 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
     # last round then solves every sample from there (measured: 3 full-rate steps instead of 2 + 4).
     rate = cfg.graph.coarse_rate_hz
     thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
-    att_thin = (dataclasses.replace(attach_observations(obs, thin_chain), stack=att.stack, lean_xy=att.lean_xy)
-                if thin_chain is not None else None)
+    att_thin = (
+        dataclasses.replace(attach_observations(obs, thin_chain), stack=att.stack, lean_xy=att.lean_xy)
+        if thin_chain is not None
+        else None
+    )
     ctx = _Rounds(trajectory, att, obs, thin_chain, att_thin, rate, cfg, tie)
 
     control: dict = {}
@@ -247,8 +294,13 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
         xy = stacks.centres(centres[:, :2], centres[:, 2])
         if r == 0:
             # Undo most of the drift first, so the loose first gate finds the right trees in dense stands.
-            xy = xy + consensus_shifts(xy, stacks.radius_m, 0.5 * (stacks.t_start_s + stacks.t_end_s),
-                                       horizontal_sigma(trajectory, cfg.graph.default_sigma_xy_m)[stack_node], a_cfg)
+            xy = xy + consensus_shifts(
+                xy,
+                stacks.radius_m,
+                0.5 * (stacks.t_start_s + stacks.t_end_s),
+                horizontal_sigma(trajectory, cfg.graph.default_sigma_xy_m)[stack_node],
+                a_cfg,
+            )
         by_stack = associate(xy, stacks.radius_m, stacks.t_start_s, stacks.t_end_s, gate, a_cfg)
         assoc = Association(by_stack.landmark[stacks.stack], gate)
         if assoc.n_landmarks == 0 or r == 0 and not _revisited(assoc.landmark, att, cfg.observations.gap_s):
@@ -256,22 +308,39 @@ def run_backend(obs: Observations, trajectory: Trajectory, cfg: Config,
                 raise NothingToCorrectError(
                     f"no stem was seen on two passes within the {gate:.2f} m gate ({len(obs)} observations, "
                     f"{assoc.counts()['ambiguous']} ambiguous): nothing constrains the trajectory, so no "
-                    "corrected cloud was written")
+                    "corrected cloud was written"
+                )
             logger.warning("round %d: no associations within %.2f m; keeping the previous round", r + 1, gate)
             break
-        solved = _solve_round(ctx, current, assoc.landmark, kernel, coarse, warm=r > 0,
-                              last=r == n_rounds - 1 and not coarse)
+        solved = _solve_round(
+            ctx, current, assoc.landmark, kernel, coarse, warm=r > 0, last=r == n_rounds - 1 and not coarse
+        )
         result, current, landmark = solved.result, solved.trajectory, solved.landmark
         if solved.control is not None:
             control = solved.control
         rounds.append(RoundReport(gate, kernel, coarse, assoc.counts(), result.stats))
-        logger.info("round %d: gate %.2f m, %s, error %.4g -> %.4g", r + 1, gate, assoc.counts(),
-                    result.stats["initial_error"], result.stats["final_error"])
+        logger.info(
+            "round %d: gate %.2f m, %s, error %.4g -> %.4g",
+            r + 1,
+            gate,
+            assoc.counts(),
+            result.stats["initial_error"],
+            result.stats["final_error"],
+        )
         if progress is not None:
             progress("optimize", r + 1, n_rounds)
     assert result is not None
     used_t = obs.t_mid_s[landmark >= 0]
-    verdict = correction_verdict(trajectory, current, used_t, control.get("tied", 0),
-                                 placement=result.stats.get("stand_placement"))
-    return BackEnd(current, result.landmarks, landmark, result.motion, tuple(rounds),
-                   verdict["constrained_fraction"], verdict, control)
+    verdict = correction_verdict(
+        trajectory, current, used_t, control.get("tied", 0), placement=result.stats.get("stand_placement")
+    )
+    return BackEnd(
+        current,
+        result.landmarks,
+        landmark,
+        result.motion,
+        tuple(rounds),
+        verdict["constrained_fraction"],
+        verdict,
+        control,
+    )

@@ -49,8 +49,9 @@ def _stretches(mask: NDArray[np.bool_], time_s: F64, min_s: float) -> list[list[
     return out
 
 
-def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64, control_ties: int = 0,
-                       placement: dict | None = None) -> dict:
+def correction_verdict(
+    source: Trajectory, target: Trajectory, used_times_s: F64, control_ties: int = 0, placement: dict | None = None
+) -> dict:
     """What was and was not constrained, and whether the correction stays within what the input's
     own 1-σ allows; plain-words ``summary`` lines for the report and the command line.
 
@@ -61,39 +62,58 @@ def correction_verdict(source: Trajectory, target: Trajectory, used_times_s: F64
     free = _stretches(~constrained, source.time_s, 10.0)
     dh = np.hypot(*(target.xyz_m - source.xyz_m)[:, :2].T)
     out: dict = {"constrained_fraction": round(float(constrained.mean()), 4), "unconstrained_stretches_s": free}
-    lines = [f"{100 * constrained.mean():.0f} % of the survey lies within {CONSTRAINED_WINDOW_S:.0f} s of a stem "
-             f"seen on two passes; elsewhere the trajectory keeps its input shape, bent only smoothly"]
+    lines = [
+        f"{100 * constrained.mean():.0f} % of the survey lies within {CONSTRAINED_WINDOW_S:.0f} s of a stem "
+        f"seen on two passes; elsewhere the trajectory keeps its input shape, bent only smoothly"
+    ]
     if free:
         lines.append(f"{len(free)} stretch(es) of 10 s or more without such stems, e.g. {free[0][0]}-{free[0][1]} s")
     if source.sigma_xyz_m is not None:
         sig = np.maximum(horizontal_sigma(source, 0.0), 1e-3)
         ratio = dh / sig
         beyond = _stretches(ratio > 3.0, source.time_s, 0.5)
-        out.update(correction_over_sigma={"p95": round(float(np.percentile(ratio, 95)), 2),
-                                          "max": round(float(ratio.max()), 2)},
-                   beyond_3_sigma_stretches_s=beyond)
+        out.update(
+            correction_over_sigma={
+                "p95": round(float(np.percentile(ratio, 95)), 2),
+                "max": round(float(ratio.max()), 2),
+            },
+            beyond_3_sigma_stretches_s=beyond,
+        )
         if beyond:
-            lines.append(f"the correction exceeds 3x the trajectory's reported 1-sigma in {len(beyond)} stretch(es), "
-                         f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there")
+            lines.append(
+                f"the correction exceeds 3x the trajectory's reported 1-sigma in {len(beyond)} stretch(es), "
+                f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there"
+            )
         else:
-            lines.append(f"the correction stays within 3x the trajectory's reported 1-sigma "
-                         f"(p95 {np.percentile(ratio, 95):.1f}x)")
+            lines.append(
+                f"the correction stays within 3x the trajectory's reported 1-sigma "
+                f"(p95 {np.percentile(ratio, 95):.1f}x)"
+            )
         absolute = _absolute_reference(source.time_s, target.xyz_m[:, :2], sig, used_times_s)
         if control_ties:
             # Surveyed stems hold the block now, not only the GNSS around it.
-            absolute.update(control_stems_tied=control_ties, summary=(
-                f"absolute position: held by {control_ties} control stem(s) tied to the stand, with "
-                f"{absolute['open_sky_before_s']:.0f} s of open-sky GNSS before the stems and "
-                f"{absolute['open_sky_after_s']:.0f} s after"))
+            absolute.update(
+                control_stems_tied=control_ties,
+                summary=(
+                    f"absolute position: held by {control_ties} control stem(s) tied to the stand, with "
+                    f"{absolute['open_sky_before_s']:.0f} s of open-sky GNSS before the stems and "
+                    f"{absolute['open_sky_after_s']:.0f} s after"
+                ),
+            )
             if control_ties >= 2:  # two tied stems hold the block's heading as well
                 absolute.pop("orientation", None)
         if placement is not None:
             # What the survey knows of the block's place: the posterior of its common shift and turn.
             sx, sy = placement["shift_sigma_m"]
-            absolute.update(stand_shift_sigma_m=[sx, sy], stand_turn_sigma_deg=placement["turn_sigma_deg"],
-                            placement=(f"the stand's common shift has a posterior 1-sigma of {100 * sx:.1f} cm (x) "
-                                       f"and {100 * sy:.1f} cm (y), its turn {placement['turn_sigma_deg']:.3f} deg "
-                                       "(the graph's marginal covariance): its absolute place is known no better"))
+            absolute.update(
+                stand_shift_sigma_m=[sx, sy],
+                stand_turn_sigma_deg=placement["turn_sigma_deg"],
+                placement=(
+                    f"the stand's common shift has a posterior 1-sigma of {100 * sx:.1f} cm (x) "
+                    f"and {100 * sy:.1f} cm (y), its turn {placement['turn_sigma_deg']:.3f} deg "
+                    "(the graph's marginal covariance): its absolute place is known no better"
+                ),
+            )
         out["absolute_reference"] = absolute
         lines.append(absolute["summary"])
         if "placement" in absolute:
@@ -118,27 +138,38 @@ def _absolute_reference(time_s: F64, xy_m: F64, sigma_h_m: F64, used_times_s: F6
     after = float(dt[open_sky & (time_s > t1)].sum())
     stand = (time_s >= t0) & (time_s <= t1)
     canopy_sigma = float(np.median(sigma_h_m[stand])) if stand.any() else float(np.median(sigma_h_m))
-    out: dict[str, Any] = {"open_sky_sigma_m": OPEN_SKY_SIGMA_M, "open_sky_before_s": round(before, 1),
-                           "open_sky_after_s": round(after, 1), "median_sigma_among_stems_m": round(canopy_sigma, 3)}
+    out: dict[str, Any] = {
+        "open_sky_sigma_m": OPEN_SKY_SIGMA_M,
+        "open_sky_before_s": round(before, 1),
+        "open_sky_after_s": round(after, 1),
+        "median_sigma_among_stems_m": round(canopy_sigma, 3),
+    }
     if before + after > 0:
         best = float(np.median(sigma_h_m[open_sky]))
-        out["summary"] = (f"absolute position: held by {before:.0f} s of open-sky GNSS before the stems and "
-                          f"{after:.0f} s after (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm, "
-                          f"median {100 * best:.1f} cm); "
-                          "stems fix the passes to each other, so the stand's absolute error is about that GNSS's")
+        out["summary"] = (
+            f"absolute position: held by {before:.0f} s of open-sky GNSS before the stems and "
+            f"{after:.0f} s after (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm, "
+            f"median {100 * best:.1f} cm); "
+            "stems fix the passes to each other, so the stand's absolute error is about that GNSS's"
+        )
         if stand.any():
             reach = float(cKDTree(xy_m[open_sky]).query(xy_m[stand])[0].max())
             per_tenth_deg = reach * np.radians(0.1)
-            out.update(stand_reach_from_open_sky_m=round(reach, 1),
-                       far_end_move_per_0_1_deg_heading_m=round(per_tenth_deg, 3))
+            out.update(
+                stand_reach_from_open_sky_m=round(reach, 1), far_end_move_per_0_1_deg_heading_m=round(per_tenth_deg, 3)
+            )
             if reach > FAR_FROM_OPEN_SKY_M:
-                out["orientation"] = (f"orientation: the stand reaches {reach:.0f} m from the nearest open-sky fix, "
-                                      "where its position rests on the heading "
-                                      f"(0.1 deg = {100 * per_tenth_deg:.0f} cm there): leave the stand into the open "
-                                      "on its far side to hold both ends")
+                out["orientation"] = (
+                    f"orientation: the stand reaches {reach:.0f} m from the nearest open-sky fix, "
+                    "where its position rests on the heading "
+                    f"(0.1 deg = {100 * per_tenth_deg:.0f} cm there): leave the stand into the open "
+                    "on its far side to hold both ends"
+                )
     else:
-        out["summary"] = (f"absolute position: no open-sky GNSS (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm) "
-                          f"before or after the stems: the stand rests on GNSS under canopy (median 1-sigma "
-                          f"{canopy_sigma:.2f} m), so expect an absolute offset of that order; start and end the "
-                          "survey in the open")
+        out["summary"] = (
+            f"absolute position: no open-sky GNSS (reported 1-sigma <= {100 * OPEN_SKY_SIGMA_M:.0f} cm) "
+            f"before or after the stems: the stand rests on GNSS under canopy (median 1-sigma "
+            f"{canopy_sigma:.2f} m), so expect an absolute offset of that order; start and end the "
+            "survey in the open"
+        )
     return out

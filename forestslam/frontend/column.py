@@ -43,28 +43,37 @@ logger = logging.getLogger(__name__)
 Points2 = NDArray[np.float64]  # (n, 2) metres
 Points3 = NDArray[np.float64]  # (n, 3) metres
 
-_LAYER_M = 0.5           # the column is cut into layers of this height above the ground
-_LAYER_MIN_POINTS = 10   # fewest inliers of a layer circle
-_LAYER_MIN_ARC = 0.15    # smallest arc of a layer circle (the whole stem must still cover min_arc_fraction)
-_LINK_M = 0.03           # layer circles are one stem when their centres lie this close, plus MAX_TILT per metre apart
-_MIN_LAYERS = 3          # a column stem has >= _LAYER_SUPPORT inliers in this many layers (>= 1.5 m of stem)
+_LAYER_M = 0.5  # the column is cut into layers of this height above the ground
+_LAYER_MIN_POINTS = 10  # fewest inliers of a layer circle
+_LAYER_MIN_ARC = 0.15  # smallest arc of a layer circle (the whole stem must still cover min_arc_fraction)
+_LINK_M = 0.03  # layer circles are one stem when their centres lie this close, plus MAX_TILT per metre apart
+_MIN_LAYERS = 3  # a column stem has >= _LAYER_SUPPORT inliers in this many layers (>= 1.5 m of stem)
 _LAYER_SUPPORT = 5
-_CIRCULAR_RMSE = 0.5     # a column circle's RMSE is at most this fraction of the inlier threshold: a circle
-                         # through the arcs of two neighbouring stems, or a shrub's edge, fits worse
+_CIRCULAR_RMSE = 0.5  # a column circle's RMSE is at most this fraction of the inlier threshold: a circle
+# through the arcs of two neighbouring stems, or a shrub's edge, fits worse
 _TAPER_RANGE = (-0.10, 0.03)  # radius change per metre of height a stem may show, per metre of its radius
-_TAPER_SLACK = 0.002     # ... give or take this many metres per metre (noise)
-_CHAIN_AGREE = 0.25      # the cylinder's radius lies within this fraction (or 2 cm) of its layer circles'
-_MEASURE_TOP_M = 2.5     # a column stem is measured on its points up to this height above ground when they
-                         # span >= _MEASURE_SPAN_M: the axis sweeps and the taper curves, nearer 1.3 m is better
+_TAPER_SLACK = 0.002  # ... give or take this many metres per metre (noise)
+_CHAIN_AGREE = 0.25  # the cylinder's radius lies within this fraction (or 2 cm) of its layer circles'
+_MEASURE_TOP_M = 2.5  # a column stem is measured on its points up to this height above ground when they
+# span >= _MEASURE_SPAN_M: the axis sweeps and the taper curves, nearer 1.3 m is better
 _MEASURE_SPAN_M = 1.0
-_COLUMN_CELL_M = 0.01    # the column is thinned to its first point in each cell of this size (x, y, z)
-_SAME_STEM_M = 0.05      # a column stem this close to another stem's surface (centres < r1 + r2 + this) is that stem
+_COLUMN_CELL_M = 0.01  # the column is thinned to its first point in each cell of this size (x, y, z)
+_SAME_STEM_M = 0.05  # a column stem this close to another stem's surface (centres < r1 + r2 + this) is that stem
 _MAX_STEMS_PER_CLUSTER = 3  # circles tried per cluster of a layer, one after the other
 
 
-def stems_from_column(column: SlicePoints, surface_mask: NDArray[np.bool_] | None, known_rows: list[tuple],
-                      model: GroundModel, cfg: StemConfig, slices: SliceConfig, radius_range: tuple[float, float],
-                      rng: np.random.Generator, threshold_m: float, gap_s: float) -> list[tuple]:
+def stems_from_column(
+    column: SlicePoints,
+    surface_mask: NDArray[np.bool_] | None,
+    known_rows: list[tuple],
+    model: GroundModel,
+    cfg: StemConfig,
+    slices: SliceConfig,
+    radius_range: tuple[float, float],
+    rng: np.random.Generator,
+    threshold_m: float,
+    gap_s: float,
+) -> list[tuple]:
     """Rows of the stems the column shows and ``known_rows`` (the breast-height slice's) lack.
 
     Parameters
@@ -85,14 +94,26 @@ def stems_from_column(column: SlicePoints, surface_mask: NDArray[np.bool_] | Non
     free = np.flatnonzero(~_on_known_stems(column, known_rows, 2 * threshold_m))
     free = free[_thin(column.xyz_m[free], _COLUMN_CELL_M)]
     rest = column.subset(free)
-    surface = (stem_surface_mask(rest.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
-               if surface_mask is None else np.asarray(surface_mask, dtype=bool)[free])
+    surface = (
+        stem_surface_mask(rest.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
+        if surface_mask is None
+        else np.asarray(surface_mask, dtype=bool)[free]
+    )
     return _column_stems(rest, surface, model, cfg, slices, radius_range, rng, threshold_m, gap_s, known_rows)
 
 
-def _column_stems(column: SlicePoints, surface: NDArray[np.bool_], model: GroundModel, cfg: StemConfig,
-                  slices: SliceConfig, radius_range: tuple[float, float], rng: np.random.Generator,
-                  threshold_m: float, gap_s: float, known_rows: list[tuple]) -> list[tuple]:
+def _column_stems(
+    column: SlicePoints,
+    surface: NDArray[np.bool_],
+    model: GroundModel,
+    cfg: StemConfig,
+    slices: SliceConfig,
+    radius_range: tuple[float, float],
+    rng: np.random.Generator,
+    threshold_m: float,
+    gap_s: float,
+    known_rows: list[tuple],
+) -> list[tuple]:
     """Rows of the stems the column shows and ``known_rows`` lack; ``column`` holds the points off the
     known stems, ``surface`` marks its stem-surface points."""
     pts = column.subset(surface)
@@ -112,16 +133,23 @@ def _column_stems(column: SlicePoints, surface: NDArray[np.bool_], model: Ground
         if _near_known(centre, radius, known_xy, known_r):
             rejected["known"] += 1
             continue
-        row = _fit_column_stem(pts, column, surface_xy, all_xy, model, cfg, slices, centre, tilt, radius, chain_h,
-                               threshold_m, rng, gap_s)
+        row = _fit_column_stem(
+            pts, column, surface_xy, all_xy, model, cfg, slices, centre, tilt, radius, chain_h, threshold_m, rng, gap_s
+        )
         if row is None or _near_known(np.array(row[:2]), row[3], known_xy, known_r):
             rejected["tests"] += 1
             continue
         rows.append(row)
         known_xy.append(np.array(row[:2]))
         known_r.append(row[3])
-    logger.info("column: %d layer circles, %d chains; %d stems added, %d already found, %d failing the tests",
-                len(circles), len(chains), len(rows), rejected["known"], rejected["tests"])
+    logger.info(
+        "column: %d layer circles, %d chains; %d stems added, %d already found, %d failing the tests",
+        len(circles),
+        len(chains),
+        len(rows),
+        rejected["known"],
+        rejected["tests"],
+    )
     return rows
 
 
@@ -160,7 +188,7 @@ def _on_known_stems(pts: SlicePoints, rows: list[tuple], margin_m: float) -> NDA
                 lists.setdefault((i, j), []).append(s)
     grid = np.full((shape[0], shape[1], max(len(v) for v in lists.values())), -1, dtype=np.int32)
     for (i, j), v in lists.items():
-        grid[i, j, :len(v)] = v
+        grid[i, j, : len(v)] = v
     ij = np.floor((pts.xyz_m[:, :2] - origin) / cell).astype(np.int64)
     cand = grid[ij[:, 0], ij[:, 1]]
     for k in range(cand.shape[1]):
@@ -171,14 +199,25 @@ def _on_known_stems(pts: SlicePoints, rows: list[tuple], margin_m: float) -> NDA
     return on
 
 
-def _layer_circles(pts: SlicePoints, cfg: StemConfig, slices: SliceConfig, radius_range: tuple[float, float],
-                   rng: np.random.Generator, threshold_m: float) -> list[tuple[int, NDArray[np.float64], float, int]]:
+def _layer_circles(
+    pts: SlicePoints,
+    cfg: StemConfig,
+    slices: SliceConfig,
+    radius_range: tuple[float, float],
+    rng: np.random.Generator,
+    threshold_m: float,
+) -> list[tuple[int, NDArray[np.float64], float, int]]:
     """(layer, centre at the layer's middle, radius, inliers) of the circles in each layer of the column."""
     hag = pts.height_above_ground_m
     layer = np.floor((hag - slices.dbh_min_m) / _LAYER_M).astype(np.int64)
-    fit_args: dict[str, Any] = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations,
-                                    radius_range_m=radius_range, bin_deg=cfg.arc_bin_deg, adaptive_threshold=False,
-                                    rng=rng)
+    fit_args: dict[str, Any] = dict(
+        threshold_m=threshold_m,
+        iterations=cfg.ransac_iterations,
+        radius_range_m=radius_range,
+        bin_deg=cfg.arc_bin_deg,
+        adaptive_threshold=False,
+        rng=rng,
+    )
     out = []
     for k in np.unique(layer[layer >= 0]):
         idx = np.flatnonzero(layer == k)
@@ -195,10 +234,13 @@ def _layer_circles(pts: SlicePoints, cfg: StemConfig, slices: SliceConfig, radiu
                 if len(remaining) < _LAYER_MIN_POINTS:
                     break
                 fit = fit_circle(xy[remaining], height_m=h[remaining], **fit_args)
-                if fit is None or not (fit.n_inliers >= _LAYER_MIN_POINTS and fit.arc_fraction >= _LAYER_MIN_ARC
-                                       and fit.rmse_m <= _CIRCULAR_RMSE * fit.threshold_m
-                                       and fit.inside_fraction <= cfg.max_inside_fraction
-                                       and cfg.min_diameter_m / 2 <= 2 * fit.radius_m <= cfg.max_diameter_m):
+                if fit is None or not (
+                    fit.n_inliers >= _LAYER_MIN_POINTS
+                    and fit.arc_fraction >= _LAYER_MIN_ARC
+                    and fit.rmse_m <= _CIRCULAR_RMSE * fit.threshold_m
+                    and fit.inside_fraction <= cfg.max_inside_fraction
+                    and cfg.min_diameter_m / 2 <= 2 * fit.radius_m <= cfg.max_diameter_m
+                ):
                     break
                 out.append((int(k), fit.centre_xy_m, fit.radius_m, fit.n_inliers))
                 found += 1
@@ -250,8 +292,9 @@ def _link_layers(circles: list[tuple[int, NDArray[np.float64], float, int]]) -> 
     return [g for g in groups.values() if len(np.unique(layer[g])) >= _MIN_LAYERS]
 
 
-def _chain_axis(circles: list[tuple[int, NDArray[np.float64], float, int]], base_m: float
-                ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+def _chain_axis(
+    circles: list[tuple[int, NDArray[np.float64], float, int]], base_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
     """Centre at 1.3 m above ground, tilt, radius and its height above 1.3 m of a chain of layer circles
     (weighted by inliers); layer k's middle lies ``base_m + (k + 0.5)·_LAYER_M`` above ground."""
     h = np.array([base_m + _LAYER_M * (c[0] + 0.5) - 1.3 for c in circles])
@@ -270,9 +313,22 @@ def _near_known(centre: NDArray[np.float64], radius: float, known_xy: list, know
     return bool(np.any(d < np.asarray(known_r) + radius + _SAME_STEM_M))
 
 
-def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, model: GroundModel,
-                     cfg: StemConfig, slices: SliceConfig, centre: NDArray[np.float64], tilt: NDArray[np.float64],
-                     radius: float, chain_h: float, threshold_m: float, rng: np.random.Generator, gap_s: float):
+def _fit_column_stem(
+    pts: SlicePoints,
+    column: SlicePoints,
+    surface_xy,
+    all_xy,
+    model: GroundModel,
+    cfg: StemConfig,
+    slices: SliceConfig,
+    centre: NDArray[np.float64],
+    tilt: NDArray[np.float64],
+    radius: float,
+    chain_h: float,
+    threshold_m: float,
+    rng: np.random.Generator,
+    gap_s: float,
+):
     """One leaning, tapering cylinder fitted to the column's stem-surface points ``pts`` near an axis
     (centre at 1.3 m, tilt, radius at ``chain_h`` above 1.3 m: its layer circles') → a row as
     :func:`stems_from_column`'s, or None when a test fails."""
@@ -301,8 +357,9 @@ def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, 
             if (inliers is not None and np.array_equal(sel, inliers)) or sel.sum() < cfg.min_points:
                 break
             inliers = sel
-            centre, radius, tilt, taper = fit_tapered_axis(xy[sel], h[sel], centre, radius, tilt, taper,
-                                                           huber_m=HUBER_FACTOR * thr)
+            centre, radius, tilt, taper = fit_tapered_axis(
+                xy[sel], h[sel], centre, radius, tilt, taper, huber_m=HUBER_FACTOR * thr
+            )
             if not (np.all(np.isfinite(centre)) and radius > 0 and np.hypot(*tilt) <= MAX_TILT):
                 return None
             gate = thr
@@ -322,15 +379,30 @@ def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, 
     hh = column.xyz_m[near, 2] - ground_z - 1.3
     near, hh = near[(hh >= h_in.min()) & (hh <= h_in.max())], hh[(hh >= h_in.min()) & (hh <= h_in.max())]
     n_inside = int(np.count_nonzero(inside_circle(column.xyz_m[near, :2], hh, centre, tilt, radius, thr, taper)))
-    logger.debug("column stem at (%.2f, %.2f): d %.3f m (layers %.3f), %d inliers in %d layers, arc %.2f, "
-                 "rmse %.1f mm, %d inside, tilt %.3f, taper %.4f", centre[0], centre[1], 2 * radius,
-                 2 * chain_radius, n_in, np.count_nonzero(counts >= _LAYER_SUPPORT), arc, 1000 * rmse, n_inside,
-                 np.hypot(*tilt), taper)
-    if not (np.count_nonzero(counts >= _LAYER_SUPPORT) >= _MIN_LAYERS
-            and cfg.min_diameter_m <= 2 * radius <= cfg.max_diameter_m and arc >= cfg.min_arc_fraction
-            and rmse <= min(cfg.max_rmse_m, _CIRCULAR_RMSE * thr) and n_inside <= cfg.max_inside_fraction * n_in
-            and _TAPER_RANGE[0] * radius - _TAPER_SLACK <= taper <= _TAPER_RANGE[1] * radius + _TAPER_SLACK
-            and abs(radius + taper * chain_h - chain_radius) <= max(0.02, _CHAIN_AGREE * chain_radius)):
+    logger.debug(
+        "column stem at (%.2f, %.2f): d %.3f m (layers %.3f), %d inliers in %d layers, arc %.2f, "
+        "rmse %.1f mm, %d inside, tilt %.3f, taper %.4f",
+        centre[0],
+        centre[1],
+        2 * radius,
+        2 * chain_radius,
+        n_in,
+        np.count_nonzero(counts >= _LAYER_SUPPORT),
+        arc,
+        1000 * rmse,
+        n_inside,
+        np.hypot(*tilt),
+        taper,
+    )
+    if not (
+        np.count_nonzero(counts >= _LAYER_SUPPORT) >= _MIN_LAYERS
+        and cfg.min_diameter_m <= 2 * radius <= cfg.max_diameter_m
+        and arc >= cfg.min_arc_fraction
+        and rmse <= min(cfg.max_rmse_m, _CIRCULAR_RMSE * thr)
+        and n_inside <= cfg.max_inside_fraction * n_in
+        and _TAPER_RANGE[0] * radius - _TAPER_SLACK <= taper <= _TAPER_RANGE[1] * radius + _TAPER_SLACK
+        and abs(radius + taper * chain_h - chain_radius) <= max(0.02, _CHAIN_AGREE * chain_radius)
+    ):
         return None
     centre, radius, tilt, taper = _measure_low(xy, h, inl, centre, radius, tilt, taper, thr, cfg)
     quality = FROM_COLUMN | int(quality_flags(arc, rmse, n_in, cfg.max_rmse_m, cfg.min_points))
@@ -343,12 +415,20 @@ def _fit_column_stem(pts: SlicePoints, column: SlicePoints, surface_xy, all_xy, 
         at_13 = CircleFit(centre, radius, rmse, np.ones(n_in, bool), arc, threshold_m=thr)
         if passes_disagree(q, times, at_13, cfg, rng, gap_s):
             quality |= PASSES_DISAGREE
-    return (float(centre[0]), float(centre[1]), ground_z + 1.3, float(radius), n_in, arc, rmse, t0, t1, quality,
-            tilt)
+    return (float(centre[0]), float(centre[1]), ground_z + 1.3, float(radius), n_in, arc, rmse, t0, t1, quality, tilt)
 
 
-def _measure_low(xy: Points2, h: NDArray[np.float64], inliers: NDArray[np.bool_], centre: NDArray[np.float64],
-                 radius: float, tilt: NDArray[np.float64], taper: float, thr: float, cfg: StemConfig):
+def _measure_low(
+    xy: Points2,
+    h: NDArray[np.float64],
+    inliers: NDArray[np.bool_],
+    centre: NDArray[np.float64],
+    radius: float,
+    tilt: NDArray[np.float64],
+    taper: float,
+    thr: float,
+    cfg: StemConfig,
+):
     """The cylinder refitted on its inliers up to ``_MEASURE_TOP_M`` above ground (heights ``h`` relative
     to 1.3 m) when they are enough and span ``_MEASURE_SPAN_M``; else the cylinder given."""
     top = _MEASURE_TOP_M - 1.3

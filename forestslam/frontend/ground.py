@@ -113,8 +113,9 @@ class GroundModel:
     def node_xy_m(self) -> tuple[Grid, Grid]:
         """(ny, nx) x and y of every node, local metres."""
         ny, nx = self.shape
-        return np.meshgrid(self.x0_m + (np.arange(nx) + 0.5) * self.cell_m,
-                           self.y0_m + (np.arange(ny) + 0.5) * self.cell_m)
+        return np.meshgrid(
+            self.x0_m + (np.arange(nx) + 0.5) * self.cell_m, self.y0_m + (np.arange(ny) + 0.5) * self.cell_m
+        )
 
     def height_at(self, x_m: NDArray[np.float64], y_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """Terrain height at local (x, y) metres, bilinear between nodes; arrays of one shape.
@@ -145,8 +146,15 @@ def _bilinear(grid: Grid, x0: float, y0: float, cell: float, x, y) -> NDArray[np
     """Bilinear interpolation between cell-centre nodes, clamped to the edge nodes (NaN where x or y is)."""
     x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
     out = np.empty(x.shape)
-    _bilinear_kernel(np.ascontiguousarray(grid, dtype=np.float64), float(x0), float(y0), float(cell),
-                     x.ravel(), y.ravel(), out.reshape(-1))
+    _bilinear_kernel(
+        np.ascontiguousarray(grid, dtype=np.float64),
+        float(x0),
+        float(y0),
+        float(cell),
+        x.ravel(),
+        y.ravel(),
+        out.reshape(-1),
+    )
     return out
 
 
@@ -165,8 +173,9 @@ def _bilinear_kernel(grid, x0, y0, cell, x, y, out):  # pragma: no cover - numba
         i = min(int(fy), max(ny - 2, 0))
         wx, wy = fx - j, fy - i
         j1, i1 = min(j + 1, nx - 1), min(i + 1, ny - 1)
-        out[k] = ((grid[i, j] * (1 - wx) + grid[i, j1] * wx) * (1 - wy)
-                  + (grid[i1, j] * (1 - wx) + grid[i1, j1] * wx) * wy)
+        out[k] = (grid[i, j] * (1 - wx) + grid[i, j1] * wx) * (1 - wy) + (
+            grid[i1, j] * (1 - wx) + grid[i1, j1] * wx
+        ) * wy
 
 
 # --- streaming statistics -----------------------------------------------------------------------
@@ -236,8 +245,7 @@ class DtmAccumulator:
             return
         self._ensure(i_min, i_max, j_min, j_max)
         low = self._low
-        _keep_lowest(xyz_m, self.seed_cell_m, self._i0, self._j0, low[..., 0], low[..., 1], low[..., 2],
-                     self._count)
+        _keep_lowest(xyz_m, self.seed_cell_m, self._i0, self._j0, low[..., 0], low[..., 1], low[..., 2], self._count)
         self.points_seen += n
 
     def _ensure(self, i_min: int, i_max: int, j_min: int, j_max: int) -> None:
@@ -258,8 +266,8 @@ class DtmAccumulator:
         count = np.zeros((i1 - i0, j1 - j0), dtype=np.int64)
         if ny:
             si, sj = self._i0 - i0, self._j0 - j0
-            low[si:si + ny, sj:sj + nx] = self._low
-            count[si:si + ny, sj:sj + nx] = self._count
+            low[si : si + ny, sj : sj + nx] = self._low
+            count[si : si + ny, sj : sj + nx] = self._count
         self._low, self._count, self._i0, self._j0 = low, count, i0, j0
 
     def finish(self) -> GroundModel:
@@ -277,8 +285,8 @@ class DtmAccumulator:
         gj1 += (gj1 - gj0) % 2
         low = np.full((gi1 - gi0, gj1 - gj0, 3), np.inf)
         si, sj = gi0 - self._i0, gj0 - self._j0
-        src = self._low[max(si, 0):gi1 - self._i0, max(sj, 0):gj1 - self._j0]
-        low[max(-si, 0):max(-si, 0) + src.shape[0], max(-sj, 0):max(-sj, 0) + src.shape[1]] = src
+        src = self._low[max(si, 0) : gi1 - self._i0, max(sj, 0) : gj1 - self._j0]
+        low[max(-si, 0) : max(-si, 0) + src.shape[0], max(-sj, 0) : max(-sj, 0) + src.shape[1]] = src
         z = low[..., 2]
         empty = ~np.isfinite(z)
         cand = np.where(empty[..., None], np.nan, low)
@@ -311,8 +319,15 @@ class DtmRefiner:
         m = self.model
         xyz_m = np.ascontiguousarray(xyz_m, dtype=np.float64)
         hag = m.height_above_ground(xyz_m) if height_above_ground_m is None else height_above_ground_m
-        self.points_used += _add_moments(xyz_m, np.ascontiguousarray(hag, dtype=np.float64), m.x0_m, m.y0_m,
-                                         m.cell_m, self.cfg.refine_band_m, self._sums)
+        self.points_used += _add_moments(
+            xyz_m,
+            np.ascontiguousarray(hag, dtype=np.float64),
+            m.x0_m,
+            m.y0_m,
+            m.cell_m,
+            self.cfg.refine_band_m,
+            self._sums,
+        )
 
     def finish(self) -> GroundModel:
         """The refined model (same grid as the first)."""
@@ -322,9 +337,12 @@ class DtmRefiner:
         wide = _planes_from_moments(self._sums, m.cell_m, 1, need)
         heights = np.where(np.isfinite(own), own, np.where(np.isfinite(wide), wide, m.heights_m))
         valid = np.isfinite(wide) | m.valid
-        logger.info("DTM refined with %d ground points: %.1f %% of nodes from their own cell, %.1f %% from "
-                    "3 x 3 cells", self.points_used, 100 * np.isfinite(own).mean(),
-                    100 * (np.isfinite(wide) & ~np.isfinite(own)).mean())
+        logger.info(
+            "DTM refined with %d ground points: %.1f %% of nodes from their own cell, %.1f %% from 3 x 3 cells",
+            self.points_used,
+            100 * np.isfinite(own).mean(),
+            100 * (np.isfinite(wide) & ~np.isfinite(own)).mean(),
+        )
         return GroundModel(m.x0_m, m.y0_m, m.cell_m, heights, valid)
 
 
@@ -397,8 +415,9 @@ def _planes_from_moments(sums: NDArray[np.float64], cell: float, half_cells: int
 
 
 @nb.njit(cache=True)
-def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0, node_cell,
-                   ny_n, nx_n, half_m, min_support):  # pragma: no cover - numba
+def _plane_heights(
+    cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0, node_cell, ny_n, nx_n, half_m, min_support
+):  # pragma: no cover - numba
     """Weighted least-squares plane through the candidates within ±half_m of each node, at the node.
 
     Candidates are one per cell of their own grid (NaN where empty); weights 0 drop a candidate.
@@ -455,8 +474,9 @@ def _plane_heights(cx, cy, cz, cw, cand_x0, cand_y0, cand_cell, node_x0, node_y0
     return out, support
 
 
-def _fill_from(grid: Grid, fallback: Grid | None, x0: float, y0: float, cell: float,
-               fb_x0: float, fb_y0: float, fb_cell: float) -> Grid:
+def _fill_from(
+    grid: Grid, fallback: Grid | None, x0: float, y0: float, cell: float, fb_x0: float, fb_y0: float, fb_cell: float
+) -> Grid:
     """NaN nodes take the coarser surface (bilinear), or, without one, the nearest finite node."""
     holes = ~np.isfinite(grid)
     if not holes.any():
@@ -495,8 +515,8 @@ def _fit_dtm(cand: NDArray[np.float64], x0: float, y0: float, seed_cell: float, 
     weights = None
     for level in range(len(levels) - 1, -1, -1):
         c = levels[level]
-        cell = seed_cell * 2 ** level
-        tol = cfg.tolerance_m * 2 ** level
+        cell = seed_cell * 2**level
+        tol = cfg.tolerance_m * 2**level
         half = (cfg.window_cells + 0.5) * cell
         cx, cy, cz, has = _candidate_arrays(c, x0, y0, cell)
         if surface is None:
@@ -504,19 +524,22 @@ def _fit_dtm(cand: NDArray[np.float64], x0: float, y0: float, seed_cell: float, 
         else:
             w = _ground_weights(cz - _bilinear(surface, x0, y0, s_cell, cx, cy), has, tol)
         for _ in range(_ITERATIONS):
-            heights, _support = _plane_heights(cx, cy, cz, w, x0, y0, cell, x0, y0, cell, cz.shape[0], cz.shape[1],
-                                               half, _MIN_SUPPORT)
+            heights, _support = _plane_heights(
+                cx, cy, cz, w, x0, y0, cell, x0, y0, cell, cz.shape[0], cz.shape[1], half, _MIN_SUPPORT
+            )
             heights = _fill_from(heights, surface, x0, y0, cell, x0, y0, s_cell)
             w = _ground_weights(cz - _bilinear(heights, x0, y0, cell, cx, cy), has, tol)
-        logger.debug("ground level %d (%.2f m cells): %d of %d candidates ground", level, cell,
-                     int(w.sum()), int(has.sum()))
+        logger.debug(
+            "ground level %d (%.2f m cells): %d of %d candidates ground", level, cell, int(w.sum()), int(has.sum())
+        )
         surface, s_cell, weights = heights, cell, w
     # The DTM nodes: planes through the finest ground candidates, centred on each node.
     cx, cy, cz, _ = _candidate_arrays(levels[0], x0, y0, seed_cell)
     ny, nx = (cz.shape[0] + 1) // 2, (cz.shape[1] + 1) // 2
     half = cfg.final_window_m / 2.0
-    heights, support = _plane_heights(cx, cy, cz, weights, x0, y0, seed_cell, x0, y0, cfg.cell_m, ny, nx,
-                                      half, _MIN_SUPPORT)
+    heights, support = _plane_heights(
+        cx, cy, cz, weights, x0, y0, seed_cell, x0, y0, cfg.cell_m, ny, nx, half, _MIN_SUPPORT
+    )
     valid = np.isfinite(heights)
     heights = _fill_from(heights, surface, x0, y0, cfg.cell_m, x0, y0, seed_cell)
     heights = _fill_from(heights, None, x0, y0, cfg.cell_m, 0, 0, 0)
@@ -581,12 +604,23 @@ class SlicePoints:
     def subset(self, mask_or_index: NDArray) -> "SlicePoints":
         """The points selected by a boolean mask or an index array."""
         t = self.gps_time_s
-        return SlicePoints(self.xyz_m[mask_or_index], None if t is None else t[mask_or_index],
-                           self.height_above_ground_m[mask_or_index], self.index[mask_or_index])
+        return SlicePoints(
+            self.xyz_m[mask_or_index],
+            None if t is None else t[mask_or_index],
+            self.height_above_ground_m[mask_or_index],
+            self.index[mask_or_index],
+        )
 
 
-def extract_slice(xyz_m: Points3, gps_time_s: Times | None, model: GroundModel, lo_m: float, hi_m: float,
-                  start: int = 0, height_above_ground_m: NDArray[np.float64] | None = None) -> SlicePoints:
+def extract_slice(
+    xyz_m: Points3,
+    gps_time_s: Times | None,
+    model: GroundModel,
+    lo_m: float,
+    hi_m: float,
+    start: int = 0,
+    height_above_ground_m: NDArray[np.float64] | None = None,
+) -> SlicePoints:
     """Points of one chunk whose height above ground lies in [lo_m, hi_m).
 
     Parameters

@@ -46,7 +46,7 @@ logger = logging.getLogger(__name__)
 Points3 = NDArray[np.float64]  # (n, 3) metres
 
 _MAX_CIRCLES_PER_PASS = 3  # a generous candidate may hold neighbouring stems seen in one pass
-_OWN_FACTOR = 3.0          # an observation keeps the points of its pass within this many thresholds
+_OWN_FACTOR = 3.0  # an observation keeps the points of its pass within this many thresholds
 _PRIOR_MIN_INLIER_FRACTION = 0.7  # a borrowed-radius arc must explain most of its pass
 
 
@@ -107,12 +107,28 @@ class Observations:
     def __post_init__(self) -> None:
         n = len(self.id)
         m = int(np.asarray(self.offsets)[-1]) if len(self.offsets) else 0
-        shapes = {"candidate_id": (n,), "t_start_s": (n,), "t_end_s": (n,), "t_mid_s": (n,),
-                  "centre_xy_m": (n, 2), "z_m": (n,), "radius_m": (n,), "arc_fraction": (n,), "rmse_m": (n,),
-                  "n_points": (n,), "n_inliers": (n,), "tilt_xy": (n, 2), "quality": (n,), "band": (n,),
-                  "offsets": (n + 1,),
-                  "xyz_m": (m, 3), "gps_time_s": (m,), "inlier": (m,), "point_index": (m,),
-                  "origin_m": (3,)}
+        shapes = {
+            "candidate_id": (n,),
+            "t_start_s": (n,),
+            "t_end_s": (n,),
+            "t_mid_s": (n,),
+            "centre_xy_m": (n, 2),
+            "z_m": (n,),
+            "radius_m": (n,),
+            "arc_fraction": (n,),
+            "rmse_m": (n,),
+            "n_points": (n,),
+            "n_inliers": (n,),
+            "tilt_xy": (n, 2),
+            "quality": (n,),
+            "band": (n,),
+            "offsets": (n + 1,),
+            "xyz_m": (m, 3),
+            "gps_time_s": (m,),
+            "inlier": (m,),
+            "point_index": (m,),
+            "origin_m": (3,),
+        }
         for name in self.__dataclass_fields__:
             value = getattr(self, name)
             if value is None:
@@ -141,24 +157,64 @@ class Observations:
     def empty(origin_m=None, bands_m=((3.0, 3.5),)) -> "Observations":
         f, i, xy = np.empty(0), np.empty(0, np.int64), np.empty((0, 2))
         return Observations(
-            id=i, candidate_id=i, t_start_s=f, t_end_s=f, t_mid_s=f, centre_xy_m=xy, z_m=f, radius_m=f,
-            arc_fraction=f, rmse_m=f, n_points=i, n_inliers=i, tilt_xy=xy, quality=np.empty(0, np.uint8), band=i,
-            offsets=np.zeros(1, np.int64), xyz_m=np.empty((0, 3)), gps_time_s=f, inlier=np.empty(0, bool),
-            point_index=i, origin_m=np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64),
-            bands_m=np.asarray(bands_m, dtype=np.float64))
+            id=i,
+            candidate_id=i,
+            t_start_s=f,
+            t_end_s=f,
+            t_mid_s=f,
+            centre_xy_m=xy,
+            z_m=f,
+            radius_m=f,
+            arc_fraction=f,
+            rmse_m=f,
+            n_points=i,
+            n_inliers=i,
+            tilt_xy=xy,
+            quality=np.empty(0, np.uint8),
+            band=i,
+            offsets=np.zeros(1, np.int64),
+            xyz_m=np.empty((0, 3)),
+            gps_time_s=f,
+            inlier=np.empty(0, bool),
+            point_index=i,
+            origin_m=np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64),
+            bands_m=np.asarray(bands_m, dtype=np.float64),
+        )
 
     def subset(self, keep: NDArray[np.bool_]) -> "Observations":
         """The observations where ``keep`` (n,) is True, with their points; ids renumbered, candidates kept."""
         rows = np.flatnonzero(keep)
-        point_rows = np.concatenate([np.arange(self.offsets[k], self.offsets[k + 1]) for k in rows]).astype(np.int64) \
-            if len(rows) else np.empty(0, np.int64)
-        per_obs = ("candidate_id", "t_start_s", "t_end_s", "t_mid_s", "centre_xy_m", "z_m", "radius_m",
-                   "arc_fraction", "rmse_m", "n_points", "n_inliers", "tilt_xy", "quality", "band")
+        point_rows = (
+            np.concatenate([np.arange(self.offsets[k], self.offsets[k + 1]) for k in rows]).astype(np.int64)
+            if len(rows)
+            else np.empty(0, np.int64)
+        )
+        per_obs = (
+            "candidate_id",
+            "t_start_s",
+            "t_end_s",
+            "t_mid_s",
+            "centre_xy_m",
+            "z_m",
+            "radius_m",
+            "arc_fraction",
+            "rmse_m",
+            "n_points",
+            "n_inliers",
+            "tilt_xy",
+            "quality",
+            "band",
+        )
         per_point = ("xyz_m", "gps_time_s", "inlier", "point_index")
         offsets = np.concatenate([[0], np.cumsum(np.diff(self.offsets)[rows])]).astype(np.int64)
-        return Observations(id=np.arange(len(rows), dtype=np.int64), offsets=offsets, origin_m=self.origin_m,
-                            bands_m=self.bands_m, **{name: getattr(self, name)[rows] for name in per_obs},
-                            **{name: getattr(self, name)[point_rows] for name in per_point})
+        return Observations(
+            id=np.arange(len(rows), dtype=np.int64),
+            offsets=offsets,
+            origin_m=self.origin_m,
+            bands_m=self.bands_m,
+            **{name: getattr(self, name)[rows] for name in per_obs},
+            **{name: getattr(self, name)[point_rows] for name in per_point},
+        )
 
     @staticmethod
     def concatenate(parts: "list[Observations]") -> "Observations":
@@ -167,15 +223,35 @@ class Observations:
         n_before = np.cumsum([0] + [len(p) for p in parts])
         m_before = np.cumsum([0] + [int(p.offsets[-1]) for p in parts])
         cand_before = np.cumsum([0] + [int(p.candidate_id.max()) + 1 if len(p) else 0 for p in parts])
-        per_obs = ("t_start_s", "t_end_s", "t_mid_s", "centre_xy_m", "z_m", "radius_m", "arc_fraction", "rmse_m",
-                   "n_points", "n_inliers", "tilt_xy", "quality", "band", "xyz_m", "gps_time_s", "inlier",
-                   "point_index")
+        per_obs = (
+            "t_start_s",
+            "t_end_s",
+            "t_mid_s",
+            "centre_xy_m",
+            "z_m",
+            "radius_m",
+            "arc_fraction",
+            "rmse_m",
+            "n_points",
+            "n_inliers",
+            "tilt_xy",
+            "quality",
+            "band",
+            "xyz_m",
+            "gps_time_s",
+            "inlier",
+            "point_index",
+        )
         cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in per_obs}
         offsets = np.concatenate([[0]] + [p.offsets[1:] + m for p, m in zip(parts, m_before)])
-        return Observations(id=np.arange(n_before[-1], dtype=np.int64),
-                            candidate_id=np.concatenate([p.candidate_id + c for p, c in zip(parts, cand_before)]),
-                            offsets=offsets.astype(np.int64), origin_m=first.origin_m,
-                            bands_m=first.bands_m, **cat)
+        return Observations(
+            id=np.arange(n_before[-1], dtype=np.int64),
+            candidate_id=np.concatenate([p.candidate_id + c for p, c in zip(parts, cand_before)]),
+            offsets=offsets.astype(np.int64),
+            origin_m=first.origin_m,
+            bands_m=first.bands_m,
+            **cat,
+        )
 
     def per_band(self, used: NDArray[np.bool_] | None = None) -> list[dict]:
         """Observations found (and ``used``) in every band: report.json's count per band."""
@@ -189,10 +265,15 @@ class Observations:
         return out
 
 
-def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None,
-                       stem_cfg: StemConfig | None = None, trajectory: Trajectory | None = None,
-                       origin_m=None, bands_m=((3.0, 3.5),), surface_mask: NDArray[np.bool_] | None = None
-                       ) -> Observations:
+def build_observations(
+    column: SlicePoints,
+    cfg: ObservationConfig | None = None,
+    stem_cfg: StemConfig | None = None,
+    trajectory: Trajectory | None = None,
+    origin_m=None,
+    bands_m=((3.0, 3.5),),
+    surface_mask: NDArray[np.bool_] | None = None,
+) -> Observations:
     """Observations of stems in the column: per band, candidates → passes → one circle per pass.
 
     Parameters
@@ -228,8 +309,11 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
     if len(column) < cfg.min_points:
         return Observations.empty(origin, bands)
     # Normals once over the whole column: a band's edge keeps its neighbours above and below.
-    surface = (stem_surface_mask(column.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
-               if surface_mask is None else np.asarray(surface_mask, dtype=bool))
+    surface = (
+        stem_surface_mask(column.xyz_m, stem_cfg.normal_neighbours, stem_cfg.max_normal_z)
+        if surface_mask is None
+        else np.asarray(surface_mask, dtype=bool)
+    )
     parts = []
     for b, (lo, hi) in enumerate(bands):
         in_band = (column.height_above_ground_m >= lo) & (column.height_above_ground_m < hi)
@@ -237,14 +321,25 @@ def build_observations(column: SlicePoints, cfg: ObservationConfig | None = None
         part = _band_observations(band, surface[in_band], cfg, stem_cfg, trajectory, origin, 0.5 * (lo + hi), hi - lo)
         parts.append(dataclasses.replace(part, band=np.full(len(part), b, np.int64), bands_m=bands))
     obs = Observations.concatenate(parts)
-    logger.info("observations: %d in %d band(s) (%s)", len(obs), len(bands),
-                ", ".join(f"{lo:.1f}-{hi:.1f} m: {r['found']}" for (lo, hi), r in zip(bands, obs.per_band())))
+    logger.info(
+        "observations: %d in %d band(s) (%s)",
+        len(obs),
+        len(bands),
+        ", ".join(f"{lo:.1f}-{hi:.1f} m: {r['found']}" for (lo, hi), r in zip(bands, obs.per_band())),
+    )
     return obs
 
 
-def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: ObservationConfig, stem_cfg: StemConfig,
-                       trajectory: Trajectory | None, origin: NDArray[np.float64], middle_m: float,
-                       height_m: float) -> Observations:
+def _band_observations(
+    band: SlicePoints,
+    surface: NDArray[np.bool_],
+    cfg: ObservationConfig,
+    stem_cfg: StemConfig,
+    trajectory: Trajectory | None,
+    origin: NDArray[np.float64],
+    middle_m: float,
+    height_m: float,
+) -> Observations:
     """The observations of one band (``height_m`` tall), centres at ``middle_m`` above ground."""
     min_extent = cfg.min_height_fraction * height_m
     if len(band) < cfg.min_points:
@@ -283,12 +378,21 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
         for _ in range(_MAX_CIRCLES_PER_PASS):
             if len(remaining) < cfg.min_points:
                 break
-            fit = fit_circle(pts.xyz_m[remaining, :2], threshold_m=threshold,
-                             iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
-                             height_m=hag[remaining] - middle_m, bin_deg=stem_cfg.arc_bin_deg,
-                             adaptive_threshold=False, rng=rng)
-            if (fit is None or not _passes_tests(fit, cfg, band, all_tree, point_times[remaining], middle_m)
-                    or np.ptp(hag[remaining][fit.inliers]) < min_extent):
+            fit = fit_circle(
+                pts.xyz_m[remaining, :2],
+                threshold_m=threshold,
+                iterations=stem_cfg.ransac_iterations,
+                radius_range_m=r_range,
+                height_m=hag[remaining] - middle_m,
+                bin_deg=stem_cfg.arc_bin_deg,
+                adaptive_threshold=False,
+                rng=rng,
+            )
+            if (
+                fit is None
+                or not _passes_tests(fit, cfg, band, all_tree, point_times[remaining], middle_m)
+                or np.ptp(hag[remaining][fit.inliers]) < min_extent
+            ):
                 leftovers.append((candidate, remaining))
                 break
             remaining = _claim(found, candidate, remaining, fit, pts, hag, middle_m, False)
@@ -308,20 +412,31 @@ def _band_observations(band: SlicePoints, surface: NDArray[np.bool_], cfg: Obser
                 continue
             away = _away_from_sensor(mean, point_times[idx], trajectory, origin, centres[j])
             fit = _fit_known_radius(xy, mean + radii[j] * away, float(radii[j]), threshold, stem_cfg.arc_bin_deg)
-            if (fit is not None and fit.inlier_fraction >= _PRIOR_MIN_INLIER_FRACTION
-                    and _passes_tests(fit, cfg, band, all_tree, point_times[idx], middle_m, check_shape=False)
-                    and np.ptp(hag[idx][fit.inliers]) >= min_extent):
+            if (
+                fit is not None
+                and fit.inlier_fraction >= _PRIOR_MIN_INLIER_FRACTION
+                and _passes_tests(fit, cfg, band, all_tree, point_times[idx], middle_m, check_shape=False)
+                and np.ptp(hag[idx][fit.inliers]) >= min_extent
+            ):
                 _claim(found, candidate, idx, fit, pts, hag, middle_m, True)
-    logger.debug("band at %.2f m: %d observations from %d passes over %d candidates (%d with a borrowed radius; "
-                 "inlier threshold %.1f mm)", middle_m, len(found), len(passes), len({c for c, _ in passes}),
-                 len(found) - n_free, 1000 * threshold)
+    logger.debug(
+        "band at %.2f m: %d observations from %d passes over %d candidates (%d with a borrowed radius; "
+        "inlier threshold %.1f mm)",
+        middle_m,
+        len(found),
+        len(passes),
+        len({c for c, _ in passes}),
+        len(found) - n_free,
+        1000 * threshold,
+    )
     if not found:
         return Observations.empty(origin)
     return _assemble(found, pts, cfg, trajectory, origin, middle_m)
 
 
-def _cut_long_pass(idx: NDArray[np.int64], times: NDArray[np.float64], max_span_s: float,
-                   min_points: int) -> list[NDArray[np.int64]]:
+def _cut_long_pass(
+    idx: NDArray[np.int64], times: NDArray[np.float64], max_span_s: float, min_points: int
+) -> list[NDArray[np.int64]]:
     """A pass cut into pieces of at most ``max_span_s`` (equal in time), none under ``min_points``:
     each piece is held by one pose, and the drift moves over seconds."""
     t = times[idx]
@@ -333,15 +448,24 @@ def _cut_long_pass(idx: NDArray[np.int64], times: NDArray[np.float64], max_span_
     return [idx[piece == k] for k in range(n) if np.count_nonzero(piece == k) >= min_points]
 
 
-def _claim(found: list, candidate: int, idx: NDArray[np.int64], fit: CircleFit, pts: SlicePoints,
-           hag: NDArray[np.float64], middle_m: float, prior: bool) -> NDArray[np.int64]:
+def _claim(
+    found: list,
+    candidate: int,
+    idx: NDArray[np.int64],
+    fit: CircleFit,
+    pts: SlicePoints,
+    hag: NDArray[np.float64],
+    middle_m: float,
+    prior: bool,
+) -> NDArray[np.int64]:
     """Record an observation owning the points near its circle; return the pass's other points.
 
     An observation keeps the points within 3 thresholds (the back-end may trim them again); the rest
     of the pass may be a neighbouring stem.
     """
-    resid = np.hypot(*(pts.xyz_m[idx, :2] - fit.centre_xy_m - np.outer(hag[idx] - middle_m, fit.tilt_xy)).T) \
-        - fit.radius_m
+    resid = (
+        np.hypot(*(pts.xyz_m[idx, :2] - fit.centre_xy_m - np.outer(hag[idx] - middle_m, fit.tilt_xy)).T) - fit.radius_m
+    )
     own = np.abs(resid) <= _OWN_FACTOR * fit.threshold_m
     found.append((candidate, idx[own], np.abs(resid[own]) <= fit.threshold_m, fit, prior))
     return idx[~own]
@@ -364,8 +488,9 @@ def _fit_known_radius(xy, centre0, radius_m: float, threshold_m: float, bin_deg:
     centre = np.asarray(centre0, dtype=np.float64)
     inliers = np.ones(len(xy), dtype=bool)
     for _ in range(3):
-        centre, _, _ = fit_circle_geometric(xy[inliers], centre, radius_m, huber_m=HUBER_FACTOR * threshold_m,
-                                            fix_radius=True)
+        centre, _, _ = fit_circle_geometric(
+            xy[inliers], centre, radius_m, huber_m=HUBER_FACTOR * threshold_m, fix_radius=True
+        )
         resid = np.hypot(*(xy - centre).T) - radius_m
         new = np.abs(resid) <= threshold_m
         if new.sum() < 3:
@@ -374,32 +499,54 @@ def _fit_known_radius(xy, centre0, radius_m: float, threshold_m: float, bin_deg:
             break
         inliers = new
     rmse = float(np.sqrt(np.mean(resid[inliers] ** 2)))
-    return CircleFit(centre, radius_m, rmse, inliers, arc_fraction(xy[inliers], centre, bin_deg), np.zeros(2),
-                     int(np.count_nonzero(resid < -threshold_m)), threshold_m)
+    return CircleFit(
+        centre,
+        radius_m,
+        rmse,
+        inliers,
+        arc_fraction(xy[inliers], centre, bin_deg),
+        np.zeros(2),
+        int(np.count_nonzero(resid < -threshold_m)),
+        threshold_m,
+    )
 
 
-def _noise_threshold(pts: SlicePoints, passes, stem_cfg: StemConfig, r_range, middle_m: float,
-                     rng: np.random.Generator) -> float:
+def _noise_threshold(
+    pts: SlicePoints, passes, stem_cfg: StemConfig, r_range, middle_m: float, rng: np.random.Generator
+) -> float:
     """One inlier threshold for the cloud: its largest passes measure the noise, on the circles seen on
     30 % of their circumference or more (a pass sees one side of a stem)."""
     largest = sorted(passes, key=lambda p: len(p[1]), reverse=True)[:NOISE_GROUPS]
     arcs = ((pts.xyz_m[idx, :2], pts.height_above_ground_m[idx] - middle_m) for _, idx in largest)
     threshold, _ = noise_threshold(
-        arcs, threshold_m=stem_cfg.ransac_threshold_m, iterations=stem_cfg.ransac_iterations, radius_range_m=r_range,
-        bin_deg=stem_cfg.arc_bin_deg, min_points=stem_cfg.min_points, min_arc_fraction=0.3, rng=rng)
+        arcs,
+        threshold_m=stem_cfg.ransac_threshold_m,
+        iterations=stem_cfg.ransac_iterations,
+        radius_range_m=r_range,
+        bin_deg=stem_cfg.arc_bin_deg,
+        min_points=stem_cfg.min_points,
+        min_arc_fraction=0.3,
+        rng=rng,
+    )
     return threshold
 
 
-def _passes_tests(fit: CircleFit, cfg: ObservationConfig, all_pts: SlicePoints, all_tree: cKDTree,
-                  times: NDArray[np.float64], middle_m: float, check_shape: bool = True) -> bool:
+def _passes_tests(
+    fit: CircleFit,
+    cfg: ObservationConfig,
+    all_pts: SlicePoints,
+    all_tree: cKDTree,
+    times: NDArray[np.float64],
+    middle_m: float,
+    check_shape: bool = True,
+) -> bool:
     """Diameter, arc, RMSE, inliers, and few points of the *same pass* inside the circle.
 
     Points of other passes may well lie inside: under trajectory error they are the offset arc of
     the same tree. ``check_shape`` False skips the diameter and arc tests (borrowed radius).
     """
     d = 2 * fit.radius_m
-    if check_shape and not (cfg.min_diameter_m <= d <= cfg.max_diameter_m
-                            and fit.arc_fraction >= cfg.min_arc_fraction):
+    if check_shape and not (cfg.min_diameter_m <= d <= cfg.max_diameter_m and fit.arc_fraction >= cfg.min_arc_fraction):
         return False
     if not (fit.rmse_m <= cfg.max_rmse_m and fit.n_inliers >= cfg.min_points):
         return False
@@ -416,8 +563,14 @@ def _passes_tests(fit: CircleFit, cfg: ObservationConfig, all_pts: SlicePoints, 
     return int(np.count_nonzero(inside)) <= cfg.max_inside_fraction * fit.n_inliers
 
 
-def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Trajectory | None,
-              origin: NDArray[np.float64], middle_m: float) -> Observations:
+def _assemble(
+    found,
+    pts: SlicePoints,
+    cfg: ObservationConfig,
+    trajectory: Trajectory | None,
+    origin: NDArray[np.float64],
+    middle_m: float,
+) -> Observations:
     """Flat arrays and the CSR point layout from the accepted (candidate, points, inlier, fit) rows."""
     n = len(found)
     sizes = np.array([len(idx) for _, idx, _, _, _ in found], dtype=np.int64)
@@ -439,9 +592,25 @@ def _assemble(found, pts: SlicePoints, cfg: ObservationConfig, trajectory: Traje
     quality[np.array([prior for *_, prior in found])] |= RADIUS_PRIOR
     xyz = pts.xyz_m[flat]
     return Observations(
-        id=np.arange(n, dtype=np.int64), candidate_id=np.array([c for c, _, _, _, _ in found], dtype=np.int64),
-        t_start_s=t_start, t_end_s=t_end, t_mid_s=t_mid, centre_xy_m=np.array([f.centre_xy_m for f in fits]),
-        z_m=ground + middle_m, radius_m=np.array([f.radius_m for f in fits]), arc_fraction=arc, rmse_m=rmse,
-        n_points=sizes, n_inliers=n_in, tilt_xy=np.array([f.tilt_xy for f in fits]), quality=quality,
-        band=np.zeros(n, np.int64), offsets=offsets, xyz_m=xyz, gps_time_s=times, inlier=inlier,
-        point_index=pts.index[flat], origin_m=origin)
+        id=np.arange(n, dtype=np.int64),
+        candidate_id=np.array([c for c, _, _, _, _ in found], dtype=np.int64),
+        t_start_s=t_start,
+        t_end_s=t_end,
+        t_mid_s=t_mid,
+        centre_xy_m=np.array([f.centre_xy_m for f in fits]),
+        z_m=ground + middle_m,
+        radius_m=np.array([f.radius_m for f in fits]),
+        arc_fraction=arc,
+        rmse_m=rmse,
+        n_points=sizes,
+        n_inliers=n_in,
+        tilt_xy=np.array([f.tilt_xy for f in fits]),
+        quality=quality,
+        band=np.zeros(n, np.int64),
+        offsets=offsets,
+        xyz_m=xyz,
+        gps_time_s=times,
+        inlier=inlier,
+        point_index=pts.index[flat],
+        origin_m=origin,
+    )

@@ -24,11 +24,11 @@ from .stems import StemFits
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
-SURFACE_BAND_M = 0.08     # slice points this close to a stem's circle (after the correction) are its surface
-MIN_PASS_POINTS = 15      # a pass with fewer points on the stem gives no centre
-BEFORE_SEARCH_M = 1.0     # stems of the uncorrected cloud this close to a stem are drawn as its "before" circles
-CROP_HALF_M = 4.5         # the 3D view shows the slice this far around the first example stem
-MAX_3D_POINTS = 40_000    # ... thinned to at most this many points
+SURFACE_BAND_M = 0.08  # slice points this close to a stem's circle (after the correction) are its surface
+MIN_PASS_POINTS = 15  # a pass with fewer points on the stem gives no centre
+BEFORE_SEARCH_M = 1.0  # stems of the uncorrected cloud this close to a stem are drawn as its "before" circles
+CROP_HALF_M = 4.5  # the 3D view shows the slice this far around the first example stem
+MAX_3D_POINTS = 40_000  # ... thinned to at most this many points
 
 
 @dataclass(frozen=True)
@@ -95,8 +95,11 @@ class ReportData:
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat name → array, for ``numpy.savez`` (points as float32: mm over the few metres kept)."""
         out: dict[str, np.ndarray] = {
-            "origin_m": self.origin_m, "stem_id": self.stem_id, "passes": self.passes,
-            "offset_before_m": self.offset_before_m, "offset_after_m": self.offset_after_m,
+            "origin_m": self.origin_m,
+            "stem_id": self.stem_id,
+            "passes": self.passes,
+            "offset_before_m": self.offset_before_m,
+            "offset_after_m": self.offset_after_m,
             "examples": np.array(len(self.examples)),
             "slice_before_xyz_m": self.slice_before_xyz_m.astype(np.float32),
             "slice_after_xyz_m": self.slice_after_xyz_m.astype(np.float32),
@@ -119,17 +122,24 @@ class ReportData:
             for name in ("before_xyz_m", "after_xyz_m"):
                 values[name] = values[name].astype(np.float64)
             examples.append(ExampleStem(**values))
-        return ReportData(a["origin_m"], a["stem_id"].astype(np.int64), a["passes"].astype(np.int64),
-                          a["offset_before_m"], a["offset_after_m"], tuple(examples),
-                          a["slice_before_xyz_m"].astype(np.float64), a["slice_after_xyz_m"].astype(np.float64),
-                          a["slice_time_s"].astype(np.float64))
+        return ReportData(
+            a["origin_m"],
+            a["stem_id"].astype(np.int64),
+            a["passes"].astype(np.int64),
+            a["offset_before_m"],
+            a["offset_after_m"],
+            tuple(examples),
+            a["slice_before_xyz_m"].astype(np.float64),
+            a["slice_after_xyz_m"].astype(np.float64),
+            a["slice_time_s"].astype(np.float64),
+        )
 
 
 def _largest_distance(xy: F64) -> float:
     if len(xy) < 2:
         return float("nan")
     d = xy[:, None, :] - xy[None, :, :]
-    return float(np.sqrt((d ** 2).sum(axis=2)).max())
+    return float(np.sqrt((d**2).sum(axis=2)).max())
 
 
 def _pass_centre(xy: F64, start_xy: F64, radius_m: float) -> F64:
@@ -146,9 +156,17 @@ def _stem_passes(after_xy: F64, times: F64, centre: F64, radius: float, near: I6
     return [on[run] for run in split_by_time_gaps(times[on], gap_s) if len(run) >= MIN_PASS_POINTS]
 
 
-def report_data(slice_xyz_m: F64, slice_after_xyz_m: F64, slice_gps_time_s: F64, time_origin_s: float,
-                stems_after: StemFits, stems_before: StemFits, *,
-                gap_s: float = 1.0, n_examples: int = 2) -> ReportData:
+def report_data(
+    slice_xyz_m: F64,
+    slice_after_xyz_m: F64,
+    slice_gps_time_s: F64,
+    time_origin_s: float,
+    stems_after: StemFits,
+    stems_before: StemFits,
+    *,
+    gap_s: float = 1.0,
+    n_examples: int = 2,
+) -> ReportData:
     """Pass-to-pass offsets of every stem seen on 2+ passes, and a few example stems with their points.
 
     Parameters
@@ -182,8 +200,9 @@ def report_data(slice_xyz_m: F64, slice_after_xyz_m: F64, slice_gps_time_s: F64,
         if len(passes) < 2:
             continue
         # Before: start each pass's fit where its points moved from, so a 0.5 m drift is no problem.
-        c_before = np.array([_pass_centre(xyz[p, :2], centre + (xyz[p, :2] - after[p, :2]).mean(axis=0), radius)
-                             for p in passes])
+        c_before = np.array(
+            [_pass_centre(xyz[p, :2], centre + (xyz[p, :2] - after[p, :2]).mean(axis=0), radius) for p in passes]
+        )
         c_after = np.array([_pass_centre(after[p, :2], centre, radius) for p in passes])
         rows.append((s, passes, c_before, c_after))
     if not rows:
@@ -203,33 +222,61 @@ def report_data(slice_xyz_m: F64, slice_after_xyz_m: F64, slice_gps_time_s: F64,
         for j, (a, b) in enumerate(windows):
             pass_of[(times[near] >= a - 1e-6) & (times[near] <= b + 1e-6)] = j
         keep = near[pass_of >= 0]
+
         def rel(p):
             return np.column_stack([p[:, :2] - centre, p[:, 2]])
 
         close = np.hypot(*(stems_before.xy_m - centre).reshape(-1, 2).T) < BEFORE_SEARCH_M
         before_circles = np.column_stack([stems_before.xy_m[close] - centre, stems_before.radius_m[close]])
-        examples.append(ExampleStem(int(stems_after.id[s]), centre.copy(), float(stems_after.radius_m[s]),
-                                    rel(xyz[keep]), rel(after[keep]), pass_of[pass_of >= 0], c_before - centre,
-                                    c_after - centre, before_circles, windows[:, 0] - t0))
+        examples.append(
+            ExampleStem(
+                int(stems_after.id[s]),
+                centre.copy(),
+                float(stems_after.radius_m[s]),
+                rel(xyz[keep]),
+                rel(after[keep]),
+                pass_of[pass_of >= 0],
+                c_before - centre,
+                c_after - centre,
+                before_circles,
+                windows[:, 0] - t0,
+            )
+        )
     # The 3D view: the slice around the first example, thinned with a fixed seed.
     c = examples[0].centre_xy_m
     crop = np.flatnonzero(np.all(np.abs(after[:, :2] - c) <= CROP_HALF_M, axis=1))
     if len(crop) > MAX_3D_POINTS:
         crop = np.sort(np.random.default_rng(0).choice(crop, MAX_3D_POINTS, replace=False))
-    return ReportData(origin, np.array([stems_after.id[r[0]] for r in rows], dtype=np.int64),
-                      np.array([len(r[1]) for r in rows], dtype=np.int64), offset_before, offset_after,
-                      tuple(examples), xyz[crop], after[crop], times[crop] - t0)
+    return ReportData(
+        origin,
+        np.array([stems_after.id[r[0]] for r in rows], dtype=np.int64),
+        np.array([len(r[1]) for r in rows], dtype=np.int64),
+        offset_before,
+        offset_after,
+        tuple(examples),
+        xyz[crop],
+        after[crop],
+        times[crop] - t0,
+    )
 
 
 def pass_offset_summary(data: ReportData) -> dict:
     """{stems, before: {median, mean, p95, max}, after: {...}} of the pass-to-pass offsets, metres."""
+
     def stats(v: F64) -> dict:
         if len(v) == 0:
             return {"median": None, "mean": None, "p95": None, "max": None}
-        return {"median": float(np.median(v)), "mean": float(v.mean()), "p95": float(np.percentile(v, 95)),
-                "max": float(v.max())}
+        return {
+            "median": float(np.median(v)),
+            "mean": float(v.mean()),
+            "p95": float(np.percentile(v, 95)),
+            "max": float(v.max()),
+        }
 
-    return {"stems": int(len(data.stem_id)), "before": stats(data.offset_before_m),
-            "after": stats(data.offset_after_m),
-            "definition": "largest distance between the circle centres of one stem's passes in the DBH slice "
-                          "(radius fixed to the corrected stem's), metres"}
+    return {
+        "stems": int(len(data.stem_id)),
+        "before": stats(data.offset_before_m),
+        "after": stats(data.offset_after_m),
+        "definition": "largest distance between the circle centres of one stem's passes in the DBH slice "
+        "(radius fixed to the corrected stem's), metres",
+    }

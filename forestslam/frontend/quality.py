@@ -23,15 +23,20 @@ __all__ = [
     "quality_names",
 ]
 
-PARTIAL_ARC = 1        # under half of the circle seen
-HIGH_RMSE = 2          # residual above half the allowed maximum
-PASSES_DISAGREE = 4    # time-separated passes give centres apart: a double stem (trajectory error)
-FEW_POINTS = 8         # fewer than twice the minimum of points
-RADIUS_PRIOR = 16      # observations: arc too short to fit a radius; it comes from a nearby observation
-FROM_COLUMN = 32       # stems: fitted on the 1.0–4.0 m column (leaning, tapering), not on the breast-height slice
-QUALITY_FLAGS = {PARTIAL_ARC: "partial_arc", HIGH_RMSE: "high_rmse", PASSES_DISAGREE: "passes_disagree",
-                 FEW_POINTS: "few_points", RADIUS_PRIOR: "radius_prior", FROM_COLUMN: "from_column"}
-
+PARTIAL_ARC = 1  # under half of the circle seen
+HIGH_RMSE = 2  # residual above half the allowed maximum
+PASSES_DISAGREE = 4  # time-separated passes give centres apart: a double stem (trajectory error)
+FEW_POINTS = 8  # fewer than twice the minimum of points
+RADIUS_PRIOR = 16  # observations: arc too short to fit a radius; it comes from a nearby observation
+FROM_COLUMN = 32  # stems: fitted on the 1.0–4.0 m column (leaning, tapering), not on the breast-height slice
+QUALITY_FLAGS = {
+    PARTIAL_ARC: "partial_arc",
+    HIGH_RMSE: "high_rmse",
+    PASSES_DISAGREE: "passes_disagree",
+    FEW_POINTS: "few_points",
+    RADIUS_PRIOR: "radius_prior",
+    FROM_COLUMN: "from_column",
+}
 
 
 def quality_names(quality) -> NDArray[np.str_]:
@@ -45,7 +50,7 @@ def quality_names(quality) -> NDArray[np.str_]:
     return np.array([",".join(name for bit, name in QUALITY_FLAGS.items() if v & bit) for v in q.tolist()], dtype=str)
 
 
-_DISAGREE_M = 0.05       # passes whose centres lie farther apart than this (and 3 RMSE) disagree
+_DISAGREE_M = 0.05  # passes whose centres lie farther apart than this (and 3 RMSE) disagree
 
 
 def quality_flags(arc_fraction, rmse_m, n_inliers, max_rmse_m: float, min_points: int) -> NDArray[np.uint8]:
@@ -56,12 +61,21 @@ def quality_flags(arc_fraction, rmse_m, n_inliers, max_rmse_m: float, min_points
     [0, 11]
     """
     arc, rmse, n = np.asarray(arc_fraction), np.asarray(rmse_m), np.asarray(n_inliers)
-    return (np.where(arc < 0.5, PARTIAL_ARC, 0) | np.where(rmse > 0.5 * max_rmse_m, HIGH_RMSE, 0)
-            | np.where(n < 2 * min_points, FEW_POINTS, 0)).astype(np.uint8)
+    return (
+        np.where(arc < 0.5, PARTIAL_ARC, 0)
+        | np.where(rmse > 0.5 * max_rmse_m, HIGH_RMSE, 0)
+        | np.where(n < 2 * min_points, FEW_POINTS, 0)
+    ).astype(np.uint8)
 
 
-def passes_disagree(xy: NDArray[np.float64], times: NDArray[np.float64], fit: CircleFit, cfg: StemConfig,
-                    rng: np.random.Generator, gap_s: float) -> bool:
+def passes_disagree(
+    xy: NDArray[np.float64],
+    times: NDArray[np.float64],
+    fit: CircleFit,
+    cfg: StemConfig,
+    rng: np.random.Generator,
+    gap_s: float,
+) -> bool:
     """Whether passes (point runs split at time gaps) of one stem give circles apart from each other
     (``PASSES_DISAGREE``)."""
     runs = split_by_time_gaps(times, gap_s, stable=False)
@@ -71,9 +85,15 @@ def passes_disagree(xy: NDArray[np.float64], times: NDArray[np.float64], fit: Ci
     for part in runs:
         if len(part) < cfg.min_points:
             continue
-        f = fit_circle(xy[part], threshold_m=fit.threshold_m, iterations=cfg.ransac_iterations // 2,
-                       radius_range_m=(fit.radius_m * 0.7, fit.radius_m * 1.3), bin_deg=cfg.arc_bin_deg,
-                       adaptive_threshold=False, rng=rng)
+        f = fit_circle(
+            xy[part],
+            threshold_m=fit.threshold_m,
+            iterations=cfg.ransac_iterations // 2,
+            radius_range_m=(fit.radius_m * 0.7, fit.radius_m * 1.3),
+            bin_deg=cfg.arc_bin_deg,
+            adaptive_threshold=False,
+            rng=rng,
+        )
         if f is not None and f.inside_fraction <= cfg.max_inside_fraction and f.n_inliers >= cfg.min_points:
             centres.append(f.centre_xy_m)
     if len(centres) < 2:

@@ -17,22 +17,26 @@ from .stems import StemFits, fit_stems
 
 F64 = NDArray[np.float64]
 
+
 def refit_stems(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config) -> StemFits:
     """Refit the stems on the DBH slice reprojected with the corrected trajectory."""
     field = CorrectionField.between(source, target)
     return _refit(fe, moved_dbh_slice(fe, field), cfg, field)
 
 
-def refit_stems_and_double_stems(fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config
-                                 ) -> tuple[StemFits, ReportData]:
+def refit_stems_and_double_stems(
+    fe: FrontEnd, source: Trajectory, target: Trajectory, cfg: Config
+) -> tuple[StemFits, ReportData]:
     """The refitted stems and the double stems measured on them (report data), from one moved slice."""
     field = CorrectionField.between(source, target)
     moved = moved_dbh_slice(fe, field)
     stems = _refit(fe, moved, cfg, field)
     sl = fe.dbh_slice
-    before, after, times = ((sl.xyz_m, moved.xyz_m, moved.gps_time_s)
-                            if moved is not None and sl is not None and moved.gps_time_s is not None
-                            else (np.empty((0, 3)), np.empty((0, 3)), np.empty(0)))
+    before, after, times = (
+        (sl.xyz_m, moved.xyz_m, moved.gps_time_s)
+        if moved is not None and sl is not None and moved.gps_time_s is not None
+        else (np.empty((0, 3)), np.empty((0, 3)), np.empty(0))
+    )
     return stems, report_data(before, after, times, source.span_s[0], stems, fe.stems, gap_s=cfg.observations.gap_s)
 
 
@@ -65,5 +69,13 @@ def _refit(fe: FrontEnd, moved: SlicePoints | None, cfg: Config, field: Correcti
     if fe.column is not None and field is not None and fe.column.gps_time_s is not None:
         xyz = field.apply(fe.column.xyz_m, fe.column.gps_time_s)
         column = SlicePoints(xyz, fe.column.gps_time_s, fe.ground.height_above_ground(xyz), fe.column.index)
-    return fit_stems(moved, fe.ground, cfg.stems, cfg.slices, origin_m=fe.origin_m, surface_mask=fe.dbh_surface_mask,
-                     column=column, column_surface_mask=fe.column_surface_mask if column is not None else None)
+    return fit_stems(
+        moved,
+        fe.ground,
+        cfg.stems,
+        cfg.slices,
+        origin_m=fe.origin_m,
+        surface_mask=fe.dbh_surface_mask,
+        column=column,
+        column_surface_mask=fe.column_surface_mask if column is not None else None,
+    )

@@ -42,8 +42,8 @@ Progress = Callable[[str, int, int], None]
 #: chunks(with_time) -> iterable of (xyz_m (n, 3), gps_time_s (n,) or None, start); times None unless with_time.
 Chunks = Callable[[bool], Iterable[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]]
 
-_SLICE_MARGIN_M = 0.1   # slices are gathered this much wider than asked, then cut on the final DTM
-_DBH_MARGIN_M = 0.3     # ... the DBH slice wider still: each stem cuts it again at its own ground
+_SLICE_MARGIN_M = 0.1  # slices are gathered this much wider than asked, then cut on the final DTM
+_DBH_MARGIN_M = 0.3  # ... the DBH slice wider still: each stem cuts it again at its own ground
 
 
 @dataclass(frozen=True)
@@ -79,8 +79,9 @@ class FrontEnd:
     column_surface_mask: NDArray[np.bool_] | None = None
 
 
-def detect_stems(las_path: str | os.PathLike, config: Config | None = None,
-                 progress: Progress | None = None) -> StemFits:
+def detect_stems(
+    las_path: str | os.PathLike, config: Config | None = None, progress: Progress | None = None
+) -> StemFits:
     """Stems and their DBH in a LAS/LAZ cloud, streamed twice (DTM, then slices).
 
     Parameters
@@ -97,8 +98,13 @@ def detect_stems(las_path: str | os.PathLike, config: Config | None = None,
     return run_frontend(las_path, config, progress=progress, observe=False).stems
 
 
-def run_frontend(las_path: str | os.PathLike, config: Config | None = None, trajectory: Trajectory | None = None,
-                 progress: Progress | None = None, observe: bool = True) -> FrontEnd:
+def run_frontend(
+    las_path: str | os.PathLike,
+    config: Config | None = None,
+    trajectory: Trajectory | None = None,
+    progress: Progress | None = None,
+    observe: bool = True,
+) -> FrontEnd:
     """DTM, stems and observations of a LAS/LAZ cloud, streamed in two passes.
 
     Parameters
@@ -128,13 +134,18 @@ def run_frontend(las_path: str | os.PathLike, config: Config | None = None, traj
         for block in _read_ahead(blocks):
             yield block.xyz_m, block.gps_time_s, block.start
 
-    return _frontend(chunks, info.point_count, origin, cfg, trajectory, progress,
-                     observe and info.has_gps_time)
+    return _frontend(chunks, info.point_count, origin, cfg, trajectory, progress, observe and info.has_gps_time)
 
 
-def run_frontend_points(xyz_m: NDArray[np.float64], gps_time_s: NDArray[np.float64] | None,
-                        config: Config | None = None, trajectory: Trajectory | None = None,
-                        origin_m=None, progress: Progress | None = None, observe: bool = True) -> FrontEnd:
+def run_frontend_points(
+    xyz_m: NDArray[np.float64],
+    gps_time_s: NDArray[np.float64] | None,
+    config: Config | None = None,
+    trajectory: Trajectory | None = None,
+    origin_m=None,
+    progress: Progress | None = None,
+    observe: bool = True,
+) -> FrontEnd:
     """:func:`run_frontend` on points already in memory ((n, 3) local metres and (n,) times), chunked alike."""
     cfg = config if config is not None else Config()
     xyz_m = np.asarray(xyz_m, dtype=np.float64)
@@ -143,14 +154,21 @@ def run_frontend_points(xyz_m: NDArray[np.float64], gps_time_s: NDArray[np.float
 
     def chunks(with_time: bool):
         for start in range(0, len(xyz_m), step):
-            t = None if gps_time_s is None or not with_time else gps_time_s[start:start + step]
-            yield xyz_m[start:start + step], t, start
+            t = None if gps_time_s is None or not with_time else gps_time_s[start : start + step]
+            yield xyz_m[start : start + step], t, start
 
     return _frontend(chunks, len(xyz_m), origin, cfg, trajectory, progress, observe and gps_time_s is not None)
 
 
-def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Config,
-              trajectory: Trajectory | None, progress: Progress | None, observe: bool) -> FrontEnd:
+def _frontend(
+    chunks: Chunks,
+    total: int,
+    origin: NDArray[np.float64],
+    cfg: Config,
+    trajectory: Trajectory | None,
+    progress: Progress | None,
+    observe: bool,
+) -> FrontEnd:
     sl = cfg.slices
     # 1. Ground candidates, streamed (coordinates only).
     acc = DtmAccumulator(cfg.ground)
@@ -173,37 +191,84 @@ def _frontend(chunks: Chunks, total: int, origin: NDArray[np.float64], cfg: Conf
         hag = first.height_above_ground(xyz)  # once per chunk, for the refinement and both slices
         if refiner is not None:
             refiner.add(xyz, hag)
-        dbh_parts.append(extract_slice(xyz, t, first, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M,
-                                       start, hag))
+        dbh_parts.append(
+            extract_slice(xyz, t, first, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M, start, hag)
+        )
         if observe:
-            corr_parts.append(extract_slice(xyz, t, first, sl.correction_min_m - _SLICE_MARGIN_M,
-                                            sl.correction_max_m + _SLICE_MARGIN_M, start, hag))
+            corr_parts.append(
+                extract_slice(
+                    xyz,
+                    t,
+                    first,
+                    sl.correction_min_m - _SLICE_MARGIN_M,
+                    sl.correction_max_m + _SLICE_MARGIN_M,
+                    start,
+                    hag,
+                )
+            )
         done += len(xyz)
         if progress is not None:
             progress("slices", done, total)
     ground = refiner.finish() if refiner is not None else first
-    dbh_slice = _recut(SlicePoints.concatenate(dbh_parts), ground, sl.dbh_min_m - _DBH_MARGIN_M,
-                       sl.dbh_max_m + _DBH_MARGIN_M)
-    corr = (_recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
-            if observe else None)
-    corr_surface = (stem_surface_mask(corr.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
-                    if corr is not None and len(corr) else None)
+    dbh_slice = _recut(
+        SlicePoints.concatenate(dbh_parts), ground, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M
+    )
+    corr = (
+        _recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
+        if observe
+        else None
+    )
+    corr_surface = (
+        stem_surface_mask(corr.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
+        if corr is not None and len(corr)
+        else None
+    )
     # 3. Stems and DBH at 1.3 m; where the breast-height slice misses one, the taller column shows it.
     surface = stem_surface_mask(dbh_slice.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
     column = corr if cfg.stems.from_column and corr_surface is not None else None
-    stems = fit_stems(dbh_slice, ground, cfg.stems, sl, origin_m=origin, gap_s=cfg.observations.gap_s,
-                      surface_mask=surface, column=column,
-                      column_surface_mask=corr_surface if column is not None else None)
+    stems = fit_stems(
+        dbh_slice,
+        ground,
+        cfg.stems,
+        sl,
+        origin_m=origin,
+        gap_s=cfg.observations.gap_s,
+        surface_mask=surface,
+        column=column,
+        column_surface_mask=corr_surface if column is not None else None,
+    )
     # 4. One observation per pass and band over each stem, in the stem column.
     observations, n_corr = None, 0
     if corr is not None:
         n_corr = len(corr)
-        observations = build_observations(corr, cfg.observations, cfg.stems, trajectory, origin_m=origin,
-                                          bands_m=sl.correction_bands_m, surface_mask=corr_surface)
-    logger.info("front-end: %d points, %d stems, %s observations", total, len(stems),
-                "no" if observations is None else len(observations))
-    return FrontEnd(ground, stems, observations, origin, total, len(dbh_slice), n_corr, dbh_slice, surface,
-                    column, corr_surface if column is not None else None)
+        observations = build_observations(
+            corr,
+            cfg.observations,
+            cfg.stems,
+            trajectory,
+            origin_m=origin,
+            bands_m=sl.correction_bands_m,
+            surface_mask=corr_surface,
+        )
+    logger.info(
+        "front-end: %d points, %d stems, %s observations",
+        total,
+        len(stems),
+        "no" if observations is None else len(observations),
+    )
+    return FrontEnd(
+        ground,
+        stems,
+        observations,
+        origin,
+        total,
+        len(dbh_slice),
+        n_corr,
+        dbh_slice,
+        surface,
+        column,
+        corr_surface if column is not None else None,
+    )
 
 
 def _read_ahead(items: Iterable[T]) -> Iterator[T]:
@@ -230,5 +295,9 @@ def _recut(points: SlicePoints, model: GroundModel, lo_m: float, hi_m: float) ->
         return points
     hag = model.height_above_ground(points.xyz_m)
     keep = (hag >= lo_m) & (hag < hi_m)
-    return SlicePoints(points.xyz_m[keep], None if points.gps_time_s is None else points.gps_time_s[keep],
-                       hag[keep], points.index[keep])
+    return SlicePoints(
+        points.xyz_m[keep],
+        None if points.gps_time_s is None else points.gps_time_s[keep],
+        hag[keep],
+        points.index[keep],
+    )

@@ -97,21 +97,52 @@ class StemFits:
 
     def columns(self) -> dict[str, NDArray]:
         """Name → column, in the order of the stem table (``id, x, y, z, dbh`` first; local metres)."""
-        return {"id": self.id, "x": self.x_m, "y": self.y_m, "z": self.z_m, "dbh": self.dbh_m,
-                "radius": self.radius_m, "n_points": self.n_points, "arc_fraction": self.arc_fraction,
-                "rmse": self.rmse_m, "t_start": self.t_start_s, "t_end": self.t_end_s, "quality": self.quality}
+        return {
+            "id": self.id,
+            "x": self.x_m,
+            "y": self.y_m,
+            "z": self.z_m,
+            "dbh": self.dbh_m,
+            "radius": self.radius_m,
+            "n_points": self.n_points,
+            "arc_fraction": self.arc_fraction,
+            "rmse": self.rmse_m,
+            "t_start": self.t_start_s,
+            "t_end": self.t_end_s,
+            "quality": self.quality,
+        }
 
     @staticmethod
     def empty(origin_m=None) -> "StemFits":
         f, i = np.empty(0), np.empty(0, np.int64)
-        return StemFits(i, f, f, f, f, f, i, f, f, f, f, np.empty(0, np.uint8),
-                        np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64))
+        return StemFits(
+            i,
+            f,
+            f,
+            f,
+            f,
+            f,
+            i,
+            f,
+            f,
+            f,
+            f,
+            np.empty(0, np.uint8),
+            np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64),
+        )
 
 
-def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None = None,
-              slices: SliceConfig | None = None, origin_m=None, gap_s: float = 1.0,
-              surface_mask: NDArray[np.bool_] | None = None, column: SlicePoints | None = None,
-              column_surface_mask: NDArray[np.bool_] | None = None) -> StemFits:
+def fit_stems(
+    dbh_slice: SlicePoints,
+    model: GroundModel,
+    cfg: StemConfig | None = None,
+    slices: SliceConfig | None = None,
+    origin_m=None,
+    gap_s: float = 1.0,
+    surface_mask: NDArray[np.bool_] | None = None,
+    column: SlicePoints | None = None,
+    column_surface_mask: NDArray[np.bool_] | None = None,
+) -> StemFits:
     """Stems and their DBH from the points of the breast-height slice.
 
     Parameters
@@ -151,8 +182,11 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
     if len(dbh_slice) < cfg.min_points and (column is None or len(column) < cfg.min_points):
         return StemFits.empty(origin)
     # 1. Stem surface only, 2. clusters in x, y.
-    surface = (stem_surface_mask(dbh_slice.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
-               if surface_mask is None else np.asarray(surface_mask, dtype=bool))
+    surface = (
+        stem_surface_mask(dbh_slice.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
+        if surface_mask is None
+        else np.asarray(surface_mask, dtype=bool)
+    )
     if len(surface) != len(dbh_slice):
         raise ValueError(f"surface_mask has {len(surface)} entries for a slice of {len(dbh_slice)} points")
     pts = dbh_slice.subset(surface)
@@ -180,8 +214,18 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
             if len(remaining) < cfg.min_points:
                 rejected["points"] += 1
                 break
-            row, used = _fit_one_stem(pts.subset(remaining), model, cfg, slices, radius_range, rng,
-                                      all_xy, dbh_slice.xyz_m[:, 2], threshold_m, gap_s)
+            row, used = _fit_one_stem(
+                pts.subset(remaining),
+                model,
+                cfg,
+                slices,
+                radius_range,
+                rng,
+                all_xy,
+                dbh_slice.xyz_m[:, 2],
+                threshold_m,
+                gap_s,
+            )
             if row is None:
                 rejected["fit"] += 1
                 break
@@ -190,31 +234,53 @@ def fit_stems(dbh_slice: SlicePoints, model: GroundModel, cfg: StemConfig | None
                 break
             rows.append(row)
             remaining = remaining[~used]
-    logger.info("stems: %d kept; clusters rejected: %d too small, %d without a circle, %d failing the tests",
-                len(rows), rejected["points"], rejected["fit"], rejected["tests"])
+    logger.info(
+        "stems: %d kept; clusters rejected: %d too small, %d without a circle, %d failing the tests",
+        len(rows),
+        rejected["points"],
+        rejected["fit"],
+        rejected["tests"],
+    )
     # 5. The taller stem as evidence where the breast-height slice gave no stem.
     if column is not None:
         if column_surface_mask is not None and len(column_surface_mask) != len(column):
-            raise ValueError(f"column_surface_mask has {len(column_surface_mask)} entries for a column of "
-                             f"{len(column)} points")
-        rows += stems_from_column(column, column_surface_mask, rows, model, cfg, slices, radius_range, rng,
-                                  threshold_m, gap_s)
+            raise ValueError(
+                f"column_surface_mask has {len(column_surface_mask)} entries for a column of {len(column)} points"
+            )
+        rows += stems_from_column(
+            column, column_surface_mask, rows, model, cfg, slices, radius_range, rng, threshold_m, gap_s
+        )
     if not rows:
         return StemFits.empty(origin)
     cols = list(zip(*rows))
     return StemFits(
         id=np.arange(1, len(rows) + 1, dtype=np.int64),
-        x_m=np.array(cols[0]), y_m=np.array(cols[1]), z_m=np.array(cols[2]),
-        radius_m=np.array(cols[3]), dbh_m=2 * np.array(cols[3]),
-        n_points=np.array(cols[4], dtype=np.int64), arc_fraction=np.array(cols[5]),
-        rmse_m=np.array(cols[6]), t_start_s=np.array(cols[7]), t_end_s=np.array(cols[8]),
-        quality=np.array(cols[9], dtype=np.uint8), origin_m=origin)
+        x_m=np.array(cols[0]),
+        y_m=np.array(cols[1]),
+        z_m=np.array(cols[2]),
+        radius_m=np.array(cols[3]),
+        dbh_m=2 * np.array(cols[3]),
+        n_points=np.array(cols[4], dtype=np.int64),
+        arc_fraction=np.array(cols[5]),
+        rmse_m=np.array(cols[6]),
+        t_start_s=np.array(cols[7]),
+        t_end_s=np.array(cols[8]),
+        quality=np.array(cols[9], dtype=np.uint8),
+        origin_m=origin,
+    )
 
 
-def _cloud_threshold(pts: SlicePoints, clusters: list[NDArray[np.int64]], cfg: StemConfig, slices: SliceConfig,
-                     radius_range: tuple[float, float], rng: np.random.Generator) -> float:
+def _cloud_threshold(
+    pts: SlicePoints,
+    clusters: list[NDArray[np.int64]],
+    cfg: StemConfig,
+    slices: SliceConfig,
+    radius_range: tuple[float, float],
+    rng: np.random.Generator,
+) -> float:
     """The inlier threshold for this cloud: the breast-height band of its largest clusters measures the
     noise, on the circles of stem size seen on half their circumference or more."""
+
     def arcs():
         for members in sorted(clusters, key=len, reverse=True)[:NOISE_GROUPS]:
             hag = pts.height_above_ground_m[members]
@@ -223,23 +289,48 @@ def _cloud_threshold(pts: SlicePoints, clusters: list[NDArray[np.int64]], cfg: S
                 yield pts.xyz_m[sel, :2], pts.height_above_ground_m[sel] - 1.3
 
     threshold, measured = noise_threshold(
-        arcs(), threshold_m=cfg.ransac_threshold_m, iterations=cfg.ransac_iterations, radius_range_m=radius_range,
-        bin_deg=cfg.arc_bin_deg, min_points=cfg.min_points, min_arc_fraction=0.5,
-        diameter_range_m=(cfg.min_diameter_m, cfg.max_diameter_m), rng=rng)
-    logger.info("stem inlier threshold %.1f mm from %d clusters (configured minimum %.1f mm)",
-                1000 * threshold, measured, 1000 * cfg.ransac_threshold_m)
+        arcs(),
+        threshold_m=cfg.ransac_threshold_m,
+        iterations=cfg.ransac_iterations,
+        radius_range_m=radius_range,
+        bin_deg=cfg.arc_bin_deg,
+        min_points=cfg.min_points,
+        min_arc_fraction=0.5,
+        diameter_range_m=(cfg.min_diameter_m, cfg.max_diameter_m),
+        rng=rng,
+    )
+    logger.info(
+        "stem inlier threshold %.1f mm from %d clusters (configured minimum %.1f mm)",
+        1000 * threshold,
+        measured,
+        1000 * cfg.ransac_threshold_m,
+    )
     return threshold
 
 
-def _fit_one_stem(pts: SlicePoints, model: GroundModel, cfg: StemConfig, slices: SliceConfig,
-                  radius_range: tuple[float, float], rng: np.random.Generator, all_xy, all_z,
-                  threshold_m: float, gap_s: float):
+def _fit_one_stem(
+    pts: SlicePoints,
+    model: GroundModel,
+    cfg: StemConfig,
+    slices: SliceConfig,
+    radius_range: tuple[float, float],
+    rng: np.random.Generator,
+    all_xy,
+    all_z,
+    threshold_m: float,
+    gap_s: float,
+):
     """One cluster → (row, used) with row = (x, y, z, r, n, arc, rmse, t0, t1, quality, tilt), None (no
     circle) or "rejected"; ``used`` (n,) marks the points the circle explains (inliers and inside)."""
     used = np.zeros(len(pts), dtype=bool)
-    fit_args: dict[str, Any] = dict(threshold_m=threshold_m, iterations=cfg.ransac_iterations,
-                                    radius_range_m=radius_range, bin_deg=cfg.arc_bin_deg, adaptive_threshold=False,
-                                    rng=rng)
+    fit_args: dict[str, Any] = dict(
+        threshold_m=threshold_m,
+        iterations=cfg.ransac_iterations,
+        radius_range_m=radius_range,
+        bin_deg=cfg.arc_bin_deg,
+        adaptive_threshold=False,
+        rng=rng,
+    )
     # First circle on the band above the ground below each point, only to locate the stem.
     hag = pts.height_above_ground_m
     sel = np.flatnonzero((hag >= slices.dbh_min_m) & (hag < slices.dbh_max_m))
@@ -268,11 +359,18 @@ def _fit_one_stem(pts: SlicePoints, model: GroundModel, cfg: StemConfig, slices:
     near_h = all_z[near] - ground_z
     near = near[(near_h >= slices.dbh_min_m) & (near_h < slices.dbh_max_m)]
     near_h = all_z[near] - ground_z
-    n_inside = int(np.count_nonzero(inside_circle(all_xy.data[near], near_h - 1.3, fit.centre_xy_m, fit.tilt_xy,
-                                                  fit.radius_m, fit.threshold_m)))
-    if not (cfg.min_diameter_m <= d <= cfg.max_diameter_m and fit.arc_fraction >= cfg.min_arc_fraction
-            and n_inside <= cfg.max_inside_fraction * fit.n_inliers and fit.rmse_m <= cfg.max_rmse_m
-            and fit.n_inliers >= cfg.min_points):
+    n_inside = int(
+        np.count_nonzero(
+            inside_circle(all_xy.data[near], near_h - 1.3, fit.centre_xy_m, fit.tilt_xy, fit.radius_m, fit.threshold_m)
+        )
+    )
+    if not (
+        cfg.min_diameter_m <= d <= cfg.max_diameter_m
+        and fit.arc_fraction >= cfg.min_arc_fraction
+        and n_inside <= cfg.max_inside_fraction * fit.n_inliers
+        and fit.rmse_m <= cfg.max_rmse_m
+        and fit.n_inliers >= cfg.min_points
+    ):
         return "rejected", used
     quality = int(quality_flags(fit.arc_fraction, fit.rmse_m, fit.n_inliers, cfg.max_rmse_m, cfg.min_points))
     t0 = t1 = np.nan
@@ -282,6 +380,17 @@ def _fit_one_stem(pts: SlicePoints, model: GroundModel, cfg: StemConfig, slices:
         t0, t1 = float(t_in.min()), float(t_in.max())
         if passes_disagree(xy, times, fit, cfg, rng, gap_s):
             quality |= PASSES_DISAGREE
-    row = (float(fit.centre_xy_m[0]), float(fit.centre_xy_m[1]), ground_z + 1.3, fit.radius_m,
-           fit.n_inliers, fit.arc_fraction, fit.rmse_m, t0, t1, quality, fit.tilt_xy)
+    row = (
+        float(fit.centre_xy_m[0]),
+        float(fit.centre_xy_m[1]),
+        ground_z + 1.3,
+        fit.radius_m,
+        fit.n_inliers,
+        fit.arc_fraction,
+        fit.rmse_m,
+        t0,
+        t1,
+        quality,
+        fit.tilt_xy,
+    )
     return row, used

@@ -35,13 +35,13 @@ __all__ = [
 Points2 = NDArray[np.float64]  # (n, 2) metres
 
 _RANSAC_SCORE_POINTS = 1500  # hypotheses are scored on at most this many points of a cluster
-HUBER_FACTOR = 0.5       # geometric fits: residuals beyond this fraction of the inlier threshold get Huber weights
+HUBER_FACTOR = 0.5  # geometric fits: residuals beyond this fraction of the inlier threshold get Huber weights
 STEP_TOLERANCE_M = 1e-9  # LM stops when a step moves the parameters less than this
-_INSIDE_PENALTY = 3.0    # RANSAC cost of a point inside the circle, in units of threshold²
-MAX_TILT = 0.35          # tan(19°): fitted leans beyond this are noise (a circle is refitted upright)
-_NOISE_FACTOR = 2.5      # adaptive inlier threshold: this many robust sigmas of the residuals ...
+_INSIDE_PENALTY = 3.0  # RANSAC cost of a point inside the circle, in units of threshold²
+MAX_TILT = 0.35  # tan(19°): fitted leans beyond this are noise (a circle is refitted upright)
+_NOISE_FACTOR = 2.5  # adaptive inlier threshold: this many robust sigmas of the residuals ...
 _MAX_THRESHOLD_FACTOR = 3.0  # ... between the configured threshold and this multiple of it
-NOISE_GROUPS = 40        # the largest point groups (clusters, passes) measure the cloud's noise
+NOISE_GROUPS = 40  # the largest point groups (clusters, passes) measure the cloud's noise
 
 
 @dataclass(frozen=True)
@@ -120,10 +120,15 @@ def fit_circle_algebraic(xy_m: Points2) -> tuple[NDArray[np.float64], float]:
     return centre, radius
 
 
-def fit_circle_geometric(xy_m: Points2, centre_xy_m: NDArray[np.float64], radius_m: float,
-                         height_m: NDArray[np.float64] | None = None, huber_m: float | None = None,
-                         iterations: int = 30, fix_radius: bool = False
-                         ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+def fit_circle_geometric(
+    xy_m: Points2,
+    centre_xy_m: NDArray[np.float64],
+    radius_m: float,
+    height_m: NDArray[np.float64] | None = None,
+    huber_m: float | None = None,
+    iterations: int = 30,
+    fix_radius: bool = False,
+) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
     """Geometric circle fit: minimise Σ ρ(‖p_i − c(h_i)‖ − r) by Levenberg–Marquardt.
 
     Parameters
@@ -148,8 +153,15 @@ def fit_circle_geometric(xy_m: Points2, centre_xy_m: NDArray[np.float64], radius
     tilted = height_m is not None
     h = np.asarray(height_m, dtype=np.float64) if tilted else np.zeros(len(xy))
     p = np.concatenate([np.asarray(centre_xy_m, dtype=np.float64) - mean, [radius_m], np.zeros(2 if tilted else 0)])
-    p = _lm_circle(np.ascontiguousarray(d0), np.ascontiguousarray(h), p, tilted,
-                   -1.0 if huber_m is None else float(huber_m), int(iterations), bool(fix_radius))
+    p = _lm_circle(
+        np.ascontiguousarray(d0),
+        np.ascontiguousarray(h),
+        p,
+        tilted,
+        -1.0 if huber_m is None else float(huber_m),
+        int(iterations),
+        bool(fix_radius),
+    )
     tilt = p[3:5].copy() if tilted else np.zeros(2)
     return p[:2] + mean, float(abs(p[2])), tilt
 
@@ -311,10 +323,17 @@ def _best_hypothesis(d, triples, score_idx, lo, hi, threshold, inside_penalty): 
     return best, centre, radius
 
 
-def fit_circle(xy_m: Points2, *, threshold_m: float = 0.02, iterations: int = 200,
-               radius_range_m: tuple[float, float] = (0.01, 1.0), height_m: NDArray[np.float64] | None = None,
-               bin_deg: float = 20.0, adaptive_threshold: bool = True,
-               rng: np.random.Generator | None = None) -> CircleFit | None:
+def fit_circle(
+    xy_m: Points2,
+    *,
+    threshold_m: float = 0.02,
+    iterations: int = 200,
+    radius_range_m: tuple[float, float] = (0.01, 1.0),
+    height_m: NDArray[np.float64] | None = None,
+    bin_deg: float = 20.0,
+    adaptive_threshold: bool = True,
+    rng: np.random.Generator | None = None,
+) -> CircleFit | None:
     """Robust circle: RANSAC on minimal samples, then geometric refinement on the inliers.
 
     Parameters
@@ -368,8 +387,12 @@ def fit_circle(xy_m: Points2, *, threshold_m: float = 0.02, iterations: int = 20
             centre, radius = c_alg, r_alg
         use_tilt = h is not None and inliers.sum() >= 8 and np.ptp(h[inliers]) > 0.1
         centre, radius, tilt = fit_circle_geometric(
-            d[inliers], centre, radius, height_m=h[inliers] if use_tilt and h is not None else None,
-            huber_m=HUBER_FACTOR * thr)
+            d[inliers],
+            centre,
+            radius,
+            height_m=h[inliers] if use_tilt and h is not None else None,
+            huber_m=HUBER_FACTOR * thr,
+        )
         if np.hypot(*tilt) > MAX_TILT:  # a lean beyond any stem's: the tilt fitted noise
             centre, radius, tilt = fit_circle_geometric(d[inliers], centre, radius, huber_m=HUBER_FACTOR * thr)
         resid = np.hypot(*(d - centre - np.outer(h if h is not None else np.zeros(n), tilt)).T) - radius
@@ -403,9 +426,15 @@ def radius_search_range(min_diameter_m: float, max_diameter_m: float) -> tuple[f
     return (min_diameter_m / 4, max_diameter_m / 2 * 1.5)
 
 
-def inside_circle(xy_m: Points2, height_m: NDArray[np.float64], centre_xy_m: NDArray[np.float64],
-                  tilt_xy: NDArray[np.float64], radius_m: float, margin_m: float,
-                  taper: float = 0.0) -> NDArray[np.bool_]:
+def inside_circle(
+    xy_m: Points2,
+    height_m: NDArray[np.float64],
+    centre_xy_m: NDArray[np.float64],
+    tilt_xy: NDArray[np.float64],
+    radius_m: float,
+    margin_m: float,
+    taper: float = 0.0,
+) -> NDArray[np.bool_]:
     """(n,) True for the points more than ``margin_m`` inside a circle, each at its own height.
 
     The circle's centre moves with height, c + tilt·h, and with ``taper`` its radius too, r + taper·h
@@ -420,10 +449,18 @@ def inside_circle(xy_m: Points2, height_m: NDArray[np.float64], centre_xy_m: NDA
     return dist < (radius_m - margin_m if taper == 0.0 else radius_m + taper * height_m - margin_m)
 
 
-def noise_threshold(arcs: Iterable[tuple[Points2, NDArray[np.float64]]], *, threshold_m: float, iterations: int,
-                    radius_range_m: tuple[float, float], bin_deg: float, min_points: int,
-                    min_arc_fraction: float, diameter_range_m: tuple[float, float] | None = None,
-                    rng: np.random.Generator) -> tuple[float, int]:
+def noise_threshold(
+    arcs: Iterable[tuple[Points2, NDArray[np.float64]]],
+    *,
+    threshold_m: float,
+    iterations: int,
+    radius_range_m: tuple[float, float],
+    bin_deg: float,
+    min_points: int,
+    min_arc_fraction: float,
+    diameter_range_m: tuple[float, float] | None = None,
+    rng: np.random.Generator,
+) -> tuple[float, int]:
     """One inlier threshold for a cloud: the median adapted threshold (:func:`fit_circle`) of the stem-like
     circles among ``arcs``.
 
@@ -445,9 +482,21 @@ def noise_threshold(arcs: Iterable[tuple[Points2, NDArray[np.float64]]], *, thre
     """
     found = []
     for xy, h in arcs:
-        fit = fit_circle(xy, threshold_m=threshold_m, iterations=iterations, radius_range_m=radius_range_m,
-                         height_m=h, bin_deg=bin_deg, adaptive_threshold=True, rng=rng)
-        if (fit is not None and fit.arc_fraction >= min_arc_fraction and fit.n_inliers >= min_points
-                and (diameter_range_m is None or diameter_range_m[0] <= 2 * fit.radius_m <= diameter_range_m[1])):
+        fit = fit_circle(
+            xy,
+            threshold_m=threshold_m,
+            iterations=iterations,
+            radius_range_m=radius_range_m,
+            height_m=h,
+            bin_deg=bin_deg,
+            adaptive_threshold=True,
+            rng=rng,
+        )
+        if (
+            fit is not None
+            and fit.arc_fraction >= min_arc_fraction
+            and fit.n_inliers >= min_points
+            and (diameter_range_m is None or diameter_range_m[0] <= 2 * fit.radius_m <= diameter_range_m[1])
+        ):
             found.append(fit.threshold_m)
     return (float(np.median(found)) if found else threshold_m), len(found)

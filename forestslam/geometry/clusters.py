@@ -13,7 +13,7 @@ __all__ = ["cluster_xy", "connected_parts", "split_by_time_gaps"]
 
 Points2 = NDArray[np.float64]  # (n, 2) metres
 
-_CLUSTER_CELL_M = 0.02   # DBSCAN runs on occupied cells of this size (weighted by their point counts)
+_CLUSTER_CELL_M = 0.02  # DBSCAN runs on occupied cells of this size (weighted by their point counts)
 
 
 def cluster_xy(xy_m: Points2, eps_m: float, min_samples: int) -> NDArray[np.int64]:
@@ -162,8 +162,7 @@ def _component_labels(n, pairs):  # pragma: no cover - numba
     return label
 
 
-def split_by_time_gaps(gps_time_s: NDArray[np.float64], gap_s: float,
-                       stable: bool = True) -> list[NDArray[np.int64]]:
+def split_by_time_gaps(gps_time_s: NDArray[np.float64], gap_s: float, stable: bool = True) -> list[NDArray[np.int64]]:
     """Indices of runs of points, in time order, separated by pauses longer than ``gap_s``.
 
     ``stable`` keeps points of equal time in their given order; False sorts as numpy does by default

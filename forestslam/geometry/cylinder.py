@@ -13,10 +13,16 @@ __all__ = ["fit_tapered_axis"]
 Points2 = NDArray[np.float64]  # (n, 2) metres
 
 
-def fit_tapered_axis(xy_m: Points2, height_m: NDArray[np.float64], centre_xy_m: NDArray[np.float64],
-                     radius_m: float, tilt_xy: NDArray[np.float64] | None = None, taper: float = 0.0,
-                     huber_m: float | None = None, iterations: int = 30
-                     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64], float]:
+def fit_tapered_axis(
+    xy_m: Points2,
+    height_m: NDArray[np.float64],
+    centre_xy_m: NDArray[np.float64],
+    radius_m: float,
+    tilt_xy: NDArray[np.float64] | None = None,
+    taper: float = 0.0,
+    huber_m: float | None = None,
+    iterations: int = 30,
+) -> tuple[NDArray[np.float64], float, NDArray[np.float64], float]:
     """Geometric fit of a leaning, tapering stem: minimise Σ ρ(‖p_i − c − t·h_i‖ − (r + k·h_i)) by
     Levenberg–Marquardt (6 unknowns: centre c, radius r, tilt t, taper k).
 

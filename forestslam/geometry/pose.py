@@ -38,12 +38,15 @@ def rotation_from_rpy_deg(rpy_deg: NDArray[np.float64]) -> Rotation:
     half = np.deg2rad(np.asarray(rpy_deg, dtype=np.float64)) / 2.0
     cr, cp, cy = np.cos(half[..., 0]), np.cos(half[..., 1]), np.cos(half[..., 2])
     sr, sp, sy = np.sin(half[..., 0]), np.sin(half[..., 1]), np.sin(half[..., 2])
-    quat_xyzw = np.stack([
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-        cr * cp * cy + sr * sp * sy,
-    ], axis=-1)
+    quat_xyzw = np.stack(
+        [
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy,
+        ],
+        axis=-1,
+    )
     return Rotation.from_quat(quat_xyzw)
 
 
@@ -96,8 +99,7 @@ class Trajectory:
         if not np.all(np.diff(t) > 0):
             i = int(np.argmin(np.diff(t) > 0))
             raise InputFormatError(
-                f"trajectory times must increase strictly: sample {i + 1} at {t[i + 1]:.6f} s "
-                f"follows {t[i]:.6f} s"
+                f"trajectory times must increase strictly: sample {i + 1} at {t[i + 1]:.6f} s follows {t[i]:.6f} s"
             )
         norm = np.linalg.norm(q, axis=1, keepdims=True)
         if np.any(norm < 1e-12):
@@ -115,8 +117,9 @@ class Trajectory:
                 if s.shape != (n, 3):
                     raise ValueError(f"{name} must have shape ({n}, 3), got {s.shape}")
                 object.__setattr__(self, name, s)
-        _require_frozen_arrays(self.time_s, self.xyz_m, self.quat_xyzw, self.origin_m,
-                               self.sigma_xyz_m, self.sigma_rpy_deg)
+        _require_frozen_arrays(
+            self.time_s, self.xyz_m, self.quat_xyzw, self.origin_m, self.sigma_xyz_m, self.sigma_rpy_deg
+        )
 
     # --- construction -------------------------------------------------------------------------
     @classmethod
@@ -153,11 +156,18 @@ class Trajectory:
         """Every k-th sample (and the last), k such that the rate is at most ``rate_hz``; sigmas kept."""
         step = max(1, int(np.floor(self.rate_hz / rate_hz)))
         idx = np.unique(np.append(np.arange(0, len(self), step), len(self) - 1))
+
         def pick(a):
             return None if a is None else a[idx]
 
-        return Trajectory(self.time_s[idx], self.xyz_m[idx], self.quat_xyzw[idx], self.origin_m,
-                          pick(self.sigma_xyz_m), pick(self.sigma_rpy_deg))
+        return Trajectory(
+            self.time_s[idx],
+            self.xyz_m[idx],
+            self.quat_xyzw[idx],
+            self.origin_m,
+            pick(self.sigma_xyz_m),
+            pick(self.sigma_rpy_deg),
+        )
 
     # --- interpolation ------------------------------------------------------------------------
     def interpolate(self, t: Times) -> tuple[Points3, Rotation]:
@@ -203,8 +213,7 @@ def slerp_quats(qa: Quats, qb: Quats, w: Times) -> Rotation:
     delta[delta[:, 3] < 0] *= -1.0  # the same rotation, on the shorter arc
     sin_half = np.linalg.norm(delta[:, :3], axis=1)
     half_angle = np.arctan2(sin_half, delta[:, 3])
-    axis = np.divide(delta[:, :3], sin_half[:, None], out=np.zeros_like(delta[:, :3]),
-                     where=sin_half[:, None] > 0)
+    axis = np.divide(delta[:, :3], sin_half[:, None], out=np.zeros_like(delta[:, :3]), where=sin_half[:, None] > 0)
     step = np.column_stack([axis * np.sin(w * half_angle)[:, None], np.cos(w * half_angle)])
     return Rotation.from_quat(_quat_multiply(qa, step))
 
@@ -213,12 +222,14 @@ def _quat_multiply(a: Quats, b: Quats) -> Quats:
     """Hamilton product a ⊗ b of (m, 4) xyzw quaternions."""
     ax, ay, az, aw = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     bx, by, bz, bw = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    return np.column_stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ])
+    return np.column_stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
 
 
 def transform_points(xyz_m: Points3, rotation: Rotation, points: Points3) -> Points3:
@@ -243,8 +254,8 @@ class CorrectionField:
     """
 
     time_s: Times
-    rotvec: Points3          # (n, 3) rotation vector of R'·Rᵀ, world frame
-    translation_m: Points3   # (n, 3) t' − R'·Rᵀ·t
+    rotvec: Points3  # (n, 3) rotation vector of R'·Rᵀ, world frame
+    translation_m: Points3  # (n, 3) t' − R'·Rᵀ·t
 
     @classmethod
     def between(cls, source: "Trajectory", target: "Trajectory") -> "CorrectionField":

@@ -42,14 +42,21 @@ def write_failure_message(path: str | Path, exc: BaseException) -> str:
     folder = path.parent if str(path.parent) else Path(".")
     code = getattr(exc, "errno", None)
     if code in _NO_SPACE:
-        what = ("the file is larger than this file system or your limits allow" if code == errno.EFBIG
-                else "no space left on the device")
-        return (f"writing {path} failed: {what} (folder {folder}); free some space or choose an output folder "
-                f"on another disk, then run again (the partial file was removed)")
+        what = (
+            "the file is larger than this file system or your limits allow"
+            if code == errno.EFBIG
+            else "no space left on the device"
+        )
+        return (
+            f"writing {path} failed: {what} (folder {folder}); free some space or choose an output folder "
+            f"on another disk, then run again (the partial file was removed)"
+        )
     if code in _FORBIDDEN:
         why = "the file system is read-only" if code == errno.EROFS else "permission denied"
-        return (f"writing {path} failed: {why} in {folder}; choose an output folder you can write to "
-                f"(the partial file was removed)")
+        return (
+            f"writing {path} failed: {why} in {folder}; choose an output folder you can write to "
+            f"(the partial file was removed)"
+        )
     reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
     return f"writing {path} failed: {reason} (the partial file was removed)"
 

@@ -47,9 +47,16 @@ def _value(v):
     return v
 
 
-def write_point_geojson(path: str | Path, x_m: ArrayLike, y_m: ArrayLike, properties: Mapping[str, ArrayLike], *,
-                        z_m: ArrayLike | None = None, epsg: int | None = None,
-                        protect: tuple[str | Path, ...] = ()) -> Path:
+def write_point_geojson(
+    path: str | Path,
+    x_m: ArrayLike,
+    y_m: ArrayLike,
+    properties: Mapping[str, ArrayLike],
+    *,
+    z_m: ArrayLike | None = None,
+    epsg: int | None = None,
+    protect: tuple[str | Path, ...] = (),
+) -> Path:
     """Write a FeatureCollection of points, one feature per row, atomically.
 
     Parameters
@@ -70,16 +77,23 @@ def write_point_geojson(path: str | Path, x_m: ArrayLike, y_m: ArrayLike, proper
     columns = {name: np.asarray(v) for name, v in properties.items()}
     bad = {name: a.shape for name, a in columns.items() if a.shape != (n,)}
     if y.shape != (n,) or (z is not None and z.shape != (n,)) or bad:
-        raise OutputError(f"cannot write {path}: coordinates and properties must all have {n} rows "
-                          f"(y {y.shape}{', z ' + str(z.shape) if z is not None else ''}"
-                          f"{', ' + str(bad) if bad else ''})")
+        raise OutputError(
+            f"cannot write {path}: coordinates and properties must all have {n} rows "
+            f"(y {y.shape}{', z ' + str(z.shape) if z is not None else ''}"
+            f"{', ' + str(bad) if bad else ''})"
+        )
     features = []
     for i in range(n):
         coords = [round(float(x[i]), 3), round(float(y[i]), 3)]
         if z is not None:
             coords.append(round(float(z[i]), 3))
-        features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": coords},
-                         "properties": {name: _value(a[i]) for name, a in columns.items()}})
+        features.append(
+            {
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": coords},
+                "properties": {name: _value(a[i]) for name, a in columns.items()},
+            }
+        )
     collection: dict = {"type": "FeatureCollection"}
     if epsg is not None:
         collection["crs"] = {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{int(epsg)}"}}

@@ -54,8 +54,17 @@ except ImportError:  # pragma: no cover - lazrs is a dependency
     _LazrsError = RuntimeError
 
 # What laspy/lazrs raise on malformed content. OSError covers unreadable files and short reads.
-_READ_ERRORS = (LaspyException, _LazrsError, RuntimeError, ValueError, OSError, EOFError, IndexError,
-                OverflowError, struct.error)
+_READ_ERRORS = (
+    LaspyException,
+    _LazrsError,
+    RuntimeError,
+    ValueError,
+    OSError,
+    EOFError,
+    IndexError,
+    OverflowError,
+    struct.error,
+)
 
 
 def _laz_backends() -> tuple[laspy.LazBackend, ...]:
@@ -126,8 +135,11 @@ class LasInfo:
 
 
 @contextlib.contextmanager
-def _open_reader(path: Path, selection: laspy.DecompressionSelection | None = None,
-                 backends: tuple[laspy.LazBackend, ...] | None = None) -> Iterator[laspy.LasReader]:
+def _open_reader(
+    path: Path,
+    selection: laspy.DecompressionSelection | None = None,
+    backends: tuple[laspy.LazBackend, ...] | None = None,
+) -> Iterator[laspy.LasReader]:
     """Open ``path`` with laspy, turning every way it can fail into one InputFormatError.
 
     ``selection`` limits which LAZ 1.4 layers are decompressed (other files ignore it). A skipped
@@ -145,9 +157,7 @@ def _open_reader(path: Path, selection: laspy.DecompressionSelection | None = No
     except _READ_ERRORS as exc:
         raise InputFormatError(f"{path} is not a readable LAS/LAZ file: {_reason(exc)}") from None
     except MemoryError:  # a corrupt (E)VLR length asks for gigabytes
-        raise InputFormatError(
-            f"{path} has a corrupt header: a VLR or EVLR claims an impossible size"
-        ) from None
+        raise InputFormatError(f"{path} has a corrupt header: a VLR or EVLR claims an impossible size") from None
     with reader:
         _check_header_values(path, reader.header)
         _check_uncompressed_size(path, reader.header)
@@ -197,9 +207,7 @@ def _check_header_values(path: Path, header: laspy.LasHeader) -> None:
     """Scales must be finite and non-zero, offsets finite, else every coordinate is garbage."""
     scales, offsets = np.asarray(header.scales), np.asarray(header.offsets)
     if not (np.all(np.isfinite(scales)) and np.all(scales != 0) and np.all(np.isfinite(offsets))):
-        raise InputFormatError(
-            f"{path} has a corrupt header: scales {scales.tolist()}, offsets {offsets.tolist()}"
-        )
+        raise InputFormatError(f"{path} has a corrupt header: scales {scales.tolist()}, offsets {offsets.tolist()}")
 
 
 def _reason(exc: BaseException) -> str:
@@ -316,8 +324,10 @@ GPS_TIME_POINT_FORMATS = (1, 3, 4, 5, 6, 7, 8, 9, 10)
 def require_gps_time(info: LasInfo) -> None:
     """InputFormatError unless the cloud has points and a gps_time for each (the correction needs both)."""
     if info.point_count == 0:
-        raise InputFormatError(f"{info.path} holds no points (its header counts 0); check that the export "
-                               f"finished, or choose the survey file that holds the scan")
+        raise InputFormatError(
+            f"{info.path} holds no points (its header counts 0); check that the export "
+            f"finished, or choose the survey file that holds the scan"
+        )
     if not info.has_gps_time:
         formats = ", ".join(map(str, GPS_TIME_POINT_FORMATS[:5]))
         raise InputFormatError(
@@ -338,11 +348,15 @@ def check_header_bounds(info: LasInfo) -> None:
         lo, hi = float(info.mins[i]), float(info.maxs[i])
         where = f"{info.path} has a corrupt header: its {axis} bounds"
         if not (np.isfinite(lo) and np.isfinite(hi)):
-            raise InputFormatError(f"{where} are {lo}…{hi} m, which is not finite; repair the header (e.g. "
-                                   f"recompute its bounds with lasinfo -repair_bb or PDAL) or export the cloud again")
+            raise InputFormatError(
+                f"{where} are {lo}…{hi} m, which is not finite; repair the header (e.g. "
+                f"recompute its bounds with lasinfo -repair_bb or PDAL) or export the cloud again"
+            )
         if lo > hi:
-            raise InputFormatError(f"{where} run from {lo:.3f} m down to {hi:.3f} m (minimum above maximum); "
-                                   f"repair the header (e.g. lasinfo -repair_bb) or export the cloud again")
+            raise InputFormatError(
+                f"{where} run from {lo:.3f} m down to {hi:.3f} m (minimum above maximum); "
+                f"repair the header (e.g. lasinfo -repair_bb) or export the cloud again"
+            )
         scale, offset = float(info.scales[i]), float(info.offsets[i])
         ends = sorted((offset + scale * _INT32_MIN, offset + scale * _INT32_MAX))
         margin = abs(scale)

@@ -32,12 +32,12 @@ __all__ = [
 _Layer = laspy.DecompressionSelection
 #: The LAZ 1.4 layer (point formats 6–10) holding each standard dimension. Extra bytes share one layer.
 _LAYER_OF_DIMENSION: dict[str, laspy.DecompressionSelection] = {
-    **dict.fromkeys(("X", "Y", "return_number", "number_of_returns", "scanner_channel"),
-                    _Layer.XY_RETURNS_CHANNEL),
+    **dict.fromkeys(("X", "Y", "return_number", "number_of_returns", "scanner_channel"), _Layer.XY_RETURNS_CHANNEL),
     "Z": _Layer.Z,
     "classification": _Layer.CLASSIFICATION,
-    **dict.fromkeys(("synthetic", "key_point", "withheld", "overlap", "scan_direction_flag",
-                     "edge_of_flight_line"), _Layer.FLAGS),
+    **dict.fromkeys(
+        ("synthetic", "key_point", "withheld", "overlap", "scan_direction_flag", "edge_of_flight_line"), _Layer.FLAGS
+    ),
     "intensity": _Layer.INTENSITY,
     "scan_angle": _Layer.SCAN_ANGLE,
     "user_data": _Layer.USER_DATA,
@@ -45,8 +45,10 @@ _LAYER_OF_DIMENSION: dict[str, laspy.DecompressionSelection] = {
     "gps_time": _Layer.GPS_TIME,
     **dict.fromkeys(("red", "green", "blue"), _Layer.RGB),
     "nir": _Layer.NIR,
-    **dict.fromkeys(("wavepacket_index", "wavepacket_offset", "wavepacket_size", "return_point_wave_location",
-                     "x_t", "y_t", "z_t"), _Layer.WAVEPACKET),
+    **dict.fromkeys(
+        ("wavepacket_index", "wavepacket_offset", "wavepacket_size", "return_point_wave_location", "x_t", "y_t", "z_t"),
+        _Layer.WAVEPACKET,
+    ),
 }
 
 
@@ -87,8 +89,7 @@ def _check_fields(path: Path, header: laspy.LasHeader, fields: tuple[str, ...]) 
     return fields
 
 
-def _decompression_selection(names: Iterable[str],
-                             extra_names: Collection[str] = ()) -> laspy.DecompressionSelection:
+def _decompression_selection(names: Iterable[str], extra_names: Collection[str] = ()) -> laspy.DecompressionSelection:
     """The LAZ 1.4 layers that hold the dimensions ``names`` (X, Y and the return numbers always).
 
     ``extra_names`` are the file's extra-bytes dimensions; a name of neither kind selects every layer.
@@ -109,8 +110,7 @@ def _decompression_selection(names: Iterable[str],
     return selection
 
 
-def _selection_for(header: laspy.LasHeader, fields: tuple[str, ...],
-                   gps_time: bool) -> laspy.DecompressionSelection:
+def _selection_for(header: laspy.LasHeader, fields: tuple[str, ...], gps_time: bool) -> laspy.DecompressionSelection:
     """What a :class:`PointBlock` with ``fields`` (and gps_time when asked) needs decompressed."""
     names = ("X", "Y", "Z", *(("gps_time",) if gps_time else ()), *fields)
     return _decompression_selection(names, tuple(header.point_format.extra_dimension_names))
@@ -171,8 +171,12 @@ def _scale_counts(counts, scales, shift_m, out):  # pragma: no cover - numba
 
 
 def _block(
-    points: laspy.ScaleAwarePointRecord, header: laspy.LasHeader, origin_m: NDArray[np.float64],
-    fields: tuple[str, ...], start: int, gps_time: bool,
+    points: laspy.ScaleAwarePointRecord,
+    header: laspy.LasHeader,
+    origin_m: NDArray[np.float64],
+    fields: tuple[str, ...],
+    start: int,
+    gps_time: bool,
 ) -> PointBlock:
     """The block of a record, with only x, y, z, ``fields`` and (when ``gps_time``) the times: exactly
     what :func:`_selection_for` decompressed, so a skipped layer's stale values never leave this module."""
@@ -237,23 +241,31 @@ def iter_point_chunks(
     return _iter_blocks(path, chunk_points, origin, fields, gps_time, selection)
 
 
-def _plan_read(path: Path, origin_m, fields: tuple[str, ...],
-               gps_time: bool) -> tuple[tuple[str, ...], NDArray[np.float64], laspy.DecompressionSelection]:
+def _plan_read(
+    path: Path, origin_m, fields: tuple[str, ...], gps_time: bool
+) -> tuple[tuple[str, ...], NDArray[np.float64], laspy.DecompressionSelection]:
     """(fields, origin, selection) of a read, from the header; a bad file or field fails here."""
     with _open_reader(path) as reader:
         fields = _check_fields(path, reader.header, fields)
         return fields, _resolve_origin(reader.header, origin_m), _selection_for(reader.header, fields, gps_time)
 
 
-def _iter_blocks(path: Path, chunk_points: int, origin_m, fields: tuple[str, ...], gps_time: bool,
-                 selection: laspy.DecompressionSelection) -> Iterator[PointBlock]:
+def _iter_blocks(
+    path: Path,
+    chunk_points: int,
+    origin_m,
+    fields: tuple[str, ...],
+    gps_time: bool,
+    selection: laspy.DecompressionSelection,
+) -> Iterator[PointBlock]:
     with _open_reader(path, selection) as reader:
         for start, points in _iter_records(reader, path, chunk_points):
             yield _block(points, reader.header, origin_m, fields, start, gps_time)
 
 
-def read_points(path: str | os.PathLike, origin_m=None, fields: tuple[str, ...] = (), *,
-                gps_time: bool = True) -> PointBlock:
+def read_points(
+    path: str | os.PathLike, origin_m=None, fields: tuple[str, ...] = (), *, gps_time: bool = True
+) -> PointBlock:
     """Read a whole LAS/LAZ file into one :class:`PointBlock` (see :func:`iter_point_chunks`).
 
     Parameters

@@ -124,15 +124,19 @@ def _default_offsets(xyz_world_m: Points3, scales) -> NDArray[np.float64]:
 
 
 def _new_header(
-    version: str, point_format_id: int, scales, offsets, gps_time_type: str, crs_wkt: str | None,
-    system_identifier: str, generating_software: str,
+    version: str,
+    point_format_id: int,
+    scales,
+    offsets,
+    gps_time_type: str,
+    crs_wkt: str | None,
+    system_identifier: str,
+    generating_software: str,
 ) -> laspy.LasHeader:
     try:
         header = laspy.LasHeader(version=version, point_format=int(point_format_id))
     except LaspyException as exc:
-        raise ValueError(
-            f"cannot combine LAS version {version} with point format {point_format_id}: {exc}"
-        ) from None
+        raise ValueError(f"cannot combine LAS version {version} with point format {point_format_id}: {exc}") from None
     if gps_time_type not in _GPS_TIME_TYPE_BY_NAME:
         raise ValueError(f"gps_time_type must be one of {GPS_TIME_TYPES}, got {gps_time_type!r}")
     header.global_encoding.gps_time_type = _GPS_TIME_TYPE_BY_NAME[gps_time_type]
@@ -165,8 +169,9 @@ def _check_write_arrays(
     for name, values in fields.items():
         if name in ("X", "Y", "Z", "x", "y", "z", "gps_time") or name not in names:
             settable = [d for d in names if d not in ("X", "Y", "Z", "gps_time")]
-            raise ValueError(f"cannot set field {name!r} for point format {header.point_format.id}; "
-                             f"settable: {', '.join(settable)}")
+            raise ValueError(
+                f"cannot set field {name!r} for point format {header.point_format.id}; settable: {', '.join(settable)}"
+            )
         values = np.asarray(values)
         if values.shape[0] != n:
             raise ValueError(f"field {name!r} has {values.shape[0]} values for {n} points")
@@ -217,8 +222,9 @@ def _open_writer(tmp: Path, header: laspy.LasHeader, compress: bool, path: Path)
     stream = _WatchedStream(_open_output_file(tmp))
     try:
         # The temporary name ends in .partial, so compression is chosen from the final name, explicitly.
-        writer = laspy.open(stream, mode="w", header=header, do_compress=compress, laz_backend=_laz_backends(),
-                            closefd=True)
+        writer = laspy.open(
+            stream, mode="w", header=header, do_compress=compress, laz_backend=_laz_backends(), closefd=True
+        )
     except BaseException as exc:
         _close_quietly(stream)
         if isinstance(exc, (LaspyException, _LazrsError, OSError)):
@@ -299,8 +305,9 @@ def write_points(
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"xyz_world_m must have shape (n, 3), got {xyz.shape}")
     offsets = _default_offsets(xyz, scales) if offsets is None else offsets
-    header = _new_header(version, point_format_id, scales, offsets, gps_time_type, crs_wkt,
-                         system_identifier, generating_software)
+    header = _new_header(
+        version, point_format_id, scales, offsets, gps_time_type, crs_wkt, system_identifier, generating_software
+    )
     for name, values in (extra_fields or {}).items():
         if name in header.point_format.dimension_names:
             raise ValueError(f"extra field {name!r} clashes with a dimension of point format {point_format_id}")
@@ -372,9 +379,7 @@ def rewrite_xyz(
         fields = _check_fields(src, header, fields)
         origin = _resolve_origin(header, origin_m)
         if header.global_encoding.waveform_data_packets_internal:
-            raise OutputError(
-                f"cannot rewrite {src}: waveform data stored inside the file is not supported"
-            )
+            raise OutputError(f"cannot rewrite {src}: waveform data stored inside the file is not supported")
         # Source extra-bytes VLR before the writer resets its statistics fields (restored at the end).
         extra_bytes_vlrs = copy.deepcopy(header.vlrs.get("ExtraBytesVlr"))
         scales = np.asarray(header.scales, dtype=np.float64)
@@ -385,9 +390,7 @@ def rewrite_xyz(
                 block = _block(points, header, origin, fields, start, gps_time=True)
                 xyz_new = np.asarray(new_xyz(block), dtype=np.float64)
                 if xyz_new.shape != block.xyz_m.shape:
-                    raise ValueError(
-                        f"new_xyz returned shape {xyz_new.shape} for a block of shape {block.xyz_m.shape}"
-                    )
+                    raise ValueError(f"new_xyz returned shape {xyz_new.shape} for a block of shape {block.xyz_m.shape}")
                 # Straight into the record; the numpy path only to name what does not fit (it raises).
                 if not _store_counts(xyz_new, shift_m, scales, _xyz_fields(points)):
                     counts = _integers_from_shifted(xyz_new + shift_m, scales, header.offsets, dst, "new ")

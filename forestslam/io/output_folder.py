@@ -38,8 +38,9 @@ def check_output_target(path: str | Path, *, overwrite: bool, inputs: tuple[str 
         if Path(p).resolve().is_relative_to(path.resolve()):
             raise OutputError(f"output folder {path} holds the input {Path(p).name}; choose another output folder")
     if path.is_dir() and any(path.iterdir()) and not overwrite:
-        raise OutputError(f"output folder {path} is not empty; pass --overwrite (overwrite=True in Python) to "
-                          "replace it as a whole")
+        raise OutputError(
+            f"output folder {path} is not empty; pass --overwrite (overwrite=True in Python) to replace it as a whole"
+        )
     return path
 
 
@@ -67,8 +68,9 @@ def whole_or_absent(path: str | Path, *, overwrite: bool, inputs: tuple[str | Pa
             shutil.rmtree(staging)
         staging.mkdir()
     except OSError as exc:
-        raise OutputError(f"cannot write into {home}: {exc.strerror or exc}; choose an output folder you can "
-                          "write to") from None
+        raise OutputError(
+            f"cannot write into {home}: {exc.strerror or exc}; choose an output folder you can write to"
+        ) from None
     try:
         yield staging
         _put_in_place(staging, path)

@@ -63,8 +63,9 @@ class StemTable:
 
 
 # --- reading -------------------------------------------------------------------------------------------
-def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None,
-                         allow_empty: bool = False) -> StemTable:
+def read_reference_stems(
+    path: str | Path, *, origin_m: ArrayLike | None = None, allow_empty: bool = False
+) -> StemTable:
     """Read a stem table and check every row.
 
     Parameters
@@ -112,14 +113,19 @@ def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None,
     lines = np.asarray(line_no, dtype=np.int64)
 
     ids = _check_ids(path, text_columns["id"], lines)
-    numbers = {name: _numeric_column(path, text_columns[name], lines, name)
-               for name in ("x", "y", "dbh", *(c for c in OPTIONAL_COLUMNS if c in names))}
+    numbers = {
+        name: _numeric_column(path, text_columns[name], lines, name)
+        for name in ("x", "y", "dbh", *(c for c in OPTIONAL_COLUMNS if c in names))
+    }
     _check_dbh(path, numbers["dbh"], lines)
 
     first = np.array([numbers["x"][0], numbers["y"][0], numbers["z"][0] if "z" in numbers else 0.0])
     origin = local_origin(first, origin_m)
-    extra = {name: np.array(values, dtype=str) for name, values in text_columns.items()
-             if name not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS}
+    extra = {
+        name: np.array(values, dtype=str)
+        for name, values in text_columns.items()
+        if name not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS
+    }
     return StemTable(
         id=ids,
         xy_m=np.column_stack([numbers["x"], numbers["y"]]) - origin[:2],
@@ -133,12 +139,26 @@ def read_reference_stems(path: str | Path, *, origin_m: ArrayLike | None = None,
 
 def _empty_table(names: list[str], origin: NDArray[np.float64]) -> StemTable:
     extra = {name: np.empty(0, dtype=str) for name in names if name not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS}
-    return StemTable(np.empty(0, dtype=str), np.empty((0, 2)), np.empty(0) if "z" in names else None,
-                     np.empty(0), origin, extra, np.empty(0, np.int64))
+    return StemTable(
+        np.empty(0, dtype=str),
+        np.empty((0, 2)),
+        np.empty(0) if "z" in names else None,
+        np.empty(0),
+        origin,
+        extra,
+        np.empty(0, np.int64),
+    )
 
 
-def check_stems_in_extent(table: StemTable, path: str | Path, extent_min_xy_m: ArrayLike,
-                          extent_max_xy_m: ArrayLike, *, margin_m: float, what: str = "the survey") -> None:
+def check_stems_in_extent(
+    table: StemTable,
+    path: str | Path,
+    extent_min_xy_m: ArrayLike,
+    extent_max_xy_m: ArrayLike,
+    *,
+    margin_m: float,
+    what: str = "the survey",
+) -> None:
     """Raise when a stem lies farther than ``margin_m`` outside a rectangle, naming its row.
 
     A stem far outside the scanned area is a wrong coordinate (a typo, swapped x and y, another CRS),
@@ -193,8 +213,10 @@ def stem_sigmas(table: StemTable, path: str | Path, default_m: float) -> NDArray
             value = float("nan")
         if not (np.isfinite(value) and value > 0):
             line = f"line {int(table.line[i])}" if table.line is not None else f"row {i + 1}"
-            raise InputFormatError(f"{path}, {line}: sigma_xy {text!r} must be a positive number of metres "
-                                   "(the 1-sigma of the stem's surveyed position), or left empty for the default")
+            raise InputFormatError(
+                f"{path}, {line}: sigma_xy {text!r} must be a positive number of metres "
+                "(the 1-sigma of the stem's surveyed position), or left empty for the default"
+            )
         out[i] = value
     return out
 
@@ -262,20 +284,29 @@ def _check_dbh(path: Path, dbh_m: NDArray[np.float64], lines: NDArray[np.int64])
     unit_hint = ""
     median = float(np.median(dbh_m[dbh_m > 0])) if np.any(dbh_m > 0) else 0.0
     if dbh_m[i] > DBH_MAX_M and 3.0 <= median <= 300.0:
-        unit_hint = (f"; the values (median {median:g}) look like centimetres: the column 'dbh' must be in "
-                     f"metres, so divide by 100")
+        unit_hint = (
+            f"; the values (median {median:g}) look like centimetres: the column 'dbh' must be in "
+            f"metres, so divide by 100"
+        )
     elif dbh_m[i] > DBH_MAX_M and 300.0 < median <= 3000.0:
-        unit_hint = (f"; the values (median {median:g}) look like millimetres: the column 'dbh' must be in "
-                     f"metres, so divide by 1000")
+        unit_hint = (
+            f"; the values (median {median:g}) look like millimetres: the column 'dbh' must be in "
+            f"metres, so divide by 1000"
+        )
     raise InputFormatError(
         f"{path}, line {lines[i]}, column 'dbh' has {dbh_m[i]:g} m, outside (0, {DBH_MAX_M:g}] m{unit_hint}"
     )
 
 
 # --- writing -------------------------------------------------------------------------------------------
-def write_stem_table(path: str | Path, columns: Mapping[str, ArrayLike], *, origin_m: ArrayLike,
-                     first: tuple[str, ...] = ("id", "x", "y", "z", "dbh"),
-                     protect: tuple[str | Path, ...] = ()) -> Path:
+def write_stem_table(
+    path: str | Path,
+    columns: Mapping[str, ArrayLike],
+    *,
+    origin_m: ArrayLike,
+    first: tuple[str, ...] = ("id", "x", "y", "z", "dbh"),
+    protect: tuple[str | Path, ...] = (),
+) -> Path:
     """Write stems as CSV, atomically: the ``first`` columns present, in that order, then the others.
 
     Parameters
@@ -299,13 +330,20 @@ def write_stem_table(path: str | Path, columns: Mapping[str, ArrayLike], *, orig
         raise OutputError(f"cannot write stem table {path}: the columns lack 'id' (have {', '.join(arrays)})")
     lengths = {name: a.shape for name, a in arrays.items() if a.ndim != 1 or len(a) != len(arrays["id"])}
     if lengths:
-        raise OutputError(f"cannot write stem table {path}: columns {lengths} are not 1-D of the id column's "
-                          f"length {len(arrays['id'])}")
+        raise OutputError(
+            f"cannot write stem table {path}: columns {lengths} are not 1-D of the id column's "
+            f"length {len(arrays['id'])}"
+        )
     order = [c for c in first if c in arrays] + [c for c in arrays if c not in first]
     offset = {"x": origin[0], "y": origin[1], "z": origin[2]}
-    text = [_format_column(arrays[c] + offset[c], COORDINATE_DECIMALS, trim=False) if c in offset
-            else _format_column(arrays[c], DBH_DECIMALS, trim=False) if c == "dbh"
-            else _format_column(arrays[c], FLOAT_DECIMALS, trim=True) for c in order]
+    text = [
+        _format_column(arrays[c] + offset[c], COORDINATE_DECIMALS, trim=False)
+        if c in offset
+        else _format_column(arrays[c], DBH_DECIMALS, trim=False)
+        if c == "dbh"
+        else _format_column(arrays[c], FLOAT_DECIMALS, trim=True)
+        for c in order
+    ]
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(order)

@@ -198,6 +198,18 @@ class _ScanAccumulator:
         xyz = np.concatenate([s[0] for s in self.samples]) if self.samples else np.empty((0, 3))
         t = np.concatenate([s[1] for s in self.samples]) if self.samples else np.empty(0)
         span = (self.t_min, self.t_max) if np.isfinite(self.t_min) else None
-        return PointScan(path, exact, point_count, self.n_read, span, self.n_nonfinite, self.first_nonfinite,
-                         self.n_outside if self.span_s is not None else None, self.lo, self.hi, self.origin_m,
-                         xyz, t)
+        return PointScan(
+            path,
+            exact,
+            point_count,
+            self.n_read,
+            span,
+            self.n_nonfinite,
+            self.first_nonfinite,
+            self.n_outside if self.span_s is not None else None,
+            self.lo,
+            self.hi,
+            self.origin_m,
+            xyz,
+            t,
+        )

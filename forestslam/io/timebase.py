@@ -184,8 +184,9 @@ def check_time_overlap(
     header_note = ""
     if cloud_time_type is not None and value_type not in (UNKNOWN, cloud_time_type):
         # The header's encoding bit is wrong surprisingly often; the values decide the diagnosis.
-        header_note = (f" (its header declares {_TYPE_LABEL[cloud_time_type]}, but the values look like "
-                       f"{_TYPE_LABEL[value_type]})")
+        header_note = (
+            f" (its header declares {_TYPE_LABEL[cloud_time_type]}, but the values look like {_TYPE_LABEL[value_type]})"
+        )
         cloud_type = value_type
     traj_type = classify_time_values(r0, r1)
     fraction = _covered_fraction((c0, c1), (r0, r1))
@@ -198,16 +199,22 @@ def check_time_overlap(
         if fraction <= 0.0:
             where = f"{cloud_part} do not overlap {traj_part}"
         else:
-            where = (f"only {fraction:.1%} of {cloud_part} lie within {traj_part}, "
-                     f"below the required {min_overlap_fraction:.1%}")
+            where = (
+                f"only {fraction:.1%} of {cloud_part} lie within {traj_part}, "
+                f"below the required {min_overlap_fraction:.1%}"
+            )
         if not cause and fraction <= 0.0:
             gap_s = c0 - r1 if c0 > r1 else r0 - c1
-            cause = (f"the spans are {gap_s:.3f} s apart and no usual cause (week seconds vs standard time, "
-                     f"1e9 s, leap seconds, time zone) explains it: check that both come from the same "
-                     f"survey, or if they differ by a known constant, {_OFFSET_HINT}")
+            cause = (
+                f"the spans are {gap_s:.3f} s apart and no usual cause (week seconds vs standard time, "
+                f"1e9 s, leap seconds, time zone) explains it: check that both come from the same "
+                f"survey, or if they differ by a known constant, {_OFFSET_HINT}"
+            )
         elif not cause:
-            cause = ("check that the trajectory covers the whole survey, or if the two differ by a known "
-                     f"constant, {_OFFSET_HINT}")
+            cause = (
+                "check that the trajectory covers the whole survey, or if the two differ by a known "
+                f"constant, {_OFFSET_HINT}"
+            )
         raise TimeBaseError(f"{where}; {cause}.")
 
     return TimeOverlap(
@@ -233,8 +240,9 @@ def partial_overlap_cause(overlap: TimeOverlap) -> str:
     """
     if overlap.complete:
         return ""
-    return _likely_cause(overlap.cloud_span_s, overlap.cloud_time_type, overlap.trajectory_span_s,
-                         overlap.trajectory_time_type)
+    return _likely_cause(
+        overlap.cloud_span_s, overlap.cloud_time_type, overlap.trajectory_span_s, overlap.trajectory_time_type
+    )
 
 
 # --- helpers -----------------------------------------------------------------------------------------
@@ -272,8 +280,9 @@ def _set_offset(offset_s: float, applied_s: float) -> str:
     return f"{_OFFSET_HINT} = {applied_s + offset_s:+.0f} s{now}"
 
 
-def _likely_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, float],
-                  traj_type: str, applied_s: float = 0.0) -> str:
+def _likely_cause(
+    cloud: tuple[float, float], cloud_type: str, traj: tuple[float, float], traj_type: str, applied_s: float = 0.0
+) -> str:
     """One clause naming the likely cause of disjoint spans and the offset that fixes it, or ""."""
     types = {cloud_type, traj_type}
     if WEEK_SECONDS in types and types & {ADJUSTED_STANDARD, STANDARD}:
@@ -283,13 +292,16 @@ def _likely_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float
         if _covered_fraction(cloud, (traj[0] + offset_s, traj[1] + offset_s)) <= 0.0:
             return ""
         standard_side, adjusted_side = ("cloud", "trajectory") if cloud_type == STANDARD else ("trajectory", "cloud")
-        return (f"the {standard_side} is in standard GPS time and the {adjusted_side} in adjusted standard GPS "
-                f"time (standard − 1e9 s): they differ by exactly 1e9 s, so {_set_offset(offset_s, applied_s)}")
+        return (
+            f"the {standard_side} is in standard GPS time and the {adjusted_side} in adjusted standard GPS "
+            f"time (standard − 1e9 s): they differ by exactly 1e9 s, so {_set_offset(offset_s, applied_s)}"
+        )
     return _constant_offset_cause(cloud, traj, applied_s)
 
 
-def _week_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, float], traj_type: str,
-                applied_s: float) -> str:
+def _week_cause(
+    cloud: tuple[float, float], cloud_type: str, traj: tuple[float, float], traj_type: str, applied_s: float
+) -> str:
     """One side in week seconds, the other in (adjusted) standard time: the week's start is the offset."""
     week_side, abs_side = ("cloud", "trajectory") if cloud_type == WEEK_SECONDS else ("trajectory", "cloud")
     absolute_type, absolute = (traj_type, traj) if cloud_type == WEEK_SECONDS else (cloud_type, cloud)
@@ -297,15 +309,21 @@ def _week_cause(cloud: tuple[float, float], cloud_type: str, traj: tuple[float, 
     week = int(math.floor((absolute[0] + base_s) / SECONDS_PER_WEEK))
     week_start_s = float(week * SECONDS_PER_WEEK - base_s)  # in the absolute side's time base
     offset_s = -week_start_s if cloud_type == WEEK_SECONDS else week_start_s
-    clause = (f"the {week_side} is in GPS week seconds and the {abs_side} in {_TYPE_LABEL[absolute_type]}; "
-              f"they differ by the start of the GPS week, which no constant offset fixes without knowing the "
-              f"survey's GPS week: convert one into the other's time base (week_seconds_to_adjusted_standard "
-              f"with the GPS week), or")
+    clause = (
+        f"the {week_side} is in GPS week seconds and the {abs_side} in {_TYPE_LABEL[absolute_type]}; "
+        f"they differ by the start of the GPS week, which no constant offset fixes without knowing the "
+        f"survey's GPS week: convert one into the other's time base (week_seconds_to_adjusted_standard "
+        f"with the GPS week), or"
+    )
     if _covered_fraction(cloud, (traj[0] + offset_s, traj[1] + offset_s)) > 0.0:
-        return (f"{clause} {_set_offset(offset_s, applied_s)} if both were recorded in GPS week {week} (the "
-                f"{abs_side}'s week, with which they would overlap)")
-    return (f"{clause} {_OFFSET_HINT}; the {abs_side} lies in GPS week {week}, but even within that week the "
-            f"spans do not overlap, so check that both come from the same survey")
+        return (
+            f"{clause} {_set_offset(offset_s, applied_s)} if both were recorded in GPS week {week} (the "
+            f"{abs_side}'s week, with which they would overlap)"
+        )
+    return (
+        f"{clause} {_OFFSET_HINT}; the {abs_side} lies in GPS week {week}, but even within that week the "
+        f"spans do not overlap, so check that both come from the same survey"
+    )
 
 
 def _constant_offset_cause(cloud: tuple[float, float], traj: tuple[float, float], applied_s: float = 0.0) -> str:
@@ -319,13 +337,20 @@ def _constant_offset_cause(cloud: tuple[float, float], traj: tuple[float, float]
     for half_hours in (k for k in range(-28, 29) if k):
         zone = f"a time-zone shift of {half_hours / 2:+g} h"
         candidates.append((1 if half_hours % 2 == 0 else 2, half_hours * 1800.0, zone))
-        candidates += [(3, half_hours * 1800.0 + sign * leap, f"{zone} plus the 18 leap seconds (local time "
-                        f"kept in UTC)") for sign in (1, -1)]
-    fitting = [(rank, abs(offset_s), offset_s, why) for rank, offset_s, why in candidates
-               if _covered_fraction(cloud, (traj[0] + offset_s, traj[1] + offset_s)) >= 0.999]
+        candidates += [
+            (3, half_hours * 1800.0 + sign * leap, f"{zone} plus the 18 leap seconds (local time kept in UTC)")
+            for sign in (1, -1)
+        ]
+    fitting = [
+        (rank, abs(offset_s), offset_s, why)
+        for rank, offset_s, why in candidates
+        if _covered_fraction(cloud, (traj[0] + offset_s, traj[1] + offset_s)) >= 0.999
+    ]
     if not fitting:
         return ""
     rank, _, offset_s, why = min(fitting)
     utc_note = "; if one of the two is kept in UTC rather than GPS time, add ±18 s as well" if rank in (1, 2) else ""
-    return (f"shifting the trajectory by {offset_s:+.0f} s would cover the cloud, which looks like {why}: "
-            f"{_set_offset(offset_s, applied_s)}{utc_note}")
+    return (
+        f"shifting the trajectory by {offset_s:+.0f} s would cover the cloud, which looks like {why}: "
+        f"{_set_offset(offset_s, applied_s)}{utc_note}"
+    )

@@ -67,8 +67,7 @@ class _Table:
 
 
 # --- reading -------------------------------------------------------------------------------------------
-def read_trajectory(path: str | Path, *, origin_m: ArrayLike | None = None,
-                    time_offset_s: float = 0.0) -> Trajectory:
+def read_trajectory(path: str | Path, *, origin_m: ArrayLike | None = None, time_offset_s: float = 0.0) -> Trajectory:
     """Read a CSV or TUM trajectory and check it row by row.
 
     Parameters
@@ -201,8 +200,15 @@ def _wanted_csv_columns(path: Path, names: list[str], line: str) -> tuple[str, .
     return tuple(wanted)
 
 
-def _parse_table(path: Path, skip_lines: int, names: tuple[str, ...] | list[str], wanted: tuple[str, ...],
-                 *, comma: bool, layout: str) -> _Table:
+def _parse_table(
+    path: Path,
+    skip_lines: int,
+    names: tuple[str, ...] | list[str],
+    wanted: tuple[str, ...],
+    *,
+    comma: bool,
+    layout: str,
+) -> _Table:
     """The ``wanted`` columns of the data lines after the first ``skip_lines`` lines of the file."""
     values = _parse_fast(path, skip_lines, len(names), comma)
     if values is None:
@@ -216,8 +222,15 @@ def _parse_fast(path: Path, skip_lines: int, n_columns: int, comma: bool) -> NDA
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
         try:
-            values = np.loadtxt(path, dtype=np.float64, delimiter="," if comma else None, comments="#",
-                                skiprows=skip_lines, ndmin=2, encoding="utf-8-sig")
+            values = np.loadtxt(
+                path,
+                dtype=np.float64,
+                delimiter="," if comma else None,
+                comments="#",
+                skiprows=skip_lines,
+                ndmin=2,
+                encoding="utf-8-sig",
+            )
         except (ValueError, OSError):  # a non-number, an empty field, a row of another length, bad bytes
             return None
     if values.size == 0:
@@ -236,8 +249,15 @@ def _content(line: str) -> str:
     return line.split("#", 1)[0].strip()
 
 
-def _parse_slow(path: Path, skip_lines: int, names: tuple[str, ...] | list[str], wanted: tuple[str, ...],
-                *, comma: bool, layout: str) -> _Table:
+def _parse_slow(
+    path: Path,
+    skip_lines: int,
+    names: tuple[str, ...] | list[str],
+    wanted: tuple[str, ...],
+    *,
+    comma: bool,
+    layout: str,
+) -> _Table:
     """Line-by-line parse that names the first line and column that cannot be read."""
     rows: list[list[str]] = []
     line_no: list[int] = []
@@ -252,8 +272,7 @@ def _parse_slow(path: Path, skip_lines: int, names: tuple[str, ...] | list[str],
             fields.pop()  # a trailing comma
         if len(fields) != n_names:
             raise InputFormatError(
-                f"{path}, line {k + 1}: {len(fields)} values where {layout} has {n_names} columns "
-                f"({','.join(names)})"
+                f"{path}, line {k + 1}: {len(fields)} values where {layout} has {n_names} columns ({','.join(names)})"
             )
         rows.append(fields)
         line_no.append(k + 1)
@@ -299,8 +318,9 @@ def _check_rows(path: Path, table: _Table, time_name: str) -> None:
     if bad.size:
         i = bad[0]
         n_repeats, n_back = int(np.count_nonzero(dt == 0)), int(np.count_nonzero(dt < 0))
-        tally = " and ".join(_plural(n, what) for n, what in ((n_repeats, "repeated time"),
-                                                               (n_back, "step back in time")) if n)
+        tally = " and ".join(
+            _plural(n, what) for n, what in ((n_repeats, "repeated time"), (n_back, "step back in time")) if n
+        )
         if t[i + 1] == t[i]:
             problem, fix = f"repeats line {table.line(i)} ({t[i]:.6f} s)", "remove the duplicate rows"
         else:
@@ -336,8 +356,7 @@ def local_origin(world_first_m: NDArray[np.float64], origin_m: ArrayLike | None)
     return origin
 
 
-def _trajectory_from_csv(path: Path, table: _Table, origin_m: ArrayLike | None,
-                         time_offset_s: float) -> Trajectory:
+def _trajectory_from_csv(path: Path, table: _Table, origin_m: ArrayLike | None, time_offset_s: float) -> Trajectory:
     _check_rows(path, table, "time")
     for name, limit in _ANGLE_LIMITS_DEG.items():
         _check_range(path, table, name, -limit, limit, "deg")
@@ -354,12 +373,12 @@ def _trajectory_from_csv(path: Path, table: _Table, origin_m: ArrayLike | None,
     if "sroll" in c:
         sigmas["sigma_rpy_deg"] = np.column_stack([c[n] for n in SIGMA_RPY_COLUMNS])
     rpy = np.column_stack([c["roll"], c["pitch"], c["yaw"]])
-    return Trajectory(c["time"] + time_offset_s, world - origin, rotation_from_rpy_deg(rpy).as_quat(),
-                      origin_m=origin, **sigmas)
+    return Trajectory(
+        c["time"] + time_offset_s, world - origin, rotation_from_rpy_deg(rpy).as_quat(), origin_m=origin, **sigmas
+    )
 
 
-def _trajectory_from_tum(path: Path, table: _Table, origin_m: ArrayLike | None,
-                         time_offset_s: float) -> Trajectory:
+def _trajectory_from_tum(path: Path, table: _Table, origin_m: ArrayLike | None, time_offset_s: float) -> Trajectory:
     _check_rows(path, table, "timestamp")
     c = table.columns
     quat = np.column_stack([c["qx"], c["qy"], c["qz"], c["qw"]])
@@ -384,9 +403,15 @@ def _trajectory_from_tum(path: Path, table: _Table, origin_m: ArrayLike | None,
 
 
 # --- writing -------------------------------------------------------------------------------------------
-def write_trajectory(path: str | Path, trajectory: Trajectory, *, fmt: str = "csv", include_sigmas: bool = True,
-                     decimals: TrajectoryDecimals = TrajectoryDecimals(),
-                     protect: tuple[str | Path, ...] = ()) -> Path:
+def write_trajectory(
+    path: str | Path,
+    trajectory: Trajectory,
+    *,
+    fmt: str = "csv",
+    include_sigmas: bool = True,
+    decimals: TrajectoryDecimals = TrajectoryDecimals(),
+    protect: tuple[str | Path, ...] = (),
+) -> Path:
     """Write a trajectory in world coordinates (origin added back), atomically.
 
     Parameters
@@ -418,8 +443,10 @@ def write_trajectory(path: str | Path, trajectory: Trajectory, *, fmt: str = "cs
             warnings.simplefilter("ignore", UserWarning)  # gimbal lock: the rotation is still exact
             rpy = rpy_deg_from_rotation(trajectory.rotations)
         blocks = [(trajectory.time_s[:, None], d.time_s), (world, d.xyz_m), (rpy, d.rpy_deg)]
-        for names, sigma in ((SIGMA_XYZ_COLUMNS, trajectory.sigma_xyz_m),
-                             (SIGMA_RPY_COLUMNS, trajectory.sigma_rpy_deg)):
+        for names, sigma in (
+            (SIGMA_XYZ_COLUMNS, trajectory.sigma_xyz_m),
+            (SIGMA_RPY_COLUMNS, trajectory.sigma_rpy_deg),
+        ):
             if include_sigmas and sigma is not None:
                 header += "," + ",".join(names)
                 blocks.append((sigma, d.sigma))
@@ -431,7 +458,7 @@ def write_trajectory(path: str | Path, trajectory: Trajectory, *, fmt: str = "cs
         with open(tmp, "w", encoding="utf-8", newline="\n") as f:
             f.write(header + "\n")
             for start in range(0, len(values), _CHUNK_ROWS):
-                rows = values[start:start + _CHUNK_ROWS].tolist()
+                rows = values[start : start + _CHUNK_ROWS].tolist()
                 f.write("".join([row_format % tuple(r) for r in rows]))
     return path
 

@@ -12,5 +12,13 @@ imported only when figures are drawn.
 from .api import AccuracyReport, accuracy_report, check_report_inputs, read_reference
 from .metrics import ReportParams, match_stems, stem_accuracy, trajectory_accuracy
 
-__all__ = ["AccuracyReport", "ReportParams", "accuracy_report", "check_report_inputs", "match_stems",
-           "read_reference", "stem_accuracy", "trajectory_accuracy"]
+__all__ = [
+    "AccuracyReport",
+    "ReportParams",
+    "accuracy_report",
+    "check_report_inputs",
+    "match_stems",
+    "read_reference",
+    "stem_accuracy",
+    "trajectory_accuracy",
+]

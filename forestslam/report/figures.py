@@ -19,8 +19,8 @@ from ..frontend.passes import ExampleStem
 
 F64 = NDArray[np.float64]
 
-BEFORE_COLOUR = "#d95f02"   # orange: the input (uncorrected)
-AFTER_COLOUR = "#1b6ac9"    # blue: corrected
+BEFORE_COLOUR = "#d95f02"  # orange: the input (uncorrected)
+AFTER_COLOUR = "#1b6ac9"  # blue: corrected
 TRUTH_COLOUR = "black"
 DPI = 110
 RENDER_TIMEOUT_S = 180.0
@@ -46,10 +46,19 @@ def _png(fig) -> bytes:
 
 
 # --- stem map ------------------------------------------------------------------------------------------
-def stem_map_png(*, reference_xy_m: F64 | None, reference_dbh_m: F64 | None, detected_before_xy_m: F64 | None,
-                 reference_of_before: NDArray[np.int64] | None, detected_after_xy_m: F64,
-                 reference_of_after: NDArray[np.int64] | None, trajectory_xy_m: F64 | None,
-                 arrow_scale: float, detection_limit_m: float, origin_xy_m: F64) -> bytes:
+def stem_map_png(
+    *,
+    reference_xy_m: F64 | None,
+    reference_dbh_m: F64 | None,
+    detected_before_xy_m: F64 | None,
+    reference_of_before: NDArray[np.int64] | None,
+    detected_after_xy_m: F64,
+    reference_of_after: NDArray[np.int64] | None,
+    trajectory_xy_m: F64 | None,
+    arrow_scale: float,
+    detection_limit_m: float,
+    origin_xy_m: F64,
+) -> bytes:
     """Stem map: reference stems, and each matched stem's position error before → after, exaggerated.
 
     Around every reference stem the detected positions are drawn at ``reference + arrow_scale ×
@@ -77,11 +86,25 @@ def stem_map_png(*, reference_xy_m: F64 | None, reference_dbh_m: F64 | None, det
         assert reference_dbh_m is not None and reference_of_after is not None
         size = 12 + 400 * np.clip(reference_dbh_m, 0.0, 0.8)
         big = reference_dbh_m >= detection_limit_m
-        ax.scatter(*reference_xy_m[big].T, s=size[big], facecolors="none", edgecolors=TRUTH_COLOUR, lw=1.1,
-                   zorder=2, label="reference stem (marker size ∝ DBH)")
+        ax.scatter(
+            *reference_xy_m[big].T,
+            s=size[big],
+            facecolors="none",
+            edgecolors=TRUTH_COLOUR,
+            lw=1.1,
+            zorder=2,
+            label="reference stem (marker size ∝ DBH)",
+        )
         if np.any(~big):
-            ax.scatter(*reference_xy_m[~big].T, s=size[~big], facecolors="none", edgecolors="0.6", lw=0.8, zorder=2,
-                       label=f"reference stem below {100 * detection_limit_m:g} cm DBH")
+            ax.scatter(
+                *reference_xy_m[~big].T,
+                s=size[~big],
+                facecolors="none",
+                edgecolors="0.6",
+                lw=0.8,
+                zorder=2,
+                label=f"reference stem below {100 * detection_limit_m:g} cm DBH",
+            )
         shown_b = np.full((len(reference_xy_m), 2), np.nan)
         shown_a = np.full((len(reference_xy_m), 2), np.nan)
         if detected_before_xy_m is not None and reference_of_before is not None:
@@ -93,9 +116,13 @@ def stem_map_png(*, reference_xy_m: F64 | None, reference_dbh_m: F64 | None, det
         shown_a[r] = reference_xy_m[r] + k * (detected_after_xy_m[m] - reference_xy_m[r])
         both = np.all(np.isfinite(shown_b), axis=1) & np.all(np.isfinite(shown_a), axis=1)
         for i in np.flatnonzero(both):
-            ax.annotate("", xy=shown_a[i], xytext=shown_b[i], zorder=3,
-                        arrowprops=dict(arrowstyle="-|>", color="0.25", lw=0.9, shrinkA=2, shrinkB=2,
-                                        mutation_scale=9))
+            ax.annotate(
+                "",
+                xy=shown_a[i],
+                xytext=shown_b[i],
+                zorder=3,
+                arrowprops=dict(arrowstyle="-|>", color="0.25", lw=0.9, shrinkA=2, shrinkB=2, mutation_scale=9),
+            )
         # A stem matched only before or only after: a thin line from its reference shows whose it is.
         for shown in (shown_b, shown_a):
             alone = np.all(np.isfinite(shown), axis=1) & ~both
@@ -106,15 +133,37 @@ def stem_map_png(*, reference_xy_m: F64 | None, reference_dbh_m: F64 | None, det
         ax.scatter(*shown_a.T, s=16, color=AFTER_COLOUR, zorder=5, label=f"after correction (error ×{k:g})")
         missed = ~np.all(np.isfinite(shown_a), axis=1) & big
         if np.any(missed):
-            ax.scatter(*reference_xy_m[missed].T, s=90, marker="s", facecolors="none", edgecolors="#c0392b",
-                       lw=1.2, zorder=3, label="reference stem not found after correction")
+            ax.scatter(
+                *reference_xy_m[missed].T,
+                s=90,
+                marker="s",
+                facecolors="none",
+                edgecolors="#c0392b",
+                lw=1.2,
+                zorder=3,
+                label="reference stem not found after correction",
+            )
         if detected_before_xy_m is not None and reference_of_before is not None and np.any(reference_of_before < 0):
-            ax.scatter(*detected_before_xy_m[reference_of_before < 0].T, s=30, marker="x", color=BEFORE_COLOUR,
-                       lw=1.2, zorder=4, label="detected before, no reference stem in the gate (commission)")
+            ax.scatter(
+                *detected_before_xy_m[reference_of_before < 0].T,
+                s=30,
+                marker="x",
+                color=BEFORE_COLOUR,
+                lw=1.2,
+                zorder=4,
+                label="detected before, no reference stem in the gate (commission)",
+            )
         extra = reference_of_after < 0
         if np.any(extra):
-            ax.scatter(*detected_after_xy_m[extra].T, s=40, marker="x", color="#c0392b", lw=1.4, zorder=5,
-                       label="detected after, no reference stem in the gate (commission)")
+            ax.scatter(
+                *detected_after_xy_m[extra].T,
+                s=40,
+                marker="x",
+                color="#c0392b",
+                lw=1.4,
+                zorder=5,
+                label="detected after, no reference stem in the gate (commission)",
+            )
         # Zoom on the stems; the trajectory beyond is only orientation.
         drawn = [reference_xy_m, shown_b[np.isfinite(shown_b[:, 0])], shown_a[np.isfinite(shown_a[:, 0])]]
         shown = np.concatenate(drawn)
@@ -130,10 +179,16 @@ def stem_map_png(*, reference_xy_m: F64 | None, reference_dbh_m: F64 | None, det
             ok = np.isfinite(d)
             start = detected_after_xy_m[ok] + k * (detected_before_xy_m[j[ok]] - detected_after_xy_m[ok])
             for a, b in zip(start, detected_after_xy_m[ok]):
-                ax.annotate("", xy=b, xytext=a, zorder=3,
-                            arrowprops=dict(arrowstyle="-|>", color="0.25", lw=0.9, mutation_scale=9))
-            ax.scatter(*start.T, s=16, color=BEFORE_COLOUR, zorder=4,
-                       label=f"nearest stem before correction (offset ×{k:g})")
+                ax.annotate(
+                    "",
+                    xy=b,
+                    xytext=a,
+                    zorder=3,
+                    arrowprops=dict(arrowstyle="-|>", color="0.25", lw=0.9, mutation_scale=9),
+                )
+            ax.scatter(
+                *start.T, s=16, color=BEFORE_COLOUR, zorder=4, label=f"nearest stem before correction (offset ×{k:g})"
+            )
         if len(detected_after_xy_m):
             lo, hi = detected_after_xy_m.min(axis=0) - 3.0, detected_after_xy_m.max(axis=0) + 3.0
             ax.set_xlim(lo[0], hi[0])
@@ -147,8 +202,10 @@ def stem_map_png(*, reference_xy_m: F64 | None, reference_dbh_m: F64 | None, det
     ax.set_ylabel(f"northing − {origin_xy_m[1]:.0f} m")
     what = "position error" if reference_xy_m is not None and len(reference_xy_m) else "shift"
     when = "before → after" if detected_before_xy_m is not None else "after"
-    ax.set_title(f"Stem map: each stem's {what} {when} the correction, drawn ×{k:g}\n"
-                 f"(1 m on the map = {100 / k:.3g} cm of {what})")
+    ax.set_title(
+        f"Stem map: each stem's {what} {when} the correction, drawn ×{k:g}\n"
+        f"(1 m on the map = {100 / k:.3g} cm of {what})"
+    )
     ax.grid(True, color="0.92", zorder=0)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.07), ncols=2, fontsize=8.5, frameon=False)
     return _png(fig)
@@ -174,16 +231,29 @@ def error_histograms_png(histograms: dict, stats: dict, gate_m: float) -> bytes:
         if st is None or histograms[f"position_error_{name}"] is None:
             continue
         rmse, dbh_rmse, dbh_bias = (st["position_m"]["rmse"], st["dbh"]["rmse_m"], st["dbh"]["bias_m"])
+
         def cm(v, fmt):
             return format(100 * v, fmt) if v is not None else "n/a"
 
         # hist() of the bin starts weighted by the counts: the stored counts, drawn as step outlines.
-        ax_p.hist(pos_edges[:-1], bins=pos_edges, weights=histograms[f"position_error_{name}"], histtype="step",
-                  lw=2, color=colour,
-                  label=f"{name}: {st['matched_detected']} stems, RMSE {cm(rmse, '.1f')} cm")
-        ax_d.hist(dbh_edges[:-1], bins=dbh_edges, weights=histograms[f"dbh_error_{name}"], histtype="step",
-                  lw=2, color=colour,
-                  label=f"{name}: RMSE {cm(dbh_rmse, '.1f')} cm, bias {cm(dbh_bias, '+.1f')} cm")
+        ax_p.hist(
+            pos_edges[:-1],
+            bins=pos_edges,
+            weights=histograms[f"position_error_{name}"],
+            histtype="step",
+            lw=2,
+            color=colour,
+            label=f"{name}: {st['matched_detected']} stems, RMSE {cm(rmse, '.1f')} cm",
+        )
+        ax_d.hist(
+            dbh_edges[:-1],
+            bins=dbh_edges,
+            weights=histograms[f"dbh_error_{name}"],
+            histtype="step",
+            lw=2,
+            color=colour,
+            label=f"{name}: RMSE {cm(dbh_rmse, '.1f')} cm, bias {cm(dbh_bias, '+.1f')} cm",
+        )
     ax_p.set_xlabel("horizontal position error of matched stems (cm)")
     ax_p.set_title(f"Stem position error (pairs within the {100 * gate_m:g} cm gate)")
     ax_d.set_xlabel("DBH error, detected − reference (cm)")
@@ -225,9 +295,11 @@ def correction_png(series: dict, in_stand: NDArray[np.bool_] | None = None) -> b
     t = s["time_s"]
     fig = _figure(10.0, 7.0)
     axes = fig.subplots(3, 1, sharex=True)
-    rows = [("horizontal_m", "horizontal (m)", "√(σx²+σy²)", False),
-            ("vertical_m", "vertical (m)", "σz", True),
-            ("heading_deg", "heading (deg)", "σyaw", True)]
+    rows = [
+        ("horizontal_m", "horizontal (m)", "√(σx²+σy²)", False),
+        ("vertical_m", "vertical (m)", "σz", True),
+        ("heading_deg", "heading (deg)", "σyaw", True),
+    ]
     for ax, (key, ylabel, sigma_name, signed) in zip(axes, rows):
         _shade(ax, t, in_stand, "platform inside the stand")
         sigma = s.get(f"gnss_sigma_{key}")
@@ -243,8 +315,10 @@ def correction_png(series: dict, in_stand: NDArray[np.bool_] | None = None) -> b
         ax.grid(True, color="0.92")
         ax.legend(fontsize=8, loc="upper left", ncols=3)
     axes[0].set_ylim(bottom=0)
-    axes[0].set_title("Trajectory correction over time, with the trajectory's own 1-σ"
-                      + ("" if "gnss_sigma_horizontal_m" in s else " (the input has no 1-σ columns)"))
+    axes[0].set_title(
+        "Trajectory correction over time, with the trajectory's own 1-σ"
+        + ("" if "gnss_sigma_horizontal_m" in s else " (the input has no 1-σ columns)")
+    )
     axes[-1].set_xlabel("time since the start of the trajectory (s)")
     for ax in axes:
         top = ax.get_ylim()
@@ -266,13 +340,17 @@ def trajectory_error_png(error: dict) -> bytes:
     stand = np.asarray(series["in_stand"], dtype=bool)
     fig = _figure(10.0, 7.0)
     axes = fig.subplots(3, 1, sharex=True)
-    rows = [("horizontal_m", "horizontal (m)", "m"), ("vertical_m", "vertical (m)", "m"),
-            ("heading_deg", "heading (deg)", "deg")]
+    rows = [
+        ("horizontal_m", "horizontal (m)", "m"),
+        ("vertical_m", "vertical (m)", "m"),
+        ("heading_deg", "heading (deg)", "deg"),
+    ]
     for ax, (key, ylabel, unit) in zip(axes, rows):
         _shade(ax, t, stand, "platform inside the stand")
         for name, colour in (("before", BEFORE_COLOUR), ("after", AFTER_COLOUR)):
             v = np.asarray(series[f"{name}_{key}"], dtype=np.float64)
             rmse_all, rmse_in = error["all"][name][key]["rmse"], error["in_stand"][name][key]["rmse"]
+
             def fmt(x):
                 return "n/a" if x is None else f"{x:.3f} {unit}"
 
@@ -309,26 +387,42 @@ def slice_examples_png(examples: tuple[ExampleStem, ...] | list[ExampleStem]) ->
     for row, ex in zip(axes, examples):
         pts = np.concatenate([ex.before_xyz_m[:, :2], ex.after_xyz_m[:, :2]])
         half = max(float(np.max(np.abs(pts))) if len(pts) else 0.0, 1.6 * ex.radius_m) * 1.08
-        for ax, xyz, centres, when in ((row[0], ex.before_xyz_m, ex.pass_centres_before_m, "before"),
-                                       (row[1], ex.after_xyz_m, ex.pass_centres_after_m, "after")):
+        for ax, xyz, centres, when in (
+            (row[0], ex.before_xyz_m, ex.pass_centres_before_m, "before"),
+            (row[1], ex.after_xyz_m, ex.pass_centres_after_m, "after"),
+        ):
             for p in range(len(ex.pass_start_s)):
                 m = ex.pass_of_point == p
-                ax.scatter(*(100 * xyz[m, :2]).T, s=9, lw=0, color=cmap(p % 10),
-                           label=f"pass {p + 1} (t = {ex.pass_start_s[p]:.0f} s)")
+                ax.scatter(
+                    *(100 * xyz[m, :2]).T,
+                    s=9,
+                    lw=0,
+                    color=cmap(p % 10),
+                    label=f"pass {p + 1} (t = {ex.pass_start_s[p]:.0f} s)",
+                )
                 ax.plot(*(100 * centres[p]), marker="+", ms=11, mew=2, color=cmap(p % 10))
             if when == "before":
                 for x, y, r in ex.before_circles:
                     ax.plot(100 * (x + r * np.cos(theta)), 100 * (y + r * np.sin(theta)), "--", color="0.2", lw=1)
-                ax.plot([], [], "--", color="0.2", lw=1,
-                        label=f"stems found in the input cloud ({len(ex.before_circles)})")
+                ax.plot(
+                    [], [], "--", color="0.2", lw=1, label=f"stems found in the input cloud ({len(ex.before_circles)})"
+                )
                 offset = ex.offset_before_m
             else:
-                ax.plot(100 * ex.radius_m * np.cos(theta), 100 * ex.radius_m * np.sin(theta), "-", color="0.2",
-                        lw=1.2, label=f"stem after (DBH {200 * ex.radius_m:.1f} cm)")
+                ax.plot(
+                    100 * ex.radius_m * np.cos(theta),
+                    100 * ex.radius_m * np.sin(theta),
+                    "-",
+                    color="0.2",
+                    lw=1.2,
+                    label=f"stem after (DBH {200 * ex.radius_m:.1f} cm)",
+                )
                 offset = ex.offset_after_m
             ax.plot([], [], "+", color="0.3", ms=9, mew=2, label="circle centre of each pass")
-            ax.set_title(f"Stem {ex.stem_id}, {when} the correction:\n"
-                         f"pass centres up to {100 * offset:.1f} cm apart", fontsize=10)
+            ax.set_title(
+                f"Stem {ex.stem_id}, {when} the correction:\npass centres up to {100 * offset:.1f} cm apart",
+                fontsize=10,
+            )
             ax.set_xlim(-100 * half, 100 * half)
             ax.set_ylim(-100 * half, 100 * half)
             ax.set_aspect("equal")
@@ -340,8 +434,15 @@ def slice_examples_png(examples: tuple[ExampleStem, ...] | list[ExampleStem]) ->
         for ax in row:
             for h, label in zip(*ax.get_legend_handles_labels()):
                 handles.setdefault(label, h)
-        row[1].legend(handles.values(), handles.keys(), fontsize=8, loc="upper left", bbox_to_anchor=(1.03, 1.0),
-                      markerscale=1.5, frameon=False)
+        row[1].legend(
+            handles.values(),
+            handles.keys(),
+            fontsize=8,
+            loc="upper left",
+            bbox_to_anchor=(1.03, 1.0),
+            markerscale=1.5,
+            frameon=False,
+        )
     fig.suptitle("Breast-height slice of the stems seen on several passes: a double stem becomes one circle")
     return _png(fig)
 
@@ -366,11 +467,20 @@ def slice_3d_png(before_xyz_m: F64, after_xyz_m: F64, time_s: F64, *, timeout_s:
         raise RenderUnavailable("there are no slice points to show")
     centre = np.median(after_xyz_m, axis=0)
     payload = io.BytesIO()
-    np.savez(payload, before=(before_xyz_m - centre).astype(np.float32),
-             after=(after_xyz_m - centre).astype(np.float32), time=np.asarray(time_s, dtype=np.float32))
+    np.savez(
+        payload,
+        before=(before_xyz_m - centre).astype(np.float32),
+        after=(after_xyz_m - centre).astype(np.float32),
+        time=np.asarray(time_s, dtype=np.float32),
+    )
     try:
-        done = subprocess.run([sys.executable, "-m", "forestslam.report.render3d"], input=payload.getvalue(),
-                              capture_output=True, timeout=timeout_s, check=False)
+        done = subprocess.run(
+            [sys.executable, "-m", "forestslam.report.render3d"],
+            input=payload.getvalue(),
+            capture_output=True,
+            timeout=timeout_s,
+            check=False,
+        )
     except subprocess.TimeoutExpired:
         raise RenderUnavailable(f"pyvista did not finish rendering within {timeout_s:.0f} s") from None
     except OSError as exc:
@@ -379,7 +489,9 @@ def slice_3d_png(before_xyz_m: F64, after_xyz_m: F64, time_s: F64, *, timeout_s:
         lines = [ln.strip() for ln in done.stderr.decode("utf-8", "replace").splitlines() if ln.strip()]
         reason = next((ln for ln in reversed(lines) if "Error" in ln or "error" in ln), lines[-1] if lines else "")
         how = f"exit code {done.returncode}" if done.returncode >= 0 else f"killed by signal {-done.returncode}"
-        raise RenderUnavailable(f"pyvista could not render off screen on this machine ({how}"
-                                f"{': ' + reason[:200] if reason else ''}); this usually means no display and "
-                                "no OSMesa or EGL library")
+        raise RenderUnavailable(
+            f"pyvista could not render off screen on this machine ({how}"
+            f"{': ' + reason[:200] if reason else ''}); this usually means no display and "
+            "no OSMesa or EGL library"
+        )
     return done.stdout

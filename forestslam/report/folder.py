@@ -107,13 +107,17 @@ def read_run_folder(out_dir: str | Path, trajectory: str | Path | None = None) -
     if trajectory is None:
         recorded = report.get("inputs", {}).get("trajectory")
         if recorded is None:
-            raise InputFormatError(f"{report_path} does not record the input trajectory (written by an older "
-                                   "forestslam): pass it with --trajectory")
+            raise InputFormatError(
+                f"{report_path} does not record the input trajectory (written by an older "
+                "forestslam): pass it with --trajectory"
+            )
         absolute = report["inputs"].get("trajectory_absolute")
         found = _resolve_input(recorded, absolute, folder)
         if found is None:
-            raise InputFormatError(f"the input trajectory {recorded} recorded in {report_path} is not found (from "
-                                   f"here, as {absolute}, or from {folder}): pass it with --trajectory")
+            raise InputFormatError(
+                f"the input trajectory {recorded} recorded in {report_path} is not found (from "
+                f"here, as {absolute}, or from {folder}): pass it with --trajectory"
+            )
         trajectory = found
     input_traj = read_trajectory(trajectory, origin_m=origin)
     corrected = read_trajectory(folder / "trajectory_corrected.csv", origin_m=origin)
@@ -126,8 +130,9 @@ def read_run_folder(out_dir: str | Path, trajectory: str | Path | None = None) -
             raise InputFormatError(f"{folder / REPORT_DATA} cannot be read ({exc}); rerun forestslam correct") from None
     else:
         missing.append(REPORT_DATA)
-    return RunFolder(folder, report, origin, stems_after, stems_before, input_traj, corrected, Path(trajectory),
-                     data, tuple(missing))
+    return RunFolder(
+        folder, report, origin, stems_after, stems_before, input_traj, corrected, Path(trajectory), data, tuple(missing)
+    )
 
 
 def stem_columns_with_match(table: StemTable, match_columns: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -153,9 +158,16 @@ def _typed(values: np.ndarray) -> np.ndarray:
         return values
 
 
-def write_report_files(folder: Path, *, html: str, report: dict, stem_tables: Mapping[str, dict[str, np.ndarray]],
-                       geojson: dict | None, origin_m: NDArray[np.float64],
-                       protect: tuple[str | Path, ...] = ()) -> dict[str, str]:
+def write_report_files(
+    folder: Path,
+    *,
+    html: str,
+    report: dict,
+    stem_tables: Mapping[str, dict[str, np.ndarray]],
+    geojson: dict | None,
+    origin_m: NDArray[np.float64],
+    protect: tuple[str | Path, ...] = (),
+) -> dict[str, str]:
     """Write the stem tables, the GeoJSON, report.html and (last) report.json into ``folder``.
 
     Parameters
@@ -177,9 +189,17 @@ def write_report_files(folder: Path, *, html: str, report: dict, stem_tables: Ma
         if "quality" in c:
             props["quality_flags"] = quality_names(_typed(c["quality"]))
         z = c["z"] + origin_m[2] if "z" in c else None
-        written[geojson["name"]] = str(write_point_geojson(folder / geojson["name"], c["x"] + origin_m[0],
-                                                           c["y"] + origin_m[1], props, z_m=z, epsg=geojson["epsg"],
-                                                           protect=protect))
+        written[geojson["name"]] = str(
+            write_point_geojson(
+                folder / geojson["name"],
+                c["x"] + origin_m[0],
+                c["y"] + origin_m[1],
+                props,
+                z_m=z,
+                epsg=geojson["epsg"],
+                protect=protect,
+            )
+        )
     write_text(folder / "report.html", html, protect=protect)
     written["report.html"] = str(folder / "report.html")
     written["report.json"] = str(folder / "report.json")

@@ -23,24 +23,29 @@ figcaption { font-size: 0.9em; color: #444; margin-top: 0.3em; }
 
 CAPTIONS = {
     "stem_map": "Reference stems (circles, size ∝ DBH) with the detected stems' position errors before (orange) "
-                "and after (blue) the correction, drawn exaggerated by the stated factor around each reference stem; "
-                "an arrow pointing into its circle is an improvement. Red squares: reference stems not found after "
-                "the correction; red crosses: detected stems without a reference stem within the gate.",
+    "and after (blue) the correction, drawn exaggerated by the stated factor around each reference stem; "
+    "an arrow pointing into its circle is an improvement. Red squares: reference stems not found after "
+    "the correction; red crosses: detected stems without a reference stem within the gate.",
     "error_histograms": "Matched stems' horizontal position errors and DBH errors (detected − reference), "
-                        "before and after the correction, in the same bins.",
+    "before and after the correction, in the same bins.",
     "correction": "How far the correction moved the trajectory (corrected − input) over time, against the 1-σ "
-                  "the GNSS-IMU solution reports for itself; green: the platform inside the stand.",
+    "the GNSS-IMU solution reports for itself; green: the platform inside the stand.",
     "trajectory_error": "Errors of the input and the corrected trajectory against the truth; green: the platform "
-                        "inside the stand (within the convex hull of the reference stems).",
+    "inside the stand (within the convex hull of the reference stems).",
     "slice_examples": "Points of the breast-height slice of the stems with the largest pass-to-pass offset, one "
-                      "colour per pass, before and after the correction. Dashed: the stems the uncorrected cloud "
-                      "gave here; solid: the stem of the corrected cloud; crosses: each pass's circle centre.",
+    "colour per pass, before and after the correction. Dashed: the stems the uncorrected cloud "
+    "gave here; solid: the stem of the corrected cloud; crosses: each pass's circle centre.",
     "slice_3d": "The breast-height slice around the first example stem, before and after, coloured by point "
-                "time (each pass its own colour): offset copies of a stem merge into one.",
+    "time (each pass its own colour): offset copies of a stem merge into one.",
 }
-TITLES = {"stem_map": "Stem map", "error_histograms": "Error distributions", "correction": "Trajectory correction",
-          "trajectory_error": "Trajectory error against the truth", "slice_examples": "Double stems, before and after",
-          "slice_3d": "3D view of the corrected slice"}
+TITLES = {
+    "stem_map": "Stem map",
+    "error_histograms": "Error distributions",
+    "correction": "Trajectory correction",
+    "trajectory_error": "Trajectory error against the truth",
+    "slice_examples": "Double stems, before and after",
+    "slice_3d": "3D view of the corrected slice",
+}
 
 
 def _e(text: Any) -> str:
@@ -58,8 +63,10 @@ def _row(label: str, before: Any, after: Any, scale: float, fmt: str, unit: str,
     cls = ""
     if lower_is_better is not None and before is not None and after is not None and abs(after) != abs(before):
         cls = "better" if (abs(after) < abs(before)) == lower_is_better else "worse"
-    return (f"<tr><td class='l'>{_e(label)}</td><td>{_num(before, scale, fmt, unit)}</td>"
-            f"<td class='{cls}'>{_num(after, scale, fmt, unit)}</td></tr>")
+    return (
+        f"<tr><td class='l'>{_e(label)}</td><td>{_num(before, scale, fmt, unit)}</td>"
+        f"<td class='{cls}'>{_num(after, scale, fmt, unit)}</td></tr>"
+    )
 
 
 def _stem_rows(b: Mapping | None, a: Mapping) -> list[str]:
@@ -97,54 +104,80 @@ def _dig(d: Mapping | None, keys: tuple) -> Any:
 
 
 def _class_table(b: Mapping | None, a: Mapping) -> str:
-    head = ("<tr><th class='l'>DBH class</th><th>reference</th><th>completeness<br>before → after</th>"
-            "<th>correctness<br>before → after</th><th>position RMSE (cm)<br>before → after</th>"
-            "<th>DBH RMSE (cm)<br>before → after</th><th>DBH bias (cm)<br>before → after</th></tr>")
+    head = (
+        "<tr><th class='l'>DBH class</th><th>reference</th><th>completeness<br>before → after</th>"
+        "<th>correctness<br>before → after</th><th>position RMSE (cm)<br>before → after</th>"
+        "<th>DBH RMSE (cm)<br>before → after</th><th>DBH bias (cm)<br>before → after</th></tr>"
+    )
     rows = []
     before_classes = b["by_dbh_class"] if b is not None else [None] * len(a["by_dbh_class"])
     for cb, ca in zip(before_classes, a["by_dbh_class"]):
+
         def pair(keys, scale, fmt):
             return f"{_num(_dig(cb, keys) if cb else None, scale, fmt)} → {_num(_dig(ca, keys), scale, fmt)}"
-        rows.append(f"<tr><td class='l'>{_e(ca['label'])}</td><td>{ca['reference']}</td>"
-                    f"<td>{pair(('completeness',), 100, '.0f')} %</td><td>{pair(('correctness',), 100, '.0f')} %</td>"
-                    f"<td>{pair(('position_m', 'rmse'), 100, '.1f')}</td><td>{pair(('dbh', 'rmse_m'), 100, '.2f')}</td>"
-                    f"<td>{pair(('dbh', 'bias_m'), 100, '+.2f')}</td></tr>")
+
+        rows.append(
+            f"<tr><td class='l'>{_e(ca['label'])}</td><td>{ca['reference']}</td>"
+            f"<td>{pair(('completeness',), 100, '.0f')} %</td><td>{pair(('correctness',), 100, '.0f')} %</td>"
+            f"<td>{pair(('position_m', 'rmse'), 100, '.1f')}</td><td>{pair(('dbh', 'rmse_m'), 100, '.2f')}</td>"
+            f"<td>{pair(('dbh', 'bias_m'), 100, '+.2f')}</td></tr>"
+        )
     return f"<table>{head}{''.join(rows)}</table>"
 
 
 def _trajectory_table(title: str, b: Mapping, a: Mapping) -> str:
     rows = []
-    for quantity, unit, scale, fmt in (("horizontal_m", "cm", 100, ".1f"), ("vertical_m", "cm", 100, ".1f"),
-                                       ("heading_deg", "deg", 1, ".3f")):
+    for quantity, unit, scale, fmt in (
+        ("horizontal_m", "cm", 100, ".1f"),
+        ("vertical_m", "cm", 100, ".1f"),
+        ("heading_deg", "deg", 1, ".3f"),
+    ):
         for stat in ("rmse", "p95", "max"):
-            rows.append(_row(f"{quantity.split('_')[0]} {stat.upper() if stat == 'rmse' else stat}",
-                             b[quantity][stat], a[quantity][stat], scale, fmt, f" {unit}", True))
-    return (f"<h3>{_e(title)} ({a['poses']:,} poses)</h3><table><tr><th class='l'></th><th>before</th>"
-            f"<th>after</th></tr>{''.join(rows)}</table>")
+            rows.append(
+                _row(
+                    f"{quantity.split('_')[0]} {stat.upper() if stat == 'rmse' else stat}",
+                    b[quantity][stat],
+                    a[quantity][stat],
+                    scale,
+                    fmt,
+                    f" {unit}",
+                    True,
+                )
+            )
+    return (
+        f"<h3>{_e(title)} ({a['poses']:,} poses)</h3><table><tr><th class='l'></th><th>before</th>"
+        f"<th>after</th></tr>{''.join(rows)}</table>"
+    )
 
 
 def _control_section(control: Mapping) -> str:
     """Control stems: what became of each, and how far the corrected stems lie from them at 1.3 m."""
     residual = control.get("residual_at_1_3m_after", {}).get("by_stem", {})
-    rows = "".join(f"<tr><td class='l'>{_e(i)}</td><td class='l'>{_e(status)}</td>"
-                   f"<td>{_num(residual.get(i), 100, '.1f', ' cm')}</td></tr>"
-                   for i, status in (control.get("status") or {}).items())
-    return (f"<h2>Control stems</h2><p>{_e(control.get('summary', ''))}. Control stems tied in the correction "
-            f"were fitted to; the others are an independent check (file <code>{_e(control.get('file', ''))}"
-            f"</code>).</p><table><tr><th class='l'>control stem</th><th class='l'>in the correction</th>"
-            f"<th>distance to the corrected stem at 1.3 m</th></tr>{rows}</table>")
+    rows = "".join(
+        f"<tr><td class='l'>{_e(i)}</td><td class='l'>{_e(status)}</td>"
+        f"<td>{_num(residual.get(i), 100, '.1f', ' cm')}</td></tr>"
+        for i, status in (control.get("status") or {}).items()
+    )
+    return (
+        f"<h2>Control stems</h2><p>{_e(control.get('summary', ''))}. Control stems tied in the correction "
+        f"were fitted to; the others are an independent check (file <code>{_e(control.get('file', ''))}"
+        f"</code>).</p><table><tr><th class='l'>control stem</th><th class='l'>in the correction</th>"
+        f"<th>distance to the corrected stem at 1.3 m</th></tr>{rows}</table>"
+    )
 
 
 def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
     """The report page from report.json (with its ``accuracy`` section) and the figures' PNG bytes."""
     acc = report["accuracy"]
     survey = report.get("inputs", {}).get("survey", "")
-    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>forestslam accuracy report"
-             f"</title><style>{CSS}</style></head><body>",
-             "<h1>Accuracy report</h1>",
-             f"<p class='muted'>Survey <code>{_e(survey)}</code>, trajectory <code>{_e(acc['inputs']['trajectory'])}"
-             f"</code>; reference <code>{_e(acc['inputs']['reference'] or 'none')}</code>; truth trajectory "
-             f"<code>{_e(acc['inputs']['truth_trajectory'] or 'none')}</code>.</p>"]
+    parts = [
+        f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>forestslam accuracy report"
+        f"</title><style>{CSS}</style></head><body>",
+        "<h1>Accuracy report</h1>",
+        f"<p class='muted'>Survey <code>{_e(survey)}</code>, trajectory <code>{_e(acc['inputs']['trajectory'])}"
+        f"</code>; reference <code>{_e(acc['inputs']['reference'] or 'none')}</code>; truth trajectory "
+        f"<code>{_e(acc['inputs']['truth_trajectory'] or 'none')}</code>.</p>",
+    ]
     if acc["warnings"]:
         parts.append("<h2>Warnings</h2>" + "".join(f"<div class='warn'>{_e(w)}</div>" for w in acc["warnings"]))
     stems = acc.get("stems")
@@ -152,43 +185,59 @@ def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
         r = stems["reference"]
         p = acc["parameters"]
         parts.append("<h2>Stems against the reference</h2>")
-        parts.append(f"<p>{r['total']} reference stems, {r['counted']} of them with DBH ≥ "
-                     f"{100 * p['detection_limit_m']:g} cm (the detection limit; only these count for completeness). "
-                     f"Detected stems are matched one-to-one to reference stems within {100 * p['gate_m']:g} cm "
-                     "(Hungarian assignment). Errors are detected − reference.</p>")
-        parts.append("<table><tr><th class='l'></th><th>before correction</th><th>after correction</th></tr>"
-                     + "".join(_stem_rows(stems["before"], stems["after"])) + "</table>")
+        parts.append(
+            f"<p>{r['total']} reference stems, {r['counted']} of them with DBH ≥ "
+            f"{100 * p['detection_limit_m']:g} cm (the detection limit; only these count for completeness). "
+            f"Detected stems are matched one-to-one to reference stems within {100 * p['gate_m']:g} cm "
+            "(Hungarian assignment). Errors are detected − reference.</p>"
+        )
+        parts.append(
+            "<table><tr><th class='l'></th><th>before correction</th><th>after correction</th></tr>"
+            + "".join(_stem_rows(stems["before"], stems["after"]))
+            + "</table>"
+        )
         parts.append("<h3>By DBH class (reference DBH; correctness by detected DBH)</h3>")
         parts.append(_class_table(stems["before"], stems["after"]))
     ds = acc.get("double_stems")
     if ds is not None:
         parts.append("<h2>Double stems</h2>")
-        parts.append(f"<p>{ds['stems']} stems of the corrected cloud were seen on two or more passes in the "
-                     f"breast-height slice. Largest distance between the circle centres of one stem's passes: median "
-                     f"{_num(ds['before']['median'], 100, '.1f', ' cm')} before, "
-                     f"{_num(ds['after']['median'], 100, '.1f', ' cm')} after the correction "
-                     f"(95th percentile {_num(ds['before']['p95'], 100, '.1f', ' cm')} → "
-                     f"{_num(ds['after']['p95'], 100, '.1f', ' cm')}).</p>")
+        parts.append(
+            f"<p>{ds['stems']} stems of the corrected cloud were seen on two or more passes in the "
+            f"breast-height slice. Largest distance between the circle centres of one stem's passes: median "
+            f"{_num(ds['before']['median'], 100, '.1f', ' cm')} before, "
+            f"{_num(ds['after']['median'], 100, '.1f', ' cm')} after the correction "
+            f"(95th percentile {_num(ds['before']['p95'], 100, '.1f', ' cm')} → "
+            f"{_num(ds['after']['p95'], 100, '.1f', ' cm')}).</p>"
+        )
     control = report.get("control")
     if control:
         parts.append(_control_section(control))
     traj = acc["trajectory"]
     parts.append("<h2>Trajectory</h2>")
     c = traj["correction"]
-    parts.append("<h3>Correction (corrected − input)</h3><table><tr><th class='l'></th><th>mean</th><th>p95</th>"
-                 "<th>max</th></tr>" + "".join(
-                     f"<tr><td class='l'>{label}</td>" + "".join(f"<td>{_num(c[key][s], scale, fmt, unit)}</td>"
-                                                                 for s in ("mean", "p95", "max")) + "</tr>"
-                     for label, key, scale, fmt, unit in (("horizontal", "horizontal_m", 100, ".1f", " cm"),
-                                                          ("vertical", "vertical_m", 100, ".1f", " cm"),
-                                                          ("heading", "heading_deg", 1, ".3f", " deg")))
-                 + "</table>")
+    parts.append(
+        "<h3>Correction (corrected − input)</h3><table><tr><th class='l'></th><th>mean</th><th>p95</th>"
+        "<th>max</th></tr>"
+        + "".join(
+            f"<tr><td class='l'>{label}</td>"
+            + "".join(f"<td>{_num(c[key][s], scale, fmt, unit)}</td>" for s in ("mean", "p95", "max"))
+            + "</tr>"
+            for label, key, scale, fmt, unit in (
+                ("horizontal", "horizontal_m", 100, ".1f", " cm"),
+                ("vertical", "vertical_m", 100, ".1f", " cm"),
+                ("heading", "heading_deg", 1, ".3f", " deg"),
+            )
+        )
+        + "</table>"
+    )
     if "error" in traj:
         e = traj["error"]
-        parts.append(_trajectory_table("Error against the truth, whole trajectory", e["all"]["before"],
-                                       e["all"]["after"]))
-        parts.append(_trajectory_table("Error against the truth, in the stand", e["in_stand"]["before"],
-                                       e["in_stand"]["after"]))
+        parts.append(
+            _trajectory_table("Error against the truth, whole trajectory", e["all"]["before"], e["all"]["after"])
+        )
+        parts.append(
+            _trajectory_table("Error against the truth, in the stand", e["in_stand"]["before"], e["in_stand"]["after"])
+        )
         parts.append(f"<p class='muted'>In the stand: {_e(e['in_stand']['definition'])}.</p>")
     parts.append("<h2>Figures</h2>")
     for name in ("stem_map", "error_histograms", "slice_examples", "slice_3d", "correction", "trajectory_error"):
@@ -196,18 +245,31 @@ def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
         if png is None:
             continue
         data = base64.b64encode(png).decode("ascii")
-        parts.append(f"<figure id='{name}'><h3>{_e(TITLES[name])}</h3><img alt='{_e(TITLES[name])}' "
-                     f"src='data:image/png;base64,{data}'><figcaption>{_e(CAPTIONS[name])}</figcaption></figure>")
-    parts.append("<h2>Parameters</h2><table>" + "".join(
-        f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in acc["parameters"].items())
-        + "</table>")
+        parts.append(
+            f"<figure id='{name}'><h3>{_e(TITLES[name])}</h3><img alt='{_e(TITLES[name])}' "
+            f"src='data:image/png;base64,{data}'><figcaption>{_e(CAPTIONS[name])}</figcaption></figure>"
+        )
+    parts.append(
+        "<h2>Parameters</h2><table>"
+        + "".join(
+            f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in acc["parameters"].items()
+        )
+        + "</table>"
+    )
     correction_config = report.get("config")
     if correction_config is not None:
-        parts.append("<details><summary>Configuration of the correction</summary><pre>"
-                     + _e(json.dumps(correction_config, indent=1)) + "</pre></details>")
-    parts.append("<h2>Software</h2><table>" + "".join(
-        f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in acc["software"].items())
-        + "</table>")
-    parts.append("<p class='muted'>Written by forestslam; the numbers of every table and figure are in "
-                 "report.json under <code>accuracy</code>.</p></body></html>")
+        parts.append(
+            "<details><summary>Configuration of the correction</summary><pre>"
+            + _e(json.dumps(correction_config, indent=1))
+            + "</pre></details>"
+        )
+    parts.append(
+        "<h2>Software</h2><table>"
+        + "".join(f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in acc["software"].items())
+        + "</table>"
+    )
+    parts.append(
+        "<p class='muted'>Written by forestslam; the numbers of every table and figure are in "
+        "report.json under <code>accuracy</code>.</p></body></html>"
+    )
     return "\n".join(parts)

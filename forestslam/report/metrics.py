@@ -72,20 +72,28 @@ class ReportParams:
     def __post_init__(self) -> None:
         object.__setattr__(self, "dbh_class_edges_m", tuple(float(e) for e in self.dbh_class_edges_m))
         # (name, value, smallest, largest, smallest allowed itself)
-        checks = [("gate_m", self.gate_m, 0.0, 10.0, False),
-                  ("detection_limit_m", self.detection_limit_m, 0.0, 3.0, True),
-                  *([("arrow_scale", self.arrow_scale, 0.0, 1000.0, False)] if self.arrow_scale is not None else []),
-                  ("reference_margin_m", self.reference_margin_m, 0.0, 10_000.0, True)]
+        checks = [
+            ("gate_m", self.gate_m, 0.0, 10.0, False),
+            ("detection_limit_m", self.detection_limit_m, 0.0, 3.0, True),
+            *([("arrow_scale", self.arrow_scale, 0.0, 1000.0, False)] if self.arrow_scale is not None else []),
+            ("reference_margin_m", self.reference_margin_m, 0.0, 10_000.0, True),
+        ]
         for name, value, lo, hi, lo_ok in checks:
-            ok = isinstance(value, (int, float)) and math.isfinite(value) and value <= hi and (
-                value > lo or (lo_ok and value == lo))
+            ok = (
+                isinstance(value, (int, float))
+                and math.isfinite(value)
+                and value <= hi
+                and (value > lo or (lo_ok and value == lo))
+            )
             if not ok:
                 interval = f"{'[' if lo_ok else '('}{lo:g}, {hi:g}]"
                 raise ConfigError(f"report parameter {name} = {value!r} is outside {interval}")
         edges = np.asarray(self.dbh_class_edges_m)
         if len(edges) == 0 or not np.all(np.isfinite(edges)) or np.any(edges < 0) or np.any(np.diff(edges) <= 0):
-            raise ConfigError(f"report parameter dbh_class_edges_m = {list(self.dbh_class_edges_m)} must be "
-                              "one or more increasing diameters ≥ 0 m, e.g. 0.1, 0.2, 0.3, 0.4")
+            raise ConfigError(
+                f"report parameter dbh_class_edges_m = {list(self.dbh_class_edges_m)} must be "
+                "one or more increasing diameters ≥ 0 m, e.g. 0.1, 0.2, 0.3, 0.4"
+            )
 
     def class_labels(self) -> list[str]:
         """'10–20 cm', …, '≥40 cm'."""
@@ -108,7 +116,7 @@ def auto_arrow_scale(errors_m: F64, stems_xy_m: Points2) -> float:
         return 1.0
     spacing = float(np.median(cKDTree(xy).query(xy, k=2)[0][:, 1]))
     wanted = max(1.0, spacing / 2.0 / float(np.median(e)))
-    steps = np.array([m * 10.0 ** p for p in range(4) for m in (1, 2, 5)])
+    steps = np.array([m * 10.0**p for p in range(4) for m in (1, 2, 5)])
     return float(steps[np.argmin(np.abs(np.log(steps / wanted)))])  # the nearest step, in ratio
 
 
@@ -214,8 +222,14 @@ class PositionErrors:
         if len(dx_m) == 0:
             return PositionErrors(0, *(math.nan,) * 5)
         e = np.hypot(dx_m, dy_m)
-        return PositionErrors(len(e), float(e.mean()), float(np.sqrt(np.mean(e ** 2))), float(dx_m.mean()),
-                              float(dy_m.mean()), float(e.max()))
+        return PositionErrors(
+            len(e),
+            float(e.mean()),
+            float(np.sqrt(np.mean(e**2))),
+            float(dx_m.mean()),
+            float(dy_m.mean()),
+            float(e.max()),
+        )
 
 
 @dataclass(frozen=True)
@@ -233,7 +247,7 @@ class DbhErrors:
         if len(detected_dbh_m) == 0:
             return DbhErrors(0, *(math.nan,) * 4)
         e = detected_dbh_m - reference_dbh_m
-        rmse, bias, mean_ref = float(np.sqrt(np.mean(e ** 2))), float(e.mean()), float(reference_dbh_m.mean())
+        rmse, bias, mean_ref = float(np.sqrt(np.mean(e**2))), float(e.mean()), float(reference_dbh_m.mean())
         return DbhErrors(len(e), rmse, bias, 100 * rmse / mean_ref, 100 * bias / mean_ref)
 
 
@@ -265,16 +279,33 @@ class DetectionAccuracy:
     dbh: DbhErrors
 
     def to_dict(self) -> dict:
-        return _clean({
-            "label": self.label, "reference": self.reference, "matched_reference": self.matched_reference,
-            "detected": self.detected, "matched_detected": self.matched_detected,
-            "completeness": self.completeness, "correctness": self.correctness, "commission": self.commission,
-            "position_m": {"n": self.position.n, "mean": self.position.mean_m, "rmse": self.position.rmse_m,
-                           "bias_dx": self.position.bias_dx_m, "bias_dy": self.position.bias_dy_m,
-                           "max": self.position.max_m},
-            "dbh": {"n": self.dbh.n, "rmse_m": self.dbh.rmse_m, "bias_m": self.dbh.bias_m,
-                    "rmse_pct": self.dbh.rmse_pct, "bias_pct": self.dbh.bias_pct},
-        })
+        return _clean(
+            {
+                "label": self.label,
+                "reference": self.reference,
+                "matched_reference": self.matched_reference,
+                "detected": self.detected,
+                "matched_detected": self.matched_detected,
+                "completeness": self.completeness,
+                "correctness": self.correctness,
+                "commission": self.commission,
+                "position_m": {
+                    "n": self.position.n,
+                    "mean": self.position.mean_m,
+                    "rmse": self.position.rmse_m,
+                    "bias_dx": self.position.bias_dx_m,
+                    "bias_dy": self.position.bias_dy_m,
+                    "max": self.position.max_m,
+                },
+                "dbh": {
+                    "n": self.dbh.n,
+                    "rmse_m": self.dbh.rmse_m,
+                    "bias_m": self.dbh.bias_m,
+                    "rmse_pct": self.dbh.rmse_pct,
+                    "bias_pct": self.dbh.bias_pct,
+                },
+            }
+        )
 
 
 @dataclass(frozen=True)
@@ -304,9 +335,18 @@ def _fraction(part: int, whole: int) -> float:
     return part / whole if whole else math.nan
 
 
-def _accuracy(label: str, ref_in: NDArray[np.bool_], det_in: NDArray[np.bool_], pair_in: NDArray[np.bool_],
-              match: StemMatch, counted_ref: NDArray[np.bool_], dx: F64, dy: F64, det_dbh: F64,
-              ref_dbh: F64) -> DetectionAccuracy:
+def _accuracy(
+    label: str,
+    ref_in: NDArray[np.bool_],
+    det_in: NDArray[np.bool_],
+    pair_in: NDArray[np.bool_],
+    match: StemMatch,
+    counted_ref: NDArray[np.bool_],
+    dx: F64,
+    dy: F64,
+    det_dbh: F64,
+    ref_dbh: F64,
+) -> DetectionAccuracy:
     n_ref = int(np.count_nonzero(ref_in & counted_ref))
     matched_ref = np.zeros(len(ref_in), bool)
     matched_ref[match.reference] = True
@@ -316,13 +356,27 @@ def _accuracy(label: str, ref_in: NDArray[np.bool_], det_in: NDArray[np.bool_], 
     n_det, n_det_matched = int(np.count_nonzero(det_in)), int(np.count_nonzero(det_in & matched_det))
     correctness = _fraction(n_det_matched, n_det)
     d, r = match.detected[pair_in], match.reference[pair_in]
-    return DetectionAccuracy(label, n_ref, n_ref_matched, n_det, n_det_matched, _fraction(n_ref_matched, n_ref),
-                             correctness, 1.0 - correctness, PositionErrors.of(dx[d], dy[d]),
-                             DbhErrors.of(det_dbh[d], ref_dbh[r]))
+    return DetectionAccuracy(
+        label,
+        n_ref,
+        n_ref_matched,
+        n_det,
+        n_det_matched,
+        _fraction(n_ref_matched, n_ref),
+        correctness,
+        1.0 - correctness,
+        PositionErrors.of(dx[d], dy[d]),
+        DbhErrors.of(det_dbh[d], ref_dbh[r]),
+    )
 
 
-def stem_accuracy(detected_xy_m: Points2, detected_dbh_m: F64, reference_xy_m: Points2, reference_dbh_m: F64,
-                  params: ReportParams = ReportParams()) -> StemSetAccuracy:
+def stem_accuracy(
+    detected_xy_m: Points2,
+    detected_dbh_m: F64,
+    reference_xy_m: Points2,
+    reference_dbh_m: F64,
+    params: ReportParams = ReportParams(),
+) -> StemSetAccuracy:
     """Match detected stems to the reference and measure completeness, correctness and errors.
 
     Parameters
@@ -346,20 +400,23 @@ def stem_accuracy(detected_xy_m: Points2, detected_dbh_m: F64, reference_xy_m: P
     dbh_err[match.detected] = det_dbh[match.detected] - ref_dbh[match.reference]
     counted = ref_dbh >= params.detection_limit_m
     every_ref, every_det = np.ones(len(ref_xy), bool), np.ones(len(det_xy), bool)
-    overall = _accuracy("all", every_ref, every_det, np.ones(len(match), bool), match, counted, dx, dy, det_dbh,
-                        ref_dbh)
+    overall = _accuracy(
+        "all", every_ref, every_det, np.ones(len(match), bool), match, counted, dx, dy, det_dbh, ref_dbh
+    )
     edges = np.array([*params.dbh_class_edges_m, np.inf])
     classes = []
     for label, lo, hi in zip(params.class_labels(), edges[:-1], edges[1:]):
         ref_in = (ref_dbh >= lo) & (ref_dbh < hi)
         det_in = (det_dbh >= lo) & (det_dbh < hi)
-        classes.append(_accuracy(label, ref_in, det_in, ref_in[match.reference], match, counted, dx, dy, det_dbh,
-                                 ref_dbh))
+        classes.append(
+            _accuracy(label, ref_in, det_in, ref_in[match.reference], match, counted, dx, dy, det_dbh, ref_dbh)
+        )
     return StemSetAccuracy(overall, tuple(classes), match, dx, dy, dbh_err)
 
 
-def error_histograms(position_before_m: F64 | None, position_after_m: F64, dbh_before_m: F64 | None,
-                     dbh_after_m: F64, gate_m: float) -> dict:
+def error_histograms(
+    position_before_m: F64 | None, position_after_m: F64, dbh_before_m: F64 | None, dbh_after_m: F64, gate_m: float
+) -> dict:
     """Counts of matched stems' position and DBH errors in shared bins, before and after.
 
     Position bins run 0 → gate in 20 steps; DBH bins are symmetric about 0, wide enough for 1.5 × the
@@ -378,14 +435,17 @@ def error_histograms(position_before_m: F64 | None, position_after_m: F64, dbh_b
         v = np.clip(values, edges[0], edges[-1]) if clip else values
         return np.histogram(v, bins=edges)[0].tolist()
 
-    return _clean({
-        "position_error_edges_m": np.round(pos_edges, 6),
-        "position_error_before": counts(position_before_m, pos_edges, False),
-        "position_error_after": counts(position_after_m, pos_edges, False),
-        "dbh_error_edges_m": np.round(dbh_edges, 6), "dbh_error_before": counts(dbh_before_m, dbh_edges, True),
-        "dbh_error_after": counts(dbh_after_m, dbh_edges, True),
-        "dbh_errors_beyond_edges": int(np.count_nonzero(every > lim)) if dbh else 0,
-    })
+    return _clean(
+        {
+            "position_error_edges_m": np.round(pos_edges, 6),
+            "position_error_before": counts(position_before_m, pos_edges, False),
+            "position_error_after": counts(position_after_m, pos_edges, False),
+            "dbh_error_edges_m": np.round(dbh_edges, 6),
+            "dbh_error_before": counts(dbh_before_m, dbh_edges, True),
+            "dbh_error_after": counts(dbh_after_m, dbh_edges, True),
+            "dbh_errors_beyond_edges": int(np.count_nonzero(every > lim)) if dbh else 0,
+        }
+    )
 
 
 # --- trajectory ----------------------------------------------------------------------------------------
@@ -402,8 +462,14 @@ def _abs_summary(values: F64) -> dict:
     a = np.abs(values)
     if len(a) == 0:
         return {"mean": None, "rmse": None, "p95": None, "max": None}
-    return _clean({"mean": float(a.mean()), "rmse": float(np.sqrt(np.mean(a ** 2))),
-                   "p95": float(np.percentile(a, 95)), "max": float(a.max())})
+    return _clean(
+        {
+            "mean": float(a.mean()),
+            "rmse": float(np.sqrt(np.mean(a**2))),
+            "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()),
+        }
+    )
 
 
 def thin_index(n: int, max_samples: int = MAX_SERIES_SAMPLES) -> I64:
@@ -442,8 +508,12 @@ class PoseDifferences:
     def summary(self, mask: NDArray[np.bool_] | None = None) -> dict:
         """{horizontal_m, vertical_m, heading_deg: {mean, rmse, p95, max} of the absolute values}, poses."""
         m = np.ones(len(self), bool) if mask is None else mask
-        return {"poses": int(np.count_nonzero(m)), "horizontal_m": _abs_summary(self.horizontal_m[m]),
-                "vertical_m": _abs_summary(self.vertical_m[m]), "heading_deg": _abs_summary(self.dyaw_deg[m])}
+        return {
+            "poses": int(np.count_nonzero(m)),
+            "horizontal_m": _abs_summary(self.horizontal_m[m]),
+            "vertical_m": _abs_summary(self.vertical_m[m]),
+            "heading_deg": _abs_summary(self.dyaw_deg[m]),
+        }
 
 
 def pose_differences(trajectory: Trajectory, reference: Trajectory) -> PoseDifferences:
@@ -465,7 +535,8 @@ def pose_differences(trajectory: Trajectory, reference: Trajectory) -> PoseDiffe
         a0, a1 = trajectory.span_s
         raise InputFormatError(
             f"the trajectories do not overlap in time: {a0:.3f}–{a1:.3f} s against {t0:.3f}–{t1:.3f} s; "
-            "are both in the same time base (GPS week seconds or adjusted standard GPS time)?")
+            "are both in the same time base (GPS week seconds or adjusted standard GPS time)?"
+        )
     t = trajectory.time_s[inside]
     xyz_ref, rot_ref = reference.interpolate(t)
     from ..geometry.pose import rpy_deg_from_rotation
@@ -530,35 +601,55 @@ class TrajectoryAccuracy:
     def to_dict(self) -> dict:
         c = self.correction
         idx = thin_index(len(c))
-        series = {"time_s": np.round(c.time_s[idx] - self.t0_s, 3), "horizontal_m": np.round(c.horizontal_m[idx], 4),
-                  "vertical_m": np.round(c.vertical_m[idx], 4), "heading_deg": np.round(c.dyaw_deg[idx], 5)}
+        series = {
+            "time_s": np.round(c.time_s[idx] - self.t0_s, 3),
+            "horizontal_m": np.round(c.horizontal_m[idx], 4),
+            "vertical_m": np.round(c.vertical_m[idx], 4),
+            "heading_deg": np.round(c.dyaw_deg[idx], 5),
+        }
         if self.sigma is not None:
             for key, values in self.sigma.items():
                 series[f"gnss_sigma_{key}"] = np.round(values[idx], 4)
-        out = {"correction": {**{k: v for k, v in c.summary().items() if k != "poses"}, "poses": len(c),
-                              "series": _clean(series)}}
+        out = {
+            "correction": {
+                **{k: v for k, v in c.summary().items() if k != "poses"},
+                "poses": len(c),
+                "series": _clean(series),
+            }
+        }
         if self.error_before is not None and self.error_after is not None and self.in_stand is not None:
             b, a = self.error_before, self.error_after
             idx = thin_index(len(b))
             out["error"] = {
                 "all": {"before": b.summary(), "after": a.summary()},
-                "in_stand": {"before": b.summary(self.in_stand), "after": a.summary(self.in_stand),
-                             "definition": "poses whose true position lies inside the convex hull of the "
-                                           "reference stems (else of the detected stems)"},
-                "series": _clean({"time_s": np.round(b.time_s[idx] - self.t0_s, 3),
-                                  "before_horizontal_m": np.round(b.horizontal_m[idx], 4),
-                                  "after_horizontal_m": np.round(a.horizontal_m[idx], 4),
-                                  "before_vertical_m": np.round(b.vertical_m[idx], 4),
-                                  "after_vertical_m": np.round(a.vertical_m[idx], 4),
-                                  "before_heading_deg": np.round(b.dyaw_deg[idx], 5),
-                                  "after_heading_deg": np.round(a.dyaw_deg[idx], 5),
-                                  "in_stand": self.in_stand[idx].tolist()}),
+                "in_stand": {
+                    "before": b.summary(self.in_stand),
+                    "after": a.summary(self.in_stand),
+                    "definition": "poses whose true position lies inside the convex hull of the "
+                    "reference stems (else of the detected stems)",
+                },
+                "series": _clean(
+                    {
+                        "time_s": np.round(b.time_s[idx] - self.t0_s, 3),
+                        "before_horizontal_m": np.round(b.horizontal_m[idx], 4),
+                        "after_horizontal_m": np.round(a.horizontal_m[idx], 4),
+                        "before_vertical_m": np.round(b.vertical_m[idx], 4),
+                        "after_vertical_m": np.round(a.vertical_m[idx], 4),
+                        "before_heading_deg": np.round(b.dyaw_deg[idx], 5),
+                        "after_heading_deg": np.round(a.dyaw_deg[idx], 5),
+                        "in_stand": self.in_stand[idx].tolist(),
+                    }
+                ),
             }
         return out
 
 
-def trajectory_accuracy(input_trajectory: Trajectory, corrected_trajectory: Trajectory,
-                        truth: Trajectory | None = None, stand_xy_m: Points2 | None = None) -> TrajectoryAccuracy:
+def trajectory_accuracy(
+    input_trajectory: Trajectory,
+    corrected_trajectory: Trajectory,
+    truth: Trajectory | None = None,
+    stand_xy_m: Points2 | None = None,
+) -> TrajectoryAccuracy:
     """Correction magnitude over time and, with ``truth``, the errors before and after.
 
     Parameters
@@ -571,7 +662,8 @@ def trajectory_accuracy(input_trajectory: Trajectory, corrected_trajectory: Traj
     if len(correction) != len(input_trajectory):
         raise InputFormatError(
             f"the corrected trajectory covers only {len(correction)} of the input's {len(input_trajectory)} "
-            "samples: it does not belong to this input trajectory")
+            "samples: it does not belong to this input trajectory"
+        )
     t0 = float(input_trajectory.time_s[0])
     if truth is None:
         return TrajectoryAccuracy(correction, gnss_sigma(input_trajectory), t0_s=t0)

@@ -32,12 +32,26 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
         plotter.subplot(0, col)
         cloud = pv.PolyData(np.asarray(xyz, dtype=np.float64))
         cloud["time since start (s)"] = np.asarray(time_s, dtype=np.float64)
-        plotter.add_points(cloud, scalars="time since start (s)", cmap="turbo", point_size=4.5,
-                           render_points_as_spheres=True, show_scalar_bar=col == 1,
-                           scalar_bar_args={"title": "point time since the start (s): one colour per pass",
-                                            "vertical": False, "position_x": 0.2, "position_y": 0.03,
-                                            "width": 0.6, "height": 0.06, "title_font_size": 15,
-                                            "label_font_size": 13, "fmt": "%.0f", "color": "black"})
+        plotter.add_points(
+            cloud,
+            scalars="time since start (s)",
+            cmap="turbo",
+            point_size=4.5,
+            render_points_as_spheres=True,
+            show_scalar_bar=col == 1,
+            scalar_bar_args={
+                "title": "point time since the start (s): one colour per pass",
+                "vertical": False,
+                "position_x": 0.2,
+                "position_y": 0.03,
+                "width": 0.6,
+                "height": 0.06,
+                "title_font_size": 15,
+                "label_font_size": 13,
+                "fmt": "%.0f",
+                "color": "black",
+            },
+        )
         plotter.add_text(f"DBH slice, {title}", font_size=13, position="upper_left", color="black")
         plotter.add_axes(color="black", line_width=2, labels_off=False)
         # Oblique from the south-south-east, above: the stems stand up, the passes' arcs show side by side.

@@ -11,6 +11,22 @@ from .real import RESIMULATED_FILES, ResimulatedSurvey, ResimulationParams, resi
 from .scene import Scene, load_scene, scanner_names, scene_names, with_scanner
 from .survey import SimulatedSurvey, scene_for_duration, simulate_survey, stem_passes, true_terrain
 
-__all__ = ["RESIMULATED_FILES", "ResimulatedSurvey", "ResimulationParams", "Scene", "SimulatedSurvey", "SURVEY_FILES",
-           "load_scene", "resimulate", "save_resimulated", "save_survey", "scanner_names", "scene_for_duration",
-           "scene_names", "simulate_survey", "stem_passes", "true_terrain", "with_scanner"]
+__all__ = [
+    "RESIMULATED_FILES",
+    "ResimulatedSurvey",
+    "ResimulationParams",
+    "Scene",
+    "SimulatedSurvey",
+    "SURVEY_FILES",
+    "load_scene",
+    "resimulate",
+    "save_resimulated",
+    "save_survey",
+    "scanner_names",
+    "scene_for_duration",
+    "scene_names",
+    "simulate_survey",
+    "stem_passes",
+    "true_terrain",
+    "with_scanner",
+]

@@ -17,8 +17,8 @@ from .scene import SPECIES, Scene
 
 F64 = NDArray[np.float64]
 
-TERRAIN_CELL_M = 0.25   # heightfield resolution: finer than micro-relief wavelengths / 3
-STEM_SEGMENT_M = 0.5    # stems are chains of truncated cones this long
+TERRAIN_CELL_M = 0.25  # heightfield resolution: finer than micro-relief wavelengths / 3
+STEM_SEGMENT_M = 0.5  # stems are chains of truncated cones this long
 BARK_HARMONICS = 4
 
 
@@ -43,8 +43,9 @@ class Terrain:
         ix, iy = fx.astype(np.int64), fy.astype(np.int64)
         wx, wy = fx - ix, fy - iy
         h = self.heights_m
-        return ((h[iy, ix] * (1 - wx) + h[iy, ix + 1] * wx) * (1 - wy)
-                + (h[iy + 1, ix] * (1 - wx) + h[iy + 1, ix + 1] * wx) * wy)
+        return (h[iy, ix] * (1 - wx) + h[iy, ix + 1] * wx) * (1 - wy) + (
+            h[iy + 1, ix] * (1 - wx) + h[iy + 1, ix + 1] * wx
+        ) * wy
 
 
 def make_terrain(scene: Scene, bounds_m: tuple[float, float, float, float], rng: np.random.Generator) -> Terrain:
@@ -73,16 +74,16 @@ def make_terrain(scene: Scene, bounds_m: tuple[float, float, float, float], rng:
 class Trees:
     """Per-tree geometry (n_trees rows): where the stem stands, how thick, tall and leaning it is."""
 
-    xy_m: F64                  # (t, 2) stem base position
-    base_z_m: F64              # (t,) terrain height at the base
-    dbh_m: F64                 # (t,)
-    height_m: F64              # (t,)
-    lean_deg: F64              # (t,)
-    lean_azimuth_rad: F64      # (t,) direction of lean, counter-clockwise from east
+    xy_m: F64  # (t, 2) stem base position
+    base_z_m: F64  # (t,) terrain height at the base
+    dbh_m: F64  # (t,)
+    height_m: F64  # (t,)
+    lean_deg: F64  # (t,)
+    lean_azimuth_rad: F64  # (t,) direction of lean, counter-clockwise from east
     species: NDArray[np.str_]  # (t,)
-    bark_amp_m: F64            # (t, BARK_HARMONICS)
-    bark_freq: F64             # (t, BARK_HARMONICS, 2) angular (1/rad) and axial (rad/m) frequencies
-    bark_phase: F64            # (t, BARK_HARMONICS)
+    bark_amp_m: F64  # (t, BARK_HARMONICS)
+    bark_freq: F64  # (t, BARK_HARMONICS, 2) angular (1/rad) and axial (rad/m) frequencies
+    bark_phase: F64  # (t, BARK_HARMONICS)
 
     def __len__(self) -> int:
         return int(self.dbh_m.shape[0])
@@ -104,8 +105,9 @@ class Trees:
     def bark_relief_m(self, tree: NDArray[np.int64], theta_rad: F64, s_m: F64) -> F64:
         """Radial bark relief at angle theta around the axis and axial distance s (arrays of one length)."""
         fq = self.bark_freq[tree]
-        arg = (fq[..., 0] * np.asarray(theta_rad)[:, None] + fq[..., 1] * np.asarray(s_m)[:, None]
-               + self.bark_phase[tree])
+        arg = (
+            fq[..., 0] * np.asarray(theta_rad)[:, None] + fq[..., 1] * np.asarray(s_m)[:, None] + self.bark_phase[tree]
+        )
         return np.sum(self.bark_amp_m[tree] * np.sin(arg), axis=1)
 
 
@@ -116,11 +118,11 @@ class Stand:
     trees: Trees
     # stem segments (truncated cones along the axis)
     seg_tree: NDArray[np.int64]
-    seg_p0_m: F64             # (s, 3) axis start
-    seg_p1_m: F64             # (s, 3) axis end
-    seg_r0_m: F64             # (s,)
-    seg_r1_m: F64             # (s,)
-    seg_h0_m: F64             # (s,) height above base of p0 (for bark relief)
+    seg_p0_m: F64  # (s, 3) axis start
+    seg_p1_m: F64  # (s, 3) axis end
+    seg_r0_m: F64  # (s,)
+    seg_r1_m: F64  # (s,)
+    seg_h0_m: F64  # (s,) height above base of p0 (for bark relief)
     # branches (cylinders)
     branch_tree: NDArray[np.int64]
     branch_p0_m: F64
@@ -129,7 +131,7 @@ class Stand:
     # turbid volumes: crowns and shrubs (vertical spheroids)
     volume_tree: NDArray[np.int64]  # tree index, or -1 for a shrub
     volume_centre_m: F64
-    volume_radii_m: F64             # (v, 2) horizontal and vertical semi-axes
+    volume_radii_m: F64  # (v, 2) horizontal and vertical semi-axes
     volume_extinction_per_m: F64
 
 
@@ -137,7 +139,7 @@ def taper_radius(r_dbh_m: F64, height_m: F64, h_m: F64) -> F64:
     """Stem radius at height h above base: concave taper with butt swell, r(1.3 m) = r_dbh exactly."""
     rel = np.clip((height_m - h_m) / (height_m - 1.3), 0.0, None)
     swell = (1 + 0.25 * np.exp(-np.clip(h_m, 0, None) / 0.45)) / (1 + 0.25 * np.exp(-1.3 / 0.45))
-    return np.maximum(r_dbh_m * rel ** 0.75 * swell, 0.004)
+    return np.maximum(r_dbh_m * rel**0.75 * swell, 0.004)
 
 
 def _sweep_m(h: F64, lean_tan: F64, lean_az: F64) -> tuple[F64, F64]:
@@ -184,7 +186,7 @@ def _draw_dbh(scene: Scene, n: int, rng: np.random.Generator) -> F64:
     """Gamma-distributed DBH (right-skewed like boreal stands), truncated to [min, max]."""
     st = scene.stand
     mean, sd = st.dbh_mean_m, max(st.dbh_sd_m, 1e-4)
-    shape, scale = (mean / sd) ** 2, sd ** 2 / mean
+    shape, scale = (mean / sd) ** 2, sd**2 / mean
     out = np.empty(0)
     while out.size < n:
         d = rng.gamma(shape, scale, 4 * n + 16)
@@ -210,8 +212,9 @@ def make_stand(scene: Scene, terrain: Terrain, rng: np.random.Generator) -> Stan
     lean_az = rng.uniform(0, 2 * np.pi, n)
     base_z = terrain.height(xy[:, 0], xy[:, 1])
     bark_amp = st.bark_roughness_m * rng.uniform(0.3, 1.0, (n, BARK_HARMONICS)) / np.sqrt(BARK_HARMONICS)
-    bark_freq = np.stack([rng.integers(5, 40, (n, BARK_HARMONICS)).astype(float),
-                          rng.uniform(2.0, 12.0, (n, BARK_HARMONICS))], axis=-1)
+    bark_freq = np.stack(
+        [rng.integers(5, 40, (n, BARK_HARMONICS)).astype(float), rng.uniform(2.0, 12.0, (n, BARK_HARMONICS))], axis=-1
+    )
     bark_phase = rng.uniform(0, 2 * np.pi, (n, BARK_HARMONICS))
     trees = Trees(xy, base_z, dbh, height, lean, lean_az, species, bark_amp, bark_freq, bark_phase)
     return Stand(trees, *_stem_segments(trees), *_branches(scene, trees, rng), *_volumes(scene, trees, terrain, rng))
@@ -264,8 +267,7 @@ def _branches(scene: Scene, stand: Trees, rng: np.random.Generator):
             rs.append(radius)
     if not trees:
         return np.empty(0, np.int64), np.empty((0, 3)), np.empty((0, 3)), np.empty(0)
-    return (np.concatenate(trees).astype(np.int64), np.concatenate(p0s), np.concatenate(p1s),
-            np.concatenate(rs))
+    return (np.concatenate(trees).astype(np.int64), np.concatenate(p0s), np.concatenate(p1s), np.concatenate(rs))
 
 
 def _volumes(scene: Scene, stand: Trees, terrain: Terrain, rng: np.random.Generator):
@@ -287,15 +289,19 @@ def _volumes(scene: Scene, stand: Trees, terrain: Terrain, rng: np.random.Genera
         sxy = rng.uniform((0, 0), (p.size_x_m, p.size_y_m), (m, 2))
         lanes = lane_y_m(scene)
         sxy = sxy[np.min(np.abs(sxy[:, 1:2] - lanes[None, :]), axis=1) > scene.stand.trail_half_width_m * 0.8]
-        sh = rng.uniform(0.2, 0.8, len(sxy))        # vertical semi-axis
-        sr = rng.uniform(0.25, 0.9, len(sxy))       # horizontal semi-axis
+        sh = rng.uniform(0.2, 0.8, len(sxy))  # vertical semi-axis
+        sr = rng.uniform(0.25, 0.9, len(sxy))  # horizontal semi-axis
         sz = terrain.height(sxy[:, 0], sxy[:, 1]) + sh * 0.8
         centres.append(np.column_stack([sxy, sz]))
         radii.append(np.column_stack([sr, sh]))
         exts.append(rng.uniform(2.0, 5.0, len(sxy)))
         owner.append(np.full(len(sxy), -1))
-    return (np.concatenate(owner).astype(np.int64), np.concatenate(centres), np.concatenate(radii),
-            np.concatenate(exts))
+    return (
+        np.concatenate(owner).astype(np.int64),
+        np.concatenate(centres),
+        np.concatenate(radii),
+        np.concatenate(exts),
+    )
 
 
 def reference_stems(stand: Trees, min_dbh_m: float = 0.0) -> dict[str, np.ndarray]:
@@ -304,7 +310,9 @@ def reference_stems(stand: Trees, min_dbh_m: float = 0.0) -> dict[str, np.ndarra
     centre = stand.axis_point(keep, np.full(len(keep), 1.3))
     return {
         "id": np.array([f"T{i:05d}" for i in keep]),
-        "x": centre[:, 0], "y": centre[:, 1], "z": centre[:, 2],
+        "x": centre[:, 0],
+        "y": centre[:, 1],
+        "z": centre[:, 2],
         "dbh": stand.dbh_m[keep],
         "height": stand.height_m[keep],
         "lean_deg": stand.lean_deg[keep],

@@ -39,7 +39,7 @@ def canopy_cover(stand: Stand, xy_m: F64, bounds_m: tuple[float, float, float, f
     grid = np.zeros((ny, nx))
     ix = np.clip(((c[:, 0] - xmin) / CANOPY_CELL_M).astype(int), 0, nx - 1)
     iy = np.clip(((c[:, 1] - ymin) / CANOPY_CELL_M).astype(int), 0, ny - 1)
-    np.add.at(grid, (iy, ix), np.pi * r ** 2 / CANOPY_CELL_M ** 2)
+    np.add.at(grid, (iy, ix), np.pi * r**2 / CANOPY_CELL_M**2)
     # Factor 3: satellites sit 30-60° above the horizon, so their paths cross ~3x the vertical crown area.
     cover = 1 - np.exp(-3.0 * gaussian_filter(grid, sigma=10.0 / CANOPY_CELL_M, mode="constant"))
     jx = np.clip(((xy_m[:, 0] - xmin) / CANOPY_CELL_M).astype(int), 0, nx - 1)
@@ -47,8 +47,9 @@ def canopy_cover(stand: Stand, xy_m: F64, bounds_m: tuple[float, float, float, f
     return cover[jy, jx]
 
 
-def _gauss_markov(n_components: int, duration_s: float, correlation_s: float, t: F64, t0: float,
-                  rng: np.random.Generator) -> F64:
+def _gauss_markov(
+    n_components: int, duration_s: float, correlation_s: float, t: F64, t0: float, rng: np.random.Generator
+) -> F64:
     """Unit-variance, smooth, correlated noise (n, k): AR(1) filtered twice at 1 Hz, cubic to ``t``."""
     n = int(np.ceil(duration_s)) + 4
     phi = np.exp(-1.0 / correlation_s)
@@ -74,9 +75,9 @@ def _envelope(cover: F64, t: F64, degrade_s: float, recover_s: float) -> F64:
     return out
 
 
-def navigation_solution(scene: Scene, truth: Trajectory, stand: Stand,
-                        bounds_m: tuple[float, float, float, float], rng: np.random.Generator
-                        ) -> tuple[Trajectory, dict[str, F64]]:
+def navigation_solution(
+    scene: Scene, truth: Trajectory, stand: Stand, bounds_m: tuple[float, float, float, float], rng: np.random.Generator
+) -> tuple[Trajectory, dict[str, F64]]:
     """The erroneous trajectory the GNSS-IMU delivers, with its reported 1-σ columns.
 
     Returns the trajectory and the injected errors per sample: ``dxyz_m`` (n, 3) and ``drpy_deg`` (n, 3).
@@ -88,8 +89,9 @@ def navigation_solution(scene: Scene, truth: Trajectory, stand: Stand,
     return nav, {**injected, "canopy_cover": cover}
 
 
-def navigation_with_degradation(truth: Trajectory, degradation: F64, g: GnssSection, rng: np.random.Generator
-                                ) -> tuple[Trajectory, dict[str, F64]]:
+def navigation_with_degradation(
+    truth: Trajectory, degradation: F64, g: GnssSection, rng: np.random.Generator
+) -> tuple[Trajectory, dict[str, F64]]:
     """The GNSS-IMU solution given how degraded its reception is per sample (0 open sky … 1 lost).
 
     Returns the trajectory (with reported 1-σ columns) and ``dxyz_m``, ``drpy_deg``, ``envelope`` per sample.

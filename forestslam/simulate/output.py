@@ -37,22 +37,45 @@ def save_survey(outdir: str | Path, survey: SimulatedSurvey) -> dict[str, Path]:
     fields = {k: survey.fields[k] for k in ("intensity", "return_number", "number_of_returns")}
     extra = {k: survey.fields[k] for k in ("truth_class", "truth_tree")} if out.truth_labels else {}
     paths = {name: outdir / name for name in SURVEY_FILES}
-    write_points(paths["survey.laz"], survey.xyz_m + survey.origin_m, gps_time_s=survey.gps_time_s,
-                 gps_time_type="adjusted_standard", point_format_id=6, version="1.4",
-                 offsets=np.floor(survey.origin_m / 1000.0) * 1000.0, crs_wkt=EPSG_3067_WKT,
-                 fields=fields, extra_fields=extra, system_identifier="forestslam simulate")
+    write_points(
+        paths["survey.laz"],
+        survey.xyz_m + survey.origin_m,
+        gps_time_s=survey.gps_time_s,
+        gps_time_type="adjusted_standard",
+        point_format_id=6,
+        version="1.4",
+        offsets=np.floor(survey.origin_m / 1000.0) * 1000.0,
+        crs_wkt=EPSG_3067_WKT,
+        fields=fields,
+        extra_fields=extra,
+        system_identifier="forestslam simulate",
+    )
     write_trajectory(paths["trajectory.csv"], _in_time_base(survey.navigation, out.trajectory_time_base, out.gps_week))
-    write_trajectory(paths["truth_trajectory.csv"], _in_time_base(survey.truth, out.trajectory_time_base, out.gps_week),
-                     include_sigmas=False)
+    write_trajectory(
+        paths["truth_trajectory.csv"],
+        _in_time_base(survey.truth, out.trajectory_time_base, out.gps_week),
+        include_sigmas=False,
+    )
     write_stem_table(paths["reference_stems.csv"], survey.reference, origin_m=survey.origin_m)
-    write_json(paths["scene.json"], {
-        "scene": dataclasses.asdict(survey.scene),
-        "seed": survey.seed,
-        "origin_m": survey.origin_m,
-        "time_base": {"cloud": "adjusted_standard", "trajectory": out.trajectory_time_base, "gps_week": out.gps_week},
-        "truth_classes": {"0": "none", "1": "ground", "2": "stem", "3": "branch", "4": "foliage", "5": "shrub"},
-        "terrain": {"x0_m": survey.terrain.x0_m, "y0_m": survey.terrain.y0_m, "cell_m": survey.terrain.cell_m,
-                    "shape": list(survey.terrain.heights_m.shape)},
-        "summary": survey.summary,
-    })
+    write_json(
+        paths["scene.json"],
+        {
+            "scene": dataclasses.asdict(survey.scene),
+            "seed": survey.seed,
+            "origin_m": survey.origin_m,
+            "time_base": {
+                "cloud": "adjusted_standard",
+                "trajectory": out.trajectory_time_base,
+                "gps_week": out.gps_week,
+            },
+            "truth_classes": {"0": "none", "1": "ground", "2": "stem", "3": "branch", "4": "foliage", "5": "shrub"},
+            "terrain": {
+                "x0_m": survey.terrain.x0_m,
+                "y0_m": survey.terrain.y0_m,
+                "cell_m": survey.terrain.cell_m,
+                "shape": list(survey.terrain.heights_m.shape),
+            },
+            "summary": survey.summary,
+        },
+    )
     return paths

@@ -44,7 +44,7 @@ def plan_path(scene: Scene) -> F64:
     lanes = lane_y_m(scene)
     lx = scene.plot.size_x_m
     west, east = road_x_m(scene)
-    rc = min(4.0, (0 - west) / 2)                 # road ↔ lane quarter turns
+    rc = min(4.0, (0 - west) / 2)  # road ↔ lane quarter turns
     r_u = (lanes[1] - lanes[0]) / 2 if len(lanes) > 1 else 3.0
     road_len = scene.platform.road_length_m
     pieces = []
@@ -66,11 +66,11 @@ def plan_path(scene: Scene) -> F64:
                 x_start = -1.0
     # Leave the stand onto the road on the side we are heading to, and drive on.
     y_last = lanes[-1]
-    if len(lanes) % 2 == 1:   # heading east
+    if len(lanes) % 2 == 1:  # heading east
         pieces.append(_line(np.array([lx + 1.0, y_last]), np.array([east - rc, y_last])))
         pieces.append(_arc(np.array([east - rc, y_last + rc]), rc, -np.pi / 2, 0.0))
         pieces.append(_line(np.array([east, y_last + rc]), np.array([east, y_last + rc + road_len])))
-    else:                     # heading west
+    else:  # heading west
         pieces.append(_line(np.array([-1.0, y_last]), np.array([west + rc, y_last])))
         pieces.append(_arc(np.array([west + rc, y_last + rc]), rc, -np.pi / 2, -np.pi))
         pieces.append(_line(np.array([west, y_last + rc]), np.array([west, y_last + rc + road_len])))
@@ -135,8 +135,8 @@ def drive(scene: Scene, path: F64, terrain: Terrain, t0_s: float, rng: np.random
     half = 0.5
     dh_fwd = terrain.height(x + half * fx, y + half * fy) - terrain.height(x - half * fx, y - half * fy)
     dh_left = terrain.height(x - half * fy, y + half * fx) - terrain.height(x + half * fy, y - half * fx)
-    pitch = -np.degrees(np.arctan2(dh_fwd, 2 * half))   # nose up uphill = negative pitch (Ry convention)
-    roll = np.degrees(np.arctan2(dh_left, 2 * half))    # left side higher = positive roll
+    pitch = -np.degrees(np.arctan2(dh_fwd, 2 * half))  # nose up uphill = negative pitch (Ry convention)
+    roll = np.degrees(np.arctan2(dh_left, 2 * half))  # left side higher = positive roll
     z = terrain.height(x, y) + pf.sensor_height_m
     # Platform dynamics: ATV vibration or the walker's sway and bounce.
     moving_f = (t > STATIC_START_S).astype(np.float64)
@@ -147,10 +147,12 @@ def drive(scene: Scene, path: F64, terrain: Terrain, t0_s: float, rng: np.random
         pitch = pitch + moving_f * 0.8 * np.sin(2 * np.pi * f_step * t + ph[1])
         z = z + moving_f * 0.03 * np.sin(2 * np.pi * f_step * t + ph[2])
     else:
-        roll = roll + moving_f * (0.25 * np.sin(2 * np.pi * 2.3 * t + ph[0])
-                                  + 0.1 * np.sin(2 * np.pi * 5.1 * t + ph[1]))
-        pitch = pitch + moving_f * (0.2 * np.sin(2 * np.pi * 1.7 * t + ph[2])
-                                    + 0.1 * np.sin(2 * np.pi * 4.3 * t + ph[3]))
+        roll = roll + moving_f * (
+            0.25 * np.sin(2 * np.pi * 2.3 * t + ph[0]) + 0.1 * np.sin(2 * np.pi * 5.1 * t + ph[1])
+        )
+        pitch = pitch + moving_f * (
+            0.2 * np.sin(2 * np.pi * 1.7 * t + ph[2]) + 0.1 * np.sin(2 * np.pi * 4.3 * t + ph[3])
+        )
         z = z + moving_f * 0.01 * np.sin(2 * np.pi * 3.1 * t + ph[4])
     rpy = np.column_stack([roll, pitch, np.degrees(yaw)])
     return Trajectory.from_rpy(t0_s + t, np.column_stack([x, y, z]), rpy)

@@ -61,8 +61,7 @@ Points3 = NDArray[np.float64]  # (n, 3) metres
 
 GPS_WEEK_S = 604800.0
 ADJUSTED_STANDARD_OFFSET_S = 1e9
-RESIMULATED_FILES = ("survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv",
-                     "resimulation.json")
+RESIMULATED_FILES = ("survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "resimulation.json")
 _MAX_FOOTPRINT_BINS = 12  # a patch this close covers many bins; wider filters only cost time
 _CLEAR_BAND_M = (0.3, 2.5)  # what a walker bumps into: stems, shrubs, low branches
 
@@ -78,10 +77,12 @@ class ResimulationParams:
 
     lane_count: int = param(3, "1", "lanes across the cloud, back and forth (when lane_y_m is empty)", 1, 100)
     lane_spacing_m: float = param(0.0, "m", "distance between lanes (0: spread across the cloud's width)", 0.0, 100.0)
-    lane_y_m: tuple = param((), "m", "explicit lane y positions in the cloud's local frame "
-                            "(overrides count and spacing)")
-    lane_margin_m: float = param(1.0, "m", "first and last automatic lane lie this far outside the cloud's y extent",
-                                 -50.0, 50.0)
+    lane_y_m: tuple = param(
+        (), "m", "explicit lane y positions in the cloud's local frame (overrides count and spacing)"
+    )
+    lane_margin_m: float = param(
+        1.0, "m", "first and last automatic lane lie this far outside the cloud's y extent", -50.0, 50.0
+    )
     lane_overrun_m: float = param(3.0, "m", "lanes run this far beyond the cloud's x extent before turning", 0.5, 50.0)
     road_offset_m: float = param(15.0, "m", "open road this far west (or east) of the lanes' ends", 2.0, 500.0)
     road_length_m: float = param(20.0, "m", "open road driven before entering and after leaving the stand", 0.0, 1000.0)
@@ -92,11 +93,21 @@ class ResimulationParams:
     min_range_m: float = param(0.5, "m", "closest return", 0.0, 10.0)
     max_range_m: float = param(30.0, "m", "farthest return", 1.0, 1000.0)
     blind_sector_deg: float = param(60.0, "deg", "sector around nadir hidden by the operator", 0.0, 180.0)
-    point_footprint_m: float = param(0.08, "m", "surface patch a real point stands for when it hides what lies behind "
-                                     "it (0: nearest per bin only)", 0.0, 1.0)
+    point_footprint_m: float = param(
+        0.08,
+        "m",
+        "surface patch a real point stands for when it hides what lies behind it (0: nearest per bin only)",
+        0.0,
+        1.0,
+    )
     sensor_height_m: float = param(1.6, "m", "scanner (body origin) height above ground", 0.3, 5.0)
-    canopy_margin_m: float = param(3.0, "m", "the canopy over the cloud reaches this far beyond its extent (crowns "
-                                   "overhang the edge lanes)", 0.0, 100.0)
+    canopy_margin_m: float = param(
+        3.0,
+        "m",
+        "the canopy over the cloud reaches this far beyond its extent (crowns overhang the edge lanes)",
+        0.0,
+        100.0,
+    )
     gnss: GnssSection = field(default_factory=lambda: GnssSection(canopy_sigma_xy_m=0.35, degrade_s=5.0))
     origin_m: tuple = param((385000.0, 6790000.0, 0.0), "m", "EPSG:3067 world position of the cloud's local (0, 0, 0)")
     gps_week: int = param(2450, "week", "GPS week of the survey", 0, 5000)
@@ -112,11 +123,15 @@ class ResimulationParams:
             raise ConfigError(f"resimulation.origin_m must have 3 values (x, y, z), got {len(self.origin_m)}")
         lanes = np.asarray(self.lane_y_m, dtype=np.float64)
         if lanes.size and not np.all(np.diff(lanes) >= 1.0):
-            raise ConfigError(f"resimulation.lane_y_m = {list(self.lane_y_m)} m must increase by at least 1 m "
-                              "from lane to lane (the U-turns between them turn left)")
+            raise ConfigError(
+                f"resimulation.lane_y_m = {list(self.lane_y_m)} m must increase by at least 1 m "
+                "from lane to lane (the U-turns between them turn left)"
+            )
         if self.min_range_m >= self.max_range_m:
-            raise ConfigError(f"resimulation.min_range_m = {self.min_range_m} m must be below "
-                              f"resimulation.max_range_m = {self.max_range_m} m")
+            raise ConfigError(
+                f"resimulation.min_range_m = {self.min_range_m} m must be below "
+                f"resimulation.max_range_m = {self.max_range_m} m"
+            )
 
 
 @dataclass(frozen=True)
@@ -226,9 +241,9 @@ def _clearest_line(xyz_m: Points3, ground: Terrain, y_m: float, search_m: float)
 class Route:
     """The path's centreline and where on it each lane's straight lies."""
 
-    path_m: F64          # (m, 2) dense polyline, local metres
-    lane_s_m: F64        # (lanes, 2) arc length at the start and end of each lane's straight
-    lane_y_m: F64        # (lanes,)
+    path_m: F64  # (m, 2) dense polyline, local metres
+    lane_s_m: F64  # (lanes, 2) arc length at the start and end of each lane's straight
+    lane_y_m: F64  # (lanes,)
 
 
 def plan_route(bounds_m: tuple[float, float, float, float], lane_y_m: F64, params: ResimulationParams) -> Route:
@@ -260,11 +275,11 @@ def plan_route(bounds_m: tuple[float, float, float, float], lane_y_m: F64, param
                 pieces.append(_arc(np.array([xa, y + r_u]), r_u, 3 * np.pi / 2, np.pi / 2))
             x_start = x_end
     y_last = lanes[-1]
-    if len(lanes) % 2 == 1:   # heading east
+    if len(lanes) % 2 == 1:  # heading east
         pieces.append(_line(np.array([xb, y_last]), np.array([east - rc, y_last])))
         pieces.append(_arc(np.array([east - rc, y_last + rc]), rc, -np.pi / 2, 0.0))
         pieces.append(_line(np.array([east, y_last + rc]), np.array([east, y_last + rc + L])))
-    else:                     # heading west
+    else:  # heading west
         pieces.append(_line(np.array([xa, y_last]), np.array([west + rc, y_last])))
         pieces.append(_arc(np.array([west + rc, y_last + rc]), rc, -np.pi / 2, -np.pi))
         pieces.append(_line(np.array([west, y_last + rc]), np.array([west, y_last + rc + L])))
@@ -277,8 +292,7 @@ def plan_route(bounds_m: tuple[float, float, float, float], lane_y_m: F64, param
     return Route(path[keep], lane_s, lanes)
 
 
-def drive_route(route: Route, ground: Terrain, params: ResimulationParams, t0_s: float
-                ) -> tuple[Trajectory, F64]:
+def drive_route(route: Route, ground: Terrain, params: ResimulationParams, t0_s: float) -> tuple[Trajectory, F64]:
     """The truth trajectory along ``route`` from ``t0_s``: steady walking speed, slower in turns and at
     the two ends, heading along the path, roll = pitch = 0, height ``sensor_height_m`` above the ground.
 
@@ -316,8 +330,9 @@ def surface_normals(xyz_m: Points3, neighbours: int = 16) -> Points3:
     return np.asarray(pcd.normals, dtype=np.float64)
 
 
-def scan_lane(xyz_m: Points3, scanner_xyz_m: Points3, left_sign: float, params: ResimulationParams,
-              normals: Points3 | None = None) -> tuple[I64, I64]:
+def scan_lane(
+    xyz_m: Points3, scanner_xyz_m: Points3, left_sign: float, params: ResimulationParams, normals: Points3 | None = None
+) -> tuple[I64, I64]:
     """The points a 2-D profiler sees from one lane, and the profile each is seen in.
 
     Parameters
@@ -352,8 +367,9 @@ def scan_lane(xyz_m: Points3, scanner_xyz_m: Points3, left_sign: float, params: 
     n_bins = int(np.ceil(2 * np.pi / step - 1e-9))
     j = np.minimum((phi / step).astype(np.int64), n_bins - 1)
     half_blind = np.radians(p.blind_sector_deg) / 2
-    candidate = np.flatnonzero((rng >= p.min_range_m) & (rng <= p.max_range_m)
-                               & (phi >= half_blind) & (phi <= 2 * np.pi - half_blind))
+    candidate = np.flatnonzero(
+        (rng >= p.min_range_m) & (rng <= p.max_range_m) & (phi >= half_blind) & (phi <= 2 * np.pi - half_blind)
+    )
     # The nearest point per (profile, bin): what the beam hits first.
     cell = k[candidate] * n_bins + j[candidate]
     by_cell = np.lexsort((rng[candidate], cell))
@@ -366,17 +382,19 @@ def scan_lane(xyz_m: Points3, scanner_xyz_m: Points3, left_sign: float, params: 
         if normals is not None:
             dy, dz = d[kept, 1], d[kept, 2]
             n_dot_e = (normals[kept, 2] * dy - normals[kept, 1] * dz) / np.maximum(np.hypot(dy, dz), 1e-12)
-            across = np.sqrt(np.clip(1.0 - n_dot_e ** 2, 0.0, 1.0))
+            across = np.sqrt(np.clip(1.0 - n_dot_e**2, 0.0, 1.0))
         spacing = p.speed_mps / p.profile_rate_hz
-        visible = _not_hidden(k[kept], j[kept], rng[kept], across * p.point_footprint_m, n_bins,
-                              p.point_footprint_m, spacing, step)
+        visible = _not_hidden(
+            k[kept], j[kept], rng[kept], across * p.point_footprint_m, n_bins, p.point_footprint_m, spacing, step
+        )
         kept = kept[visible]
     kept = kept[np.lexsort((phi[kept], k[kept]))]  # the scanner's order: profile by profile, beam by beam
     return kept, k[kept]
 
 
-def _not_hidden(k: I64, j: I64, rng: F64, across_m: F64, n_bins: int, footprint_m: float, spacing_m: float,
-                step_rad: float) -> NDArray[np.bool_]:
+def _not_hidden(
+    k: I64, j: I64, rng: F64, across_m: F64, n_bins: int, footprint_m: float, spacing_m: float, step_rad: float
+) -> NDArray[np.bool_]:
     """Whether each cell's nearest point survives its neighbours' patches: a point hides the cells its
     patch covers (±h profiles along track, ±a bins for its extent ``across_m`` across the beam, more as
     it nears) if it lies more than ``footprint_m`` nearer; that tolerance keeps a surface from hiding
@@ -400,13 +418,18 @@ def _not_hidden(k: I64, j: I64, rng: F64, across_m: F64, n_bins: int, footprint_
 def canopy_over_cloud(xy_m: F64, bounds_m: tuple[float, float, float, float], margin_m: float) -> F64:
     """1 where the platform is under the stand's canopy (the cloud's extent grown by ``margin_m``), else 0."""
     xmin, ymin, xmax, ymax = bounds_m
-    inside = ((xy_m[:, 0] >= xmin - margin_m) & (xy_m[:, 0] <= xmax + margin_m)
-              & (xy_m[:, 1] >= ymin - margin_m) & (xy_m[:, 1] <= ymax + margin_m))
+    inside = (
+        (xy_m[:, 0] >= xmin - margin_m)
+        & (xy_m[:, 0] <= xmax + margin_m)
+        & (xy_m[:, 1] >= ymin - margin_m)
+        & (xy_m[:, 1] <= ymax + margin_m)
+    )
     return inside.astype(np.float64)
 
 
-def navigation_over_canopy(truth: Trajectory, canopy: F64, gnss: GnssSection, rng: np.random.Generator
-                           ) -> tuple[Trajectory, dict[str, F64]]:
+def navigation_over_canopy(
+    truth: Trajectory, canopy: F64, gnss: GnssSection, rng: np.random.Generator
+) -> tuple[Trajectory, dict[str, F64]]:
     """The erroneous trajectory a GNSS-IMU delivers, as :func:`forestslam.simulate.gnss.navigation_solution`
     builds it, with the canopy given per sample (0 open … 1 closed) instead of from simulated crowns.
 
@@ -417,8 +440,14 @@ def navigation_over_canopy(truth: Trajectory, canopy: F64, gnss: GnssSection, rn
 
 
 # --- 5. the whole re-simulation ----------------------------------------------------------------------
-def resimulate(xyz_m: Points3, seed: int, params: ResimulationParams | None = None, *,
-               reference_config: Config | None = None, with_reference: bool = True) -> ResimulatedSurvey:
+def resimulate(
+    xyz_m: Points3,
+    seed: int,
+    params: ResimulationParams | None = None,
+    *,
+    reference_config: Config | None = None,
+    with_reference: bool = True,
+) -> ResimulatedSurvey:
     """Re-simulate an MLS survey of a real cloud taken as the true world.
 
     Parameters
@@ -473,10 +502,30 @@ def resimulate(xyz_m: Points3, seed: int, params: ResimulationParams | None = No
     # 5. Georeference with the erroneous trajectory, as the survey's own processing does.
     xyz_err = reproject_points(true_xyz, gps_time, truth, navigation)
     origin = np.asarray(p.origin_m, dtype=np.float64)
-    reference = (reference_stems(xyz_m[np.unique(real_index)], origin, reference_config) if with_reference
-                 else _empty_reference())
-    survey = ResimulatedSurvey(p, seed, origin, xyz_err, gps_time, true_xyz, real_index, lane_of, lane_y, spans,
-                               truth, navigation, ground, reference, injected, bounds, {})
+    reference = (
+        reference_stems(xyz_m[np.unique(real_index)], origin, reference_config)
+        if with_reference
+        else _empty_reference()
+    )
+    survey = ResimulatedSurvey(
+        p,
+        seed,
+        origin,
+        xyz_err,
+        gps_time,
+        true_xyz,
+        real_index,
+        lane_of,
+        lane_y,
+        spans,
+        truth,
+        navigation,
+        ground,
+        reference,
+        injected,
+        bounds,
+        {},
+    )
     summary = summarize(survey, n_real=len(xyz_m))
     summary["generation_time_s"] = round(time.perf_counter() - started, 2)
     return dataclasses.replace(survey, summary=summary)
@@ -493,9 +542,15 @@ def reference_stems(true_xyz_m: Points3, origin_m: F64, config: Config | None = 
     from ..frontend.run import run_frontend_points
 
     stems = run_frontend_points(true_xyz_m, None, config, origin_m=origin_m, observe=False).stems
-    return {"id": np.array([f"R{i:04d}" for i in stems.id]), "x": np.asarray(stems.x_m), "y": np.asarray(stems.y_m),
-            "z": np.asarray(stems.z_m), "dbh": np.asarray(stems.dbh_m),
-            "arc_fraction": np.asarray(stems.arc_fraction), "rmse": np.asarray(stems.rmse_m)}
+    return {
+        "id": np.array([f"R{i:04d}" for i in stems.id]),
+        "x": np.asarray(stems.x_m),
+        "y": np.asarray(stems.y_m),
+        "z": np.asarray(stems.z_m),
+        "dbh": np.asarray(stems.dbh_m),
+        "arc_fraction": np.asarray(stems.arc_fraction),
+        "rmse": np.asarray(stems.rmse_m),
+    }
 
 
 def _empty_reference() -> dict[str, np.ndarray]:
@@ -523,8 +578,11 @@ def summarize(survey: ResimulatedSurvey, n_real: int) -> dict:
         "cloud_bounds_m": [round(float(b), 3) for b in survey.cloud_bounds_m],
         "reference_stems": int(len(ref["id"])),
         "reference_stems_dbh_ge_10cm": int(np.count_nonzero(ref["dbh"] >= 0.10)),
-        "horizontal_error_over_cloud_m": ({"mean": round(float(err_h[over].mean()), 4),
-                                           "max": round(float(err_h[over].max()), 4)} if over.any() else None),
+        "horizontal_error_over_cloud_m": (
+            {"mean": round(float(err_h[over].mean()), 4), "max": round(float(err_h[over].max()), 4)}
+            if over.any()
+            else None
+        ),
         "horizontal_error_m": {"mean": round(float(err_h.mean()), 4), "max": round(float(err_h.max()), 4)},
         "heading_error_deg_max": round(float(np.abs(survey.injected_error["drpy_deg"][:, 2]).max()), 4),
     }
@@ -551,20 +609,34 @@ def save_resimulated(outdir: str | Path, survey: ResimulatedSurvey) -> dict[str,
 
     outdir = Path(outdir)
     paths = {name: outdir / name for name in RESIMULATED_FILES}
-    write_points(paths["survey.laz"], survey.xyz_m + survey.origin_m, gps_time_s=survey.gps_time_s,
-                 gps_time_type="adjusted_standard", point_format_id=6, version="1.4",
-                 offsets=np.floor(survey.origin_m / 1000.0) * 1000.0, crs_wkt=EPSG_3067_WKT,
-                 extra_fields={"lane": survey.lane}, system_identifier="forestslam resimulate")
+    write_points(
+        paths["survey.laz"],
+        survey.xyz_m + survey.origin_m,
+        gps_time_s=survey.gps_time_s,
+        gps_time_type="adjusted_standard",
+        point_format_id=6,
+        version="1.4",
+        offsets=np.floor(survey.origin_m / 1000.0) * 1000.0,
+        crs_wkt=EPSG_3067_WKT,
+        extra_fields={"lane": survey.lane},
+        system_identifier="forestslam resimulate",
+    )
     write_trajectory(paths["trajectory.csv"], survey.navigation)
     write_trajectory(paths["truth_trajectory.csv"], survey.truth, include_sigmas=False)
     write_stem_table(paths["reference_stems.csv"], survey.reference, origin_m=survey.origin_m)
-    write_json(paths["resimulation.json"], {
-        "params": dataclasses.asdict(survey.params),
-        "seed": survey.seed,
-        "origin_m": survey.origin_m,
-        "time_base": {"cloud": "adjusted_standard", "trajectory": "adjusted_standard",
-                      "gps_week": survey.params.gps_week},
-        "reference": "stems found by forestslam's front-end in the true kept points (reference_stems)",
-        "summary": survey.summary,
-    })
+    write_json(
+        paths["resimulation.json"],
+        {
+            "params": dataclasses.asdict(survey.params),
+            "seed": survey.seed,
+            "origin_m": survey.origin_m,
+            "time_base": {
+                "cloud": "adjusted_standard",
+                "trajectory": "adjusted_standard",
+                "gps_week": survey.params.gps_week,
+            },
+            "reference": "stems found by forestslam's front-end in the true kept points (reference_stems)",
+            "summary": survey.summary,
+        },
+    )
     return paths

@@ -33,12 +33,12 @@ _K_STEM, _K_BRANCH, _K_VOLUME = 0, 1, 2
 class RayScene:
     """Flat arrays of the plot, laid out for the numba kernel."""
 
-    grid: tuple          # (x0, y0, cell, nx, ny, cell_start, item_kind, item_index)
-    terrain: tuple       # (x0, y0, cell, heights, max_slope, max_height)
-    stems: tuple         # (p0, axis, length, r0, r1, tree, h0, u, v)
-    bark: tuple          # (amp, freq, phase) per tree
-    branches: tuple      # (p0, axis, length, radius, tree)
-    volumes: tuple       # (centre, radii, extinction, tree)
+    grid: tuple  # (x0, y0, cell, nx, ny, cell_start, item_kind, item_index)
+    terrain: tuple  # (x0, y0, cell, heights, max_slope, max_height)
+    stems: tuple  # (p0, axis, length, r0, r1, tree, h0, u, v)
+    bark: tuple  # (amp, freq, phase) per tree
+    branches: tuple  # (p0, axis, length, radius, tree)
+    volumes: tuple  # (centre, radii, extinction, tree)
 
 
 def build_ray_scene(stand: Stand, terrain: Terrain, bounds_m: tuple[float, float, float, float]) -> RayScene:
@@ -51,12 +51,16 @@ def build_ray_scene(stand: Stand, terrain: Terrain, bounds_m: tuple[float, float
     br_axis = br_vec / np.maximum(br_len, 1e-12)[:, None]
     bark_max = np.abs(stand.trees.bark_amp_m).sum(axis=1)
     pad_s = np.maximum(stand.seg_r0_m, stand.seg_r1_m) + bark_max[stand.seg_tree]
-    lo = [np.minimum(stand.seg_p0_m[:, :2], stand.seg_p1_m[:, :2]) - pad_s[:, None],
-          np.minimum(stand.branch_p0_m[:, :2], stand.branch_p1_m[:, :2]) - stand.branch_r_m[:, None],
-          stand.volume_centre_m[:, :2] - stand.volume_radii_m[:, :1]]
-    hi = [np.maximum(stand.seg_p0_m[:, :2], stand.seg_p1_m[:, :2]) + pad_s[:, None],
-          np.maximum(stand.branch_p0_m[:, :2], stand.branch_p1_m[:, :2]) + stand.branch_r_m[:, None],
-          stand.volume_centre_m[:, :2] + stand.volume_radii_m[:, :1]]
+    lo = [
+        np.minimum(stand.seg_p0_m[:, :2], stand.seg_p1_m[:, :2]) - pad_s[:, None],
+        np.minimum(stand.branch_p0_m[:, :2], stand.branch_p1_m[:, :2]) - stand.branch_r_m[:, None],
+        stand.volume_centre_m[:, :2] - stand.volume_radii_m[:, :1],
+    ]
+    hi = [
+        np.maximum(stand.seg_p0_m[:, :2], stand.seg_p1_m[:, :2]) + pad_s[:, None],
+        np.maximum(stand.branch_p0_m[:, :2], stand.branch_p1_m[:, :2]) + stand.branch_r_m[:, None],
+        stand.volume_centre_m[:, :2] + stand.volume_radii_m[:, :1],
+    ]
     kinds = np.concatenate([np.full(len(a), k, np.int8) for k, a in enumerate(lo)])
     index = np.concatenate([np.arange(len(a)) for a in lo]).astype(np.int64)
     lo_all, hi_all = np.concatenate(lo), np.concatenate(hi)
@@ -69,10 +73,25 @@ def build_ray_scene(stand: Stand, terrain: Terrain, bounds_m: tuple[float, float
     slope = max(np.abs(np.diff(h, axis=0)).max(initial=0), np.abs(np.diff(h, axis=1)).max(initial=0)) / terrain.cell_m
     return RayScene(
         grid=(xmin, ymin, GRID_CELL_M, nx, ny, cell_start, item_kind, item_index),
-        terrain=(terrain.x0_m, terrain.y0_m, terrain.cell_m, np.ascontiguousarray(h), 1.5 * slope + 0.05,
-                 float(h.max())),
-        stems=(stand.seg_p0_m, seg_axis, seg_len, stand.seg_r0_m, stand.seg_r1_m, stand.seg_tree,
-               stand.seg_h0_m, su, sv),
+        terrain=(
+            terrain.x0_m,
+            terrain.y0_m,
+            terrain.cell_m,
+            np.ascontiguousarray(h),
+            1.5 * slope + 0.05,
+            float(h.max()),
+        ),
+        stems=(
+            stand.seg_p0_m,
+            seg_axis,
+            seg_len,
+            stand.seg_r0_m,
+            stand.seg_r1_m,
+            stand.seg_tree,
+            stand.seg_h0_m,
+            su,
+            sv,
+        ),
         bark=(stand.trees.bark_amp_m, np.ascontiguousarray(stand.trees.bark_freq), stand.trees.bark_phase),
         branches=(stand.branch_p0_m, br_axis, br_len, stand.branch_r_m, stand.branch_tree),
         volumes=(stand.volume_centre_m, stand.volume_radii_m, stand.volume_extinction_per_m, stand.volume_tree),
@@ -173,8 +192,9 @@ def _terrain_h(tx0, ty0, tcell, th, x, y):
     fy = min(max((y - ty0) / tcell, 0.0), ny - 1.000001)
     ix, iy = int(fx), int(fy)
     wx, wy = fx - ix, fy - iy
-    return ((th[iy, ix] * (1 - wx) + th[iy, ix + 1] * wx) * (1 - wy)
-            + (th[iy + 1, ix] * (1 - wx) + th[iy + 1, ix + 1] * wx) * wy)
+    return (th[iy, ix] * (1 - wx) + th[iy, ix + 1] * wx) * (1 - wy) + (
+        th[iy + 1, ix] * (1 - wx) + th[iy + 1, ix + 1] * wx
+    ) * wy
 
 
 @nb.njit
@@ -203,8 +223,7 @@ def _terrain_hit(ox, oy, oz, dx, dy, dz, t_min, t_max, terrain):
 
 
 @nb.njit
-def _nearest_hit(ox, oy, oz, dx, dy, dz, t_min, t_max, seed, beam, salt, grid, terrain, stems, bark,
-                 branches, volumes):
+def _nearest_hit(ox, oy, oz, dx, dy, dz, t_min, t_max, seed, beam, salt, grid, terrain, stems, bark, branches, volumes):
     """(t, kind, object, cos_incidence) of the nearest hit beyond t_min, or (inf, NONE, -1, 0)."""
     gx0, gy0, gcell, nx, ny, cell_start, item_kind, item_index = grid
     sp0, sax, slen, sr0, sr1, stree, sh0, su, sv = stems
@@ -251,15 +270,32 @@ def _nearest_hit(ox, oy, oz, dx, dy, dz, t_min, t_max, seed, beam, salt, grid, t
                     rho = 0.0
                     t = np.inf
                     for _ in range(3):  # fixed point: smooth cone, then cone offset by the bark relief there
-                        t, s = _cone_hit(ox, oy, oz, dx, dy, dz, sp0[i, 0], sp0[i, 1], sp0[i, 2],
-                                         sax[i, 0], sax[i, 1], sax[i, 2], slen[i], sr0[i] + rho, k, t_min)
+                        t, s = _cone_hit(
+                            ox,
+                            oy,
+                            oz,
+                            dx,
+                            dy,
+                            dz,
+                            sp0[i, 0],
+                            sp0[i, 1],
+                            sp0[i, 2],
+                            sax[i, 0],
+                            sax[i, 1],
+                            sax[i, 2],
+                            slen[i],
+                            sr0[i] + rho,
+                            k,
+                            t_min,
+                        )
                         if t == np.inf:
                             break
                         px = ox + t * dx - sp0[i, 0]
                         py = oy + t * dy - sp0[i, 1]
                         pz = oz + t * dz - sp0[i, 2]
-                        theta = np.arctan2(px * sv[i, 0] + py * sv[i, 1] + pz * sv[i, 2],
-                                           px * su[i, 0] + py * su[i, 1] + pz * su[i, 2])
+                        theta = np.arctan2(
+                            px * sv[i, 0] + py * sv[i, 1] + pz * sv[i, 2], px * su[i, 0] + py * su[i, 1] + pz * su[i, 2]
+                        )
                         rho = _bark(bamp, bfreq, bphase, stree[i], theta, sh0[i] + s)
                     if t < best_t:
                         px = ox + t * dx - sp0[i, 0]
@@ -271,14 +307,31 @@ def _nearest_hit(ox, oy, oz, dx, dy, dz, t_min, t_max, seed, beam, salt, grid, t
                         best_t, best_kind, best_obj = t, STEM, stree[i]
                         best_cos = abs(nxv * dx + nyv * dy + nzv * dz) / nn
                 elif kind == _K_BRANCH:
-                    t, s = _cone_hit(ox, oy, oz, dx, dy, dz, bp0[i, 0], bp0[i, 1], bp0[i, 2],
-                                     bax[i, 0], bax[i, 1], bax[i, 2], blen[i], brad[i], 0.0, t_min)
+                    t, s = _cone_hit(
+                        ox,
+                        oy,
+                        oz,
+                        dx,
+                        dy,
+                        dz,
+                        bp0[i, 0],
+                        bp0[i, 1],
+                        bp0[i, 2],
+                        bax[i, 0],
+                        bax[i, 1],
+                        bax[i, 2],
+                        blen[i],
+                        brad[i],
+                        0.0,
+                        t_min,
+                    )
                     if t < best_t:
                         best_t, best_kind, best_obj = t, BRANCH, btree[i]
                         best_cos = 0.6
                 else:
-                    t_in, t_out = _spheroid_span(ox, oy, oz, dx, dy, dz, vc[i, 0], vc[i, 1], vc[i, 2],
-                                                 vr[i, 0], vr[i, 1])
+                    t_in, t_out = _spheroid_span(
+                        ox, oy, oz, dx, dy, dz, vc[i, 0], vc[i, 1], vc[i, 2], vr[i, 0], vr[i, 1]
+                    )
                     t_in = max(t_in, t_min)
                     if t_in < t_out and t_in < best_t:
                         u = _uniform(seed, beam, i, salt)
@@ -312,8 +365,22 @@ if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
 
 
 @nb.njit(parallel=True, cache=True)
-def _cast(origins, dirs, beam_ids, seed, min_range, max_range, noise_sigma, p_second,
-          grid, terrain, stems, bark, branches, volumes):
+def _cast(
+    origins,
+    dirs,
+    beam_ids,
+    seed,
+    min_range,
+    max_range,
+    noise_sigma,
+    p_second,
+    grid,
+    terrain,
+    stems,
+    bark,
+    branches,
+    volumes,
+):
     n = origins.shape[0]
     rng_out = np.full((n, 2), np.nan)
     kind_out = np.zeros((n, 2), np.uint8)
@@ -325,8 +392,25 @@ def _cast(origins, dirs, beam_ids, seed, min_range, max_range, noise_sigma, p_se
         beam = beam_ids[b]
         t_start = min_range
         for r in range(2):
-            t, kind, obj, cosi = _nearest_hit(ox, oy, oz, dx, dy, dz, t_start, max_range, seed, beam, r * 101,
-                                              grid, terrain, stems, bark, branches, volumes)
+            t, kind, obj, cosi = _nearest_hit(
+                ox,
+                oy,
+                oz,
+                dx,
+                dy,
+                dz,
+                t_start,
+                max_range,
+                seed,
+                beam,
+                r * 101,
+                grid,
+                terrain,
+                stems,
+                bark,
+                branches,
+                volumes,
+            )
             if kind == NONE:
                 break
             u1 = _uniform(seed, beam, r, 991)
@@ -342,10 +426,33 @@ def _cast(origins, dirs, beam_ids, seed, min_range, max_range, noise_sigma, p_se
     return rng_out, kind_out, obj_out, cos_out
 
 
-def cast_beams(scene: RayScene, origins: F64, dirs: F64, beam_ids: NDArray[np.int64], *, seed: int,
-               min_range_m: float, max_range_m: float, range_noise_m: float, second_return_probability: float):
+def cast_beams(
+    scene: RayScene,
+    origins: F64,
+    dirs: F64,
+    beam_ids: NDArray[np.int64],
+    *,
+    seed: int,
+    min_range_m: float,
+    max_range_m: float,
+    range_noise_m: float,
+    second_return_probability: float,
+):
     """Ray-cast beams (unit directions). Returns per beam and return slot (n, 2): measured range (NaN if
     none), hit kind, object (tree index or -1) and |cos| of the incidence angle."""
-    return _cast(np.ascontiguousarray(origins), np.ascontiguousarray(dirs), np.ascontiguousarray(beam_ids),
-                 np.uint64(seed), min_range_m, max_range_m, range_noise_m, second_return_probability,
-                 scene.grid, scene.terrain, scene.stems, scene.bark, scene.branches, scene.volumes)
+    return _cast(
+        np.ascontiguousarray(origins),
+        np.ascontiguousarray(dirs),
+        np.ascontiguousarray(beam_ids),
+        np.uint64(seed),
+        min_range_m,
+        max_range_m,
+        range_noise_m,
+        second_return_probability,
+        scene.grid,
+        scene.terrain,
+        scene.stems,
+        scene.bark,
+        scene.branches,
+        scene.volumes,
+    )

@@ -33,8 +33,9 @@ class TerrainSection:
     slope_deg: float = param(2.0, "deg", "mean terrain slope", 0.0, 40.0)
     slope_azimuth_deg: float = param(30.0, "deg", "direction of steepest ascent, clockwise from north", -360.0, 360.0)
     relief_m: float = param(0.4, "m", "amplitude of rolling relief (wavelengths 10-40 m)", 0.0, 10.0)
-    micro_relief_m: float = param(0.04, "m", "amplitude of micro-relief (wavelengths 0.8-3 m: hummocks, stones)",
-                                  0.0, 0.5)
+    micro_relief_m: float = param(
+        0.04, "m", "amplitude of micro-relief (wavelengths 0.8-3 m: hummocks, stones)", 0.0, 0.5
+    )
 
 
 @dataclass(frozen=True)
@@ -49,8 +50,9 @@ class StandSection:
     min_spacing_m: float = param(1.4, "m", "smallest distance between stems", 0.3, 20.0)
     lean_max_deg: float = param(3.0, "deg", "largest stem lean (uniform in 0..max)", 0.0, 20.0)
     bark_roughness_m: float = param(0.003, "m", "amplitude of bark relief around the smooth stem", 0.0, 0.03)
-    dead_branch_probability: float = param(0.3, "1", "probability that a whorl below the crown keeps dead branches",
-                                           0.0, 1.0)
+    dead_branch_probability: float = param(
+        0.3, "1", "probability that a whorl below the crown keeps dead branches", 0.0, 1.0
+    )
     shrubs_per_ha: float = param(600.0, "1/ha", "undergrowth shrubs (turbid spheroids 0.2-1.6 m tall)", 0.0, 20000.0)
     trail_half_width_m: float = param(1.5, "m", "no stems this close to the driving lanes", 0.3, 10.0)
 
@@ -72,43 +74,73 @@ class ScannerSection:
     lidar (``beams`` channels at fixed elevations, all fired together every ``azimuth_step_deg`` while
     the head turns about the scanner's z axis). Presets live in ``configs/scanners/``."""
 
-    kind: str = param("profiler", "-", "profiler (one 2D scan plane) or spinning (multi-beam, turning about "
-                      "scanner z)", choices=SCANNER_KINDS)
+    kind: str = param(
+        "profiler",
+        "-",
+        "profiler (one 2D scan plane) or spinning (multi-beam, turning about scanner z)",
+        choices=SCANNER_KINDS,
+    )
     profile_rate_hz: float = param(50.0, "Hz", "profiler: 2D profiles per second", 1.0, 500.0)
     angular_step_deg: float = param(0.5, "deg", "profiler: angle between beams within a profile", 0.02, 10.0)
-    beams: int = param(16, "1", "spinning: channels, at elevations evenly from elevation_min_deg to "
-                       "elevation_max_deg", 1, 256)
-    elevation_min_deg: float = param(-15.0, "deg", "spinning: elevation of the lowest channel above the scanner's "
-                                     "x-y plane", -90.0, 90.0)
+    beams: int = param(
+        16, "1", "spinning: channels, at elevations evenly from elevation_min_deg to elevation_max_deg", 1, 256
+    )
+    elevation_min_deg: float = param(
+        -15.0, "deg", "spinning: elevation of the lowest channel above the scanner's x-y plane", -90.0, 90.0
+    )
     elevation_max_deg: float = param(15.0, "deg", "spinning: elevation of the highest channel", -90.0, 90.0)
     rotation_rate_hz: float = param(10.0, "Hz", "spinning: turns of the head per second", 1.0, 50.0)
     azimuth_step_deg: float = param(0.2, "deg", "spinning: azimuth between firings (must divide 360)", 0.01, 10.0)
-    mount_yaw_deg: float = param(-30.0, "deg", "scanner frame turned about body z (negative: to the right); "
-                                 "profiler: scanner x is the scan-plane normal, spinning: azimuth 0", -90.0, 90.0)
-    mount_pitch_deg: float = param(0.0, "deg", "then about the turned y (positive tips scanner x down and z forward: "
-                                   "the spin axis of a spinning scanner)", -90.0, 90.0)
+    mount_yaw_deg: float = param(
+        -30.0,
+        "deg",
+        "scanner frame turned about body z (negative: to the right); "
+        "profiler: scanner x is the scan-plane normal, spinning: azimuth 0",
+        -90.0,
+        90.0,
+    )
+    mount_pitch_deg: float = param(
+        0.0,
+        "deg",
+        "then about the turned y (positive tips scanner x down and z forward: the spin axis of a spinning scanner)",
+        -90.0,
+        90.0,
+    )
     lever_arm_m: tuple = param((0.3, 0.0, 0.4), "m", "scanner origin in the body frame (x fwd, y left, z up)")
-    blind_sector_deg: float = param(60.0, "deg", "sector blocked by the platform/operator (profiler: around the "
-                                    "scan plane's nadir; spinning: in azimuth around scanner -x)", 0.0, 180.0)
+    blind_sector_deg: float = param(
+        60.0,
+        "deg",
+        "sector blocked by the platform/operator (profiler: around the "
+        "scan plane's nadir; spinning: in azimuth around scanner -x)",
+        0.0,
+        180.0,
+    )
     min_range_m: float = param(0.6, "m", "closest return", 0.0, 10.0)
     max_range_m: float = param(60.0, "m", "farthest return", 1.0, 1000.0)
     range_noise_m: float = param(0.006, "m", "1-sigma range noise", 0.0, 0.2)
-    second_return_probability: float = param(0.3, "1", "chance a beam continues through foliage to a second return",
-                                             0.0, 1.0)
-    preset: str = param("", "-", "configs/scanners/ preset this section came from (simulate --scanner); empty: "
-                        "the scene's own scanner")
+    second_return_probability: float = param(
+        0.3, "1", "chance a beam continues through foliage to a second return", 0.0, 1.0
+    )
+    preset: str = param(
+        "", "-", "configs/scanners/ preset this section came from (simulate --scanner); empty: the scene's own scanner"
+    )
 
     def __post_init__(self) -> None:
         if self.kind != "spinning":
             return
         if self.elevation_min_deg > self.elevation_max_deg or (
-                self.beams > 1 and self.elevation_min_deg == self.elevation_max_deg):
-            raise ConfigError(f"scanner.elevation_min_deg = {self.elevation_min_deg} deg must be below "
-                              f"scanner.elevation_max_deg = {self.elevation_max_deg} deg for {self.beams} beams")
+            self.beams > 1 and self.elevation_min_deg == self.elevation_max_deg
+        ):
+            raise ConfigError(
+                f"scanner.elevation_min_deg = {self.elevation_min_deg} deg must be below "
+                f"scanner.elevation_max_deg = {self.elevation_max_deg} deg for {self.beams} beams"
+            )
         turns = 360.0 / self.azimuth_step_deg
         if abs(turns - round(turns)) > 1e-6:
-            raise ConfigError(f"scanner.azimuth_step_deg = {self.azimuth_step_deg} deg must divide 360 deg "
-                              f"(360 / step = {turns:.4f}); e.g. {360.0 / round(turns):.6g} deg")
+            raise ConfigError(
+                f"scanner.azimuth_step_deg = {self.azimuth_step_deg} deg must divide 360 deg "
+                f"(360 / step = {turns:.4f}); e.g. {360.0 / round(turns):.6g} deg"
+            )
 
 
 @dataclass(frozen=True)
@@ -124,16 +156,18 @@ class GnssSection:
     recover_s: float = param(20.0, "s", "time for the solution to reconverge on open road", 0.1, 600.0)
     jumps_per_min: float = param(0.0, "1/min", "sudden decimetre jumps of the horizontal error under canopy", 0.0, 60.0)
     jump_size_m: float = param(0.25, "m", "typical horizontal jump size", 0.0, 5.0)
-    sigma_report_error: float = param(0.35, "1", "log-normal spread of the reported 1-sigma around the true one",
-                                      0.0, 2.0)
+    sigma_report_error: float = param(
+        0.35, "1", "log-normal spread of the reported 1-sigma around the true one", 0.0, 2.0
+    )
 
 
 @dataclass(frozen=True)
 class OutputSection:
     gps_week: int = param(2450, "week", "GPS week of the survey (2026-12-16 is week 2449)", 0, 5000)
     start_sow_s: float = param(302400.0, "s", "GPS seconds of week at the survey start", 0.0, 604800.0)
-    trajectory_time_base: str = param("adjusted_standard", "-", "time base of trajectory.csv",
-                                      choices=("adjusted_standard", "week_seconds"))
+    trajectory_time_base: str = param(
+        "adjusted_standard", "-", "time base of trajectory.csv", choices=("adjusted_standard", "week_seconds")
+    )
     truth_labels: bool = param(True, "-", "store truth_class / truth_tree extra dimensions in survey.laz")
 
 
@@ -155,8 +189,10 @@ class Scene:
         if unknown:
             raise ConfigError(f"stand.species has unknown {unknown[0]!r}; known: {', '.join(SPECIES)}")
         if len(st.species) != len(st.species_weights):
-            raise ConfigError(f"stand.species ({len(st.species)}) and stand.species_weights "
-                              f"({len(st.species_weights)}) must have the same length")
+            raise ConfigError(
+                f"stand.species ({len(st.species)}) and stand.species_weights "
+                f"({len(st.species_weights)}) must have the same length"
+            )
         if st.dbh_min_m >= st.dbh_max_m:
             raise ConfigError(f"stand.dbh_min_m = {st.dbh_min_m} must be below stand.dbh_max_m = {st.dbh_max_m}")
         if len(self.scanner.lever_arm_m) != 3:
@@ -170,7 +206,7 @@ class Species:
     naslund_a: float
     naslund_b: float
     crown_base_fraction: float  # live crown starts at this fraction of tree height
-    crown_radius_m: float       # crown radius of a 20 cm tree
+    crown_radius_m: float  # crown radius of a 20 cm tree
     foliage_extinction_per_m: float
     live_branch_elevation_deg: tuple[float, float]
     whorl_spacing_m: float
@@ -226,11 +262,13 @@ def with_scanner(scene: Scene, name_or_path: str | Path) -> Scene:
     if tables:
         raise ConfigError(f"scanner preset {path}: [{tables[0]}] must be a table of keys")
     if unknown:
-        raise ConfigError(f"scanner preset {path}: unknown table [{unknown[0]}]; a preset has [scanner] "
-                          f"and optionally [platform]")
+        raise ConfigError(
+            f"scanner preset {path}: unknown table [{unknown[0]}]; a preset has [scanner] and optionally [platform]"
+        )
     try:
-        scanner = dataclass_from_dict(ScannerSection, {**data.get("scanner", {}), "preset": str(name_or_path)},
-                                      "scanner")
+        scanner = dataclass_from_dict(
+            ScannerSection, {**data.get("scanner", {}), "preset": str(name_or_path)}, "scanner"
+        )
         overrides = data.get("platform", {})
         checked = dataclass_from_dict(PlatformSection, overrides, "platform")
         platform = dataclasses.replace(scene.platform, **{k: getattr(checked, k) for k in overrides})

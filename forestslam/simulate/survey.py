@@ -68,16 +68,20 @@ class SimulatedSurvey:
 
 def scene_for_duration(scene: Scene, duration_s: float) -> Scene:
     """The scene with its plot length chosen so the survey lasts about ``duration_s``."""
+
     def with_length(lx: float) -> Scene:
         return dataclasses.replace(scene, plot=dataclasses.replace(scene.plot, size_x_m=lx))
+
     # Duration is affine in the lane length: two probes give the line, a third checks it.
     a, b = 20.0, 60.0
     ta, tb = (path_duration_s(with_length(x), plan_path(with_length(x))) for x in (a, b))
     lx = a + (duration_s - ta) * (b - a) / (tb - ta)
     if lx < 5.0:
         shortest = ta - (a - 5.0) * (tb - ta) / (b - a)
-        raise ConfigError(f"a survey of {duration_s:g} s is too short for scene {scene.name!r}: "
-                          f"give --duration of at least {math.ceil(shortest)} s")  # rounded up: that one is enough
+        raise ConfigError(
+            f"a survey of {duration_s:g} s is too short for scene {scene.name!r}: "
+            f"give --duration of at least {math.ceil(shortest)} s"
+        )  # rounded up: that one is enough
     return with_length(float(lx))
 
 
@@ -85,8 +89,12 @@ def simulation_bounds_m(scene: Scene) -> tuple[float, float, float, float]:
     """Extent that terrain, grid and canopy must cover: roads, turns and the scanner's reach."""
     west, east = road_x_m(scene)
     reach = min(scene.scanner.max_range_m, 80.0)
-    return (west - reach, -scene.platform.road_length_m - reach,
-            east + reach, scene.plot.size_y_m + scene.platform.road_length_m + reach)
+    return (
+        west - reach,
+        -scene.platform.road_length_m - reach,
+        east + reach,
+        scene.plot.size_y_m + scene.platform.road_length_m + reach,
+    )
 
 
 def true_terrain(scene: Scene, seed: int) -> Terrain:
@@ -127,12 +135,17 @@ def _spinning_beams(scene: Scene, t_from: float, t_to: float, t_first_rotation: 
     a = np.flatnonzero((off < -sc.blind_sector_deg / 2) | (off >= sc.blind_sector_deg / 2))
     el = np.radians(np.linspace(sc.elevation_min_deg, sc.elevation_max_deg, sc.beams))
     az = np.radians(az_deg[a])
-    column_dirs = np.stack([np.cos(el)[None, :] * np.cos(az)[:, None],  # (columns, beams, 3)
-                            np.cos(el)[None, :] * np.sin(az)[:, None],
-                            np.broadcast_to(np.sin(el)[None, :], (len(a), sc.beams))], axis=-1)
+    column_dirs = np.stack(
+        [
+            np.cos(el)[None, :] * np.cos(az)[:, None],  # (columns, beams, 3)
+            np.cos(el)[None, :] * np.sin(az)[:, None],
+            np.broadcast_to(np.sin(el)[None, :], (len(a), sc.beams)),
+        ],
+        axis=-1,
+    )
     k = np.arange(k0, k1)
     t = t_first_rotation + (k[:, None] + az_deg[a][None, :] / 360.0) / sc.rotation_rate_hz
-    ids = ((k[:, None] * n_az + a[None, :])[:, :, None] * sc.beams + np.arange(sc.beams)[None, None, :])
+    ids = (k[:, None] * n_az + a[None, :])[:, :, None] * sc.beams + np.arange(sc.beams)[None, None, :]
     t = np.broadcast_to(t[:, :, None], ids.shape).ravel()
     dirs = np.broadcast_to(column_dirs[None], (len(k), *column_dirs.shape)).reshape(-1, 3)
     return t, dirs, ids.ravel().astype(np.int64)
@@ -156,8 +169,9 @@ def scanner_beams(scene: Scene, t_from: float, t_to: float, t_first: float):
     return t, np.column_stack([np.zeros_like(phi), np.cos(phi), np.sin(phi)]), ids
 
 
-def simulate_survey(scene: Scene, seed: int, duration_s: float | None = None,
-                    progress: Callable[[float, float], None] | None = None) -> SimulatedSurvey:
+def simulate_survey(
+    scene: Scene, seed: int, duration_s: float | None = None, progress: Callable[[float, float], None] | None = None
+) -> SimulatedSurvey:
     """Simulate a whole survey. ``progress(done_s, total_s)`` is called as scanning advances."""
     started = time.perf_counter()
     if duration_s is not None:
@@ -200,14 +214,22 @@ def simulate_survey(scene: Scene, seed: int, duration_s: float | None = None,
         dirs = rot.apply(R_body_scanner.apply(dir_scanner))
         origins = (xyz_f + rot_f.apply(np.tile(lever, (len(xyz_f), 1))))[firing]
         rng_m, kind, obj, cos_inc = cast_beams(
-            ray_scene, origins, dirs, ids, seed=beam_seed, min_range_m=sc.min_range_m,
-            max_range_m=sc.max_range_m, range_noise_m=sc.range_noise_m,
-            second_return_probability=sc.second_return_probability)
+            ray_scene,
+            origins,
+            dirs,
+            ids,
+            seed=beam_seed,
+            min_range_m=sc.min_range_m,
+            max_range_m=sc.max_range_m,
+            range_noise_m=sc.range_noise_m,
+            second_return_probability=sc.second_return_probability,
+        )
         pts, beam = _returns_to_points(origins, dirs, t_beam, ids, beam_seed, rng_m, kind, obj, cos_inc)
         nav_xyz_f, nav_rot_f = navigation.interpolate(t_beam[first])
         f = firing[beam]
-        pts["xyz_nav"] = transform_points(nav_xyz_f[f], nav_rot_f[f],
-                                          inverse_transform_points(xyz_f[f], rot_f[f], pts.pop("xyz_true")))
+        pts["xyz_nav"] = transform_points(
+            nav_xyz_f[f], nav_rot_f[f], inverse_transform_points(xyz_f[f], rot_f[f], pts.pop("xyz_true"))
+        )
         chunks.append(pts)
         if progress:
             progress(c1 - t0, t_end - t0)
@@ -215,15 +237,17 @@ def simulate_survey(scene: Scene, seed: int, duration_s: float | None = None,
     chunks.clear()
     xyz_nav, gps_time = pts.pop("xyz_nav"), pts.pop("gps_time")
     reference = reference_stems(stand.trees)
-    survey = SimulatedSurvey(scene, seed, origin, xyz_nav, gps_time, pts, truth, navigation, terrain, stand,
-                             reference, injected, {})
+    survey = SimulatedSurvey(
+        scene, seed, origin, xyz_nav, gps_time, pts, truth, navigation, terrain, stand, reference, injected, {}
+    )
     summary = summarize(survey)
     summary["generation_time_s"] = round(time.perf_counter() - started, 2)
     return dataclasses.replace(survey, summary=summary)
 
 
-def _returns_to_points(origins, dirs, t_beam, ids, seed, rng_m, kind, obj,
-                       cos_inc) -> tuple[dict[str, np.ndarray], NDArray[np.int64]]:
+def _returns_to_points(
+    origins, dirs, t_beam, ids, seed, rng_m, kind, obj, cos_inc
+) -> tuple[dict[str, np.ndarray], NDArray[np.int64]]:
     """The returns as points in time order (true positions, LAS fields, truth labels), and each one's beam."""
     has = ~np.isnan(rng_m)
     n_ret = has.sum(axis=1)
@@ -248,8 +272,9 @@ def _returns_to_points(origins, dirs, t_beam, ids, seed, rng_m, kind, obj,
     }, b
 
 
-def stem_passes(survey: SimulatedSurvey, slice_m: tuple[float, float] = (3.0, 3.5), gap_s: float = 1.0,
-                min_points: int = 20) -> list[tuple[int, NDArray[np.int64]]]:
+def stem_passes(
+    survey: SimulatedSurvey, slice_m: tuple[float, float] = (3.0, 3.5), gap_s: float = 1.0, min_points: int = 20
+) -> list[tuple[int, NDArray[np.int64]]]:
     """True passes over each stem: (tree, point indices) of stem hits in the slice, split at time gaps."""
     f = survey.fields
     is_stem = f["truth_class"] == STEM
@@ -278,7 +303,7 @@ def summarize(survey: SimulatedSurvey) -> dict:
     for tree, idx in passes:
         disp = (survey.xyz_m[idx] - survey.true_xyz_m(idx))[:, :2].mean(axis=0)
         by_tree.setdefault(tree, []).append(disp)
-    offsets = [np.hypot(*(a - b)) for d in by_tree.values() for i, a in enumerate(d) for b in d[i + 1:]]
+    offsets = [np.hypot(*(a - b)) for d in by_tree.values() for i, a in enumerate(d) for b in d[i + 1 :]]
     dxyz = survey.injected_error["dxyz_m"]
     err_h = np.hypot(dxyz[:, 0], dxyz[:, 1])
     counts = np.bincount(f["truth_class"], minlength=6)
@@ -293,8 +318,11 @@ def summarize(survey: SimulatedSurvey) -> dict:
         "stems_dbh_ge_10cm": int(np.count_nonzero(ref["dbh"] >= 0.10)),
         "trees_seen_on_2plus_passes": int(sum(len(d) >= 2 for d in by_tree.values())),
         "median_double_stem_offset_m": round(float(np.median(offsets)), 4) if offsets else None,
-        "horizontal_error_m": {"mean": round(float(err_h.mean()), 4), "p95": round(float(np.percentile(err_h, 95)), 4),
-                               "max": round(float(err_h.max()), 4)},
+        "horizontal_error_m": {
+            "mean": round(float(err_h.mean()), 4),
+            "p95": round(float(np.percentile(err_h, 95)), 4),
+            "max": round(float(err_h.max()), 4),
+        },
         "heading_error_deg_max": round(float(np.abs(survey.injected_error["drpy_deg"][:, 2]).max()), 4),
         "ground_points": int(counts[GROUND]),
     }
