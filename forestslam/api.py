@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 from .config import Config
@@ -50,6 +51,7 @@ def correct(
     from .pipeline import correct as run_correction
     from .report import accuracy_report, check_report_inputs
 
+    start = time.perf_counter()
     measured = reference is not None or truth_trajectory is not None
     if measured and out_dir is None:
         raise ValueError("a reference or truth trajectory is measured from an output folder: give out_dir")
@@ -65,13 +67,21 @@ def correct(
     final = Path(out_dir)
     with whole_or_absent(final, overwrite=overwrite, inputs=inputs) as staging:
         result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path)
-        accuracy = (
-            accuracy_report(staging, reference=reference, truth_trajectory=truth_trajectory) if measured else None
-        )
+        accuracy, report_s = None, 0.0
+        if measured:
+            if progress is not None:
+                progress("report", 0, 1)
+            began = time.perf_counter()
+            accuracy = accuracy_report(staging, reference=reference, truth_trajectory=truth_trajectory)
+            report_s = time.perf_counter() - began
+            if progress is not None:
+                progress("report", 1, 1)
     outputs = {name: str(final / name) for name in result.outputs}
+    timings = {**result.timings_s, "total": time.perf_counter() - start}  # the accuracy report included
     if accuracy is not None:
         accuracy = dataclasses.replace(accuracy, outputs={name: str(final / name) for name in accuracy.outputs})
-    return dataclasses.replace(result, outputs=outputs, accuracy=accuracy)
+        timings["report"] = report_s
+    return dataclasses.replace(result, outputs=outputs, accuracy=accuracy, timings_s=timings)
 
 
 def detect_stems(

@@ -32,3 +32,29 @@ def test_the_shortest_duration_asked_for_is_enough(duration_s):
     scene_for_duration(scene, asked)  # what the message asks for is accepted
     with pytest.raises(ConfigError):
         scene_for_duration(scene, math.floor(asked) - 1.0)
+
+
+def test_without_a_terminal_progress_is_a_plain_line_every_few_seconds_and_at_the_end():
+    import io
+
+    from forestslam.cli.progress import PLAIN_EVERY_S, Stage, StagedProgress
+
+    now = [0.0]
+    out = io.StringIO()  # not a terminal
+    shown = StagedProgress(
+        {"ground": Stage("ground (pass 1/3)"), "optimize": Stage("pose graph", "rounds")},
+        stream=out,
+        clock=lambda: now[0],
+    )
+    for k in range(1, 11):  # 10 chunks of 0.3 M points, one a second
+        now[0] = float(k)
+        shown("ground", k * 300_000, 3_000_000)
+    shown("optimize", 1, 2)
+    now[0] = 12.0
+    shown("optimize", 2, 2)
+    lines = out.getvalue().splitlines()
+    assert lines == [
+        f"ground (pass 1/3): 60 % (1.8 M of 3.0 M points), {PLAIN_EVERY_S:.0f} s",
+        "ground (pass 1/3): 100 % (3.0 M of 3.0 M points), 9 s",
+        "pose graph: 100 % (2 of 2 rounds), 2 s",
+    ]

@@ -12,12 +12,13 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import typer
 
-from .errors import ForestSlamError, OutputError
-from .io.output_folder import check_output_target, whole_or_absent
+from ..errors import ForestSlamError, OutputError
+from ..io.output_folder import check_output_target, whole_or_absent
+from .progress import Stage, StagedProgress
 
 app = typer.Typer(
     name="forestslam",
@@ -46,38 +47,6 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log detai
     )
 
 
-def _progress_bar(desc: str, total: float, unit: str):
-    from tqdm import tqdm
-
-    return tqdm(
-        total=round(total, 1),
-        desc=desc,
-        unit=unit,
-        disable=None,
-        leave=False,
-        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}]",
-    )
-
-
-class StagedProgress:
-    """One tqdm bar per pipeline stage, fed by the API's ``progress(stage, done, total)`` callback."""
-
-    def __init__(self, labels: dict[str, str], unit: str = "points"):
-        self.labels, self.unit = labels, unit
-        self.bars: dict[str, Any] = {}
-
-    def __call__(self, stage: str, done: float, total: float) -> None:
-        if stage not in self.bars:
-            self.close()
-            self.bars[stage] = _progress_bar(self.labels.get(stage, stage), total, self.unit)
-        self.bars[stage].update(done - self.bars[stage].n)
-
-    def close(self) -> None:
-        for bar in self.bars.values():
-            bar.close()
-        self.bars = {}
-
-
 @app.command(epilog=EXIT_CODES)
 def simulate(
     outdir: Path = typer.Argument(..., help="Folder to write the survey into."),
@@ -98,8 +67,8 @@ def simulate(
 
     Example: forestslam simulate out/dense --scene dense_spruce --seed 3 --duration 300 --scanner tilted_profiler
     """
-    from .simulate import load_scene, save_survey, simulate_survey, with_scanner
-    from .simulate.survey import scene_for_duration
+    from ..simulate import load_scene, save_survey, simulate_survey, with_scanner
+    from ..simulate.survey import scene_for_duration
 
     scene_cfg = load_scene(scene)
     if scanner is not None:
@@ -107,17 +76,13 @@ def simulate(
     if duration is not None:
         scene_for_duration(scene_cfg, duration)  # a duration the scene cannot fit fails before any folder exists
     check_output_target(outdir, overwrite=overwrite)  # refused now, not after minutes of scanning
-    bar = None
-
-    def progress(done: float, total: float) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = _progress_bar(f"scanning {scene_cfg.name}", total, "s")
-        bar.update(round(done, 1) - bar.n)
-
-    survey = simulate_survey(scene_cfg, seed, duration_s=duration, progress=progress)
-    if bar is not None:
-        bar.close()
+    shown = StagedProgress({"scan": Stage(f"scanning {scene_cfg.name}", "s of survey")})
+    try:
+        survey = simulate_survey(
+            scene_cfg, seed, duration_s=duration, progress=lambda done, total: shown("scan", round(done, 1), total)
+        )
+    finally:
+        shown.close()
     with whole_or_absent(outdir, overwrite=overwrite) as staging:
         save_survey(staging, survey)
     _state["finished"] = f"{outdir} had been written completely before it"
@@ -139,7 +104,7 @@ def simulate(
 @app.command(epilog=EXIT_CODES)
 def scenes():
     """List the shipped simulator scenes."""
-    from .simulate import load_scene, scene_names
+    from ..simulate import load_scene, scene_names
 
     for name in scene_names():
         typer.echo(f"{name:14s} {load_scene(name).description}")
@@ -164,15 +129,15 @@ def summary(
 
     Example: forestslam summary survey.laz
     """
-    from .config import load_config
-    from .summary import survey_summary
+    from ..config import load_config
+    from ..summary import survey_summary
 
     cfg = load_config(config)
     result = survey_summary(survey, trajectory, cfg)
     for line in result["text"]:
         typer.echo(line)
     if out is not None:
-        from .io.jsonio import write_json
+        from ..io.jsonio import write_json
 
         target = out / "summary.json"
         if out.exists() and not out.is_dir():
@@ -205,14 +170,14 @@ def stems(
     """
     import numpy as np
 
-    from . import api
-    from .config import load_config
-    from .frontend.quality import QUALITY_FLAGS
-    from .io.geojson import epsg_from_wkt
-    from .io.las_header import read_las_info
+    from .. import api
+    from ..config import load_config
+    from ..frontend.quality import QUALITY_FLAGS
+    from ..io.geojson import epsg_from_wkt
+    from ..io.las_header import read_las_info
 
     cfg = load_config(config)
-    progress = StagedProgress({"ground": "ground (pass 1/2)", "slices": "slices (pass 2/2)"})
+    progress = StagedProgress({"ground": Stage("ground (pass 1/2)"), "slices": Stage("slices (pass 2/2)")})
     try:
         found = api.detect_stems(cloud, cfg, out=out, geojson=geojson, progress=progress, overwrite=overwrite)
     finally:
@@ -279,16 +244,17 @@ def correct(
     Example: forestslam correct survey.laz --trajectory trajectory.csv --out corrected/ --reference reference_stems.csv
     Example: forestslam correct survey.laz -t trajectory.csv -o corrected/ --control control_stems.csv
     """
-    from . import api
-    from .config import load_config
+    from .. import api
+    from ..config import load_config
 
     cfg = load_config(config)
     progress = StagedProgress(
         {
-            "ground": "ground (pass 1/3)",
-            "slices": "slices (pass 2/3)",
-            "optimize": "pose graph (rounds)",
-            "reproject": "reproject (pass 3/3)",
+            "ground": Stage("ground (pass 1/3)"),
+            "slices": Stage("slices (pass 2/3)"),
+            "optimize": Stage("pose graph", "rounds"),
+            "reproject": Stage("reproject (pass 3/3)"),
+            "report": Stage("accuracy report", "steps"),
         }
     )
     try:
@@ -315,7 +281,7 @@ def correct(
 
 def _metres(text: str, option: str) -> tuple[float, ...]:
     """'0.1,0.2,0.3' → (0.1, 0.2, 0.3); a ConfigError naming the option otherwise."""
-    from .errors import ConfigError
+    from ..errors import ConfigError
 
     try:
         return tuple(float(v) for v in text.split(",") if v.strip())
@@ -363,7 +329,7 @@ def report(
 
     Example: forestslam report corrected/ --reference reference_stems.csv --truth-trajectory truth_trajectory.csv
     """
-    from .report import ReportParams, accuracy_report
+    from ..report import ReportParams, accuracy_report
 
     params = ReportParams(
         gate_m=gate_m,
@@ -424,9 +390,9 @@ def batch(
 
     Example: forestslam batch campaign/manifest.csv --out campaign/corrected --resume
     """
-    from .batch import read_manifest, run_batch
-    from .config import load_config
-    from .errors import BatchFailedError
+    from ..batch import read_manifest, run_batch
+    from ..config import load_config
+    from ..errors import BatchFailedError
 
     cfg = load_config(config)
     jobs = read_manifest(manifest)
