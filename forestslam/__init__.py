@@ -15,12 +15,44 @@ The public API, one function per job:
 
 __version__ = "0.1.0"
 
-from .api import correct, detect_stems
-from .config import Config, load_config
-from .errors import ForestSlamError
-from .geometry.pose import Trajectory
-from .pipeline import CorrectionResult, CorrectionSummary
-from .report import AccuracyReport, accuracy_report
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
+# The API's names load on first use, so `forestslam --help`, or a Ctrl-C in the first second of a
+# command, does not wait for numpy, scipy and GTSAM to load.
+_HOMES = {
+    "correct": ".api",
+    "detect_stems": ".api",
+    "Config": ".config",
+    "load_config": ".config",
+    "ForestSlamError": ".errors",
+    "Trajectory": ".geometry.pose",
+    "CorrectionResult": ".pipeline",
+    "CorrectionSummary": ".pipeline",
+    "AccuracyReport": ".report",
+    "accuracy_report": ".report",
+}
+
+if TYPE_CHECKING:
+    from .api import correct, detect_stems
+    from .config import Config, load_config
+    from .errors import ForestSlamError
+    from .geometry.pose import Trajectory
+    from .pipeline import CorrectionResult, CorrectionSummary
+    from .report import AccuracyReport, accuracy_report
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module 'forestslam' has no attribute {name!r}")
+    value = getattr(import_module(_HOMES[name], __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_HOMES])
+
 
 __all__ = [
     "AccuracyReport",

@@ -686,37 +686,69 @@ def _connect(scheduler: str | None, workers: int | None, threads_per_worker: int
     cores = str(max(1, (os.cpu_count() or 1) // (n_workers * threads_per_worker)))
     threads_env = {k: cores for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     saved = {k: os.environ.get(k) for k in threads_env}
-    # Ctrl-C in a terminal reaches the whole process group: the workers inherit "ignore SIGINT" (kept
-    # across exec), so only this process handles it, cancels the jobs and writes the summary, instead of
-    # every worker printing its own traceback.
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    sigint = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
-    try:
-        with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in threads_env.items()}):
-            # Workers' Dask logs only with --verbose: a job's own errors come back in its row, and a stopped
-            # batch would otherwise print every worker's complaint about its closed connections.
-            cluster = LocalCluster(
-                n_workers=n_workers,
-                threads_per_worker=threads_per_worker,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=(logging.WARNING if logger.isEnabledFor(logging.DEBUG) else logging.CRITICAL),
-            )
-    except Exception as exc:  # noqa: BLE001 - ports, forks, limits: all mean "no cluster"
-        raise ClusterError(
-            f"cannot start a local Dask cluster of {n_workers} workers: {type(exc).__name__}: {exc}"
-        ) from None
-    finally:
-        if sigint is not None:
-            signal.signal(signal.SIGINT, sigint)
-        # The nanny sets these in this process too, before spawning; give the caller its own back.
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
+    with _signals_held_while_starting() as held:
+        try:
+            with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in threads_env.items()}):
+                # Workers' Dask logs only with --verbose: a job's own errors come back in its row, and a
+                # stopped batch would otherwise print every worker's complaint about its closed connections.
+                cluster = LocalCluster(
+                    n_workers=n_workers,
+                    threads_per_worker=threads_per_worker,
+                    processes=True,
+                    dashboard_address=None,
+                    silence_logs=(logging.WARNING if logger.isEnabledFor(logging.DEBUG) else logging.CRITICAL),
+                )
+        except Exception as exc:  # noqa: BLE001 - ports, forks, limits: all mean "no cluster"
+            if held:  # stopped while it started: the stop, not a cluster problem, is the news
+                _forget_unstarted_clusters()
+                cluster = None
             else:
-                os.environ[k] = v
+                raise ClusterError(
+                    f"cannot start a local Dask cluster of {n_workers} workers: {type(exc).__name__}: {exc}"
+                ) from None
+        finally:
+            # The nanny sets these in this process too, before spawning; give the caller its own back.
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        if held and cluster is not None:
+            cluster.close()
+    # A stop held during the start is delivered now (the handlers are back): KeyboardInterrupt.
+    for sig in held:
+        signal.raise_signal(sig)
+    assert cluster is not None
     shape = f"{_plural(n_workers, 'worker')} x {_plural(threads_per_worker, 'thread')}"
     return cluster, Client(cluster), f"a local cluster ({shape})"
+
+
+@contextlib.contextmanager
+def _signals_held_while_starting() -> Iterator[list[int]]:
+    """While a local cluster starts: SIGINT ignored (the workers inherit "ignore SIGINT" across exec, so
+    Ctrl-C in a terminal, which reaches the whole process group, is handled by this process alone instead
+    of every worker printing a traceback) and SIGTERM held (a scheduler's stop arriving mid-start would
+    leave a half-built cluster). Yields the list of signals held, for the caller to deliver after."""
+    held: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield held
+        return
+    previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous_term = signal.signal(signal.SIGTERM, lambda signum, frame: held.append(signum))
+    try:
+        yield held
+    finally:
+        signal.signal(signal.SIGINT, previous_int)
+        signal.signal(signal.SIGTERM, previous_term)
+
+
+def _forget_unstarted_clusters() -> None:
+    """A cluster whose start was cut short cannot be closed; Dask would try at exit and print a traceback."""
+    import atexit
+
+    from distributed.deploy import spec
+
+    atexit.unregister(spec.close_clusters)
 
 
 def _plural(n: int, word: str) -> str:
