@@ -18,6 +18,8 @@ Steps, each printed as it ends (all files under --out, default bench/out/scale):
    (peak per stage) and ``ru_maxrss`` gives the true peak;
 4. read back: OUT/corrected/corrected.laz against the input, chunk by chunk: point count, every raw
    field but X, Y, Z byte for byte, xyz finite and inside the header bounds (laspy issue 352);
+   ``check_read_back`` is also what tests/test_readback.py runs on small corrected clouds (one of them
+   written in many chunks), so the suite covers the check and this benchmark applies it to big outputs;
 5. accuracy: horizontal trajectory RMSE where the true platform is inside the plot (stems in view) and
    mean stem-position error against reference_stems.csv (DBH >= 10 cm, one-to-one within 0.5 m), before
    and after; with --baseline S the same pipeline on an S-second survey of the same scene gives the
@@ -41,16 +43,25 @@ optimise, all rounds) <= 600 s and peak RSS <= 8 GB.
 
 Timings are wall clock on a shared machine: the load average and each child's CPU time are printed so
 contention shows (CPU/wall well below the cores used means the child waited for a core).
+
+Results. The tables printed at the end are also written as Markdown to --results (default
+bench/results/scale.md, scale_hour.md with --hour, scale_controlN.md / scale_hour_controlN.md with
+--control N; --no-results: none), headed by the exact command, the date (UTC), the machine and the code
+version; --print-only writes them again from the saved run, with that run's command, date and machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import importlib.util
 import json
 import math
 import os
+import platform
 import resource
+import shlex
 import shutil
 import subprocess
 import sys
@@ -60,9 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
-# The stem matching of the short-scene benchmark (this script's folder is on sys.path when it runs).
-from bench_correct import stem_error
-
+REPO = Path(__file__).resolve().parents[1]
 GB = 1e9
 MIN_POINTS_10MIN = 20_000_000
 CHILD_STAGES = ("simulate", "correct")
@@ -392,6 +401,41 @@ def seconds_from_open_sky(nav) -> np.ndarray:
     )
 
 
+STEM_MIN_DBH_M, STEM_GATE_M = 0.10, 0.5
+
+
+def stem_error(stems_xy: np.ndarray, ref_xy: np.ndarray, ref_dbh: np.ndarray) -> tuple[float, int, int]:
+    """Mean position error of the stems matched one-to-one within 0.5 m to the reference stems of DBH >= 10 cm,
+    and the (matched, eligible) counts: bench_correct's ``stem_error`` without its relative and rigid variants."""
+    from forestslam.report.metrics import match_stems
+
+    big = ref_dbh >= STEM_MIN_DBH_M
+    m = match_stems(stems_xy, ref_xy[big], gate_m=STEM_GATE_M)
+    mean = float(m.distance_m.mean()) if len(m.distance_m) else float("nan")
+    return mean, len(m.detected), int(big.sum())
+
+
+def pick_control(xy: np.ndarray, dbh: np.ndarray, n: int) -> np.ndarray:
+    """Rows of n reference stems (DBH >= 15 cm) spread over the plot: farthest-point order from the stem nearest
+    the plot's south-west corner, as a surveyor would spread control trees (bench_correct picks them so too)."""
+    from scipy.spatial.distance import cdist
+
+    big = np.flatnonzero(dbh >= 0.15)
+    chosen = [int(big[np.argmin(np.hypot(*(xy[big] - xy[big].min(axis=0)).T))])]
+    while len(chosen) < min(n, len(big)):
+        chosen.append(int(big[np.argmax(cdist(xy[big], xy[chosen]).min(axis=1))]))
+    return np.array(chosen, int)
+
+
+def write_control(path: Path, ref, rows: np.ndarray, noise_m: float, seed: int) -> Path:
+    """The control table of reference stems ``rows`` (world metres), positions disturbed by ``noise_m`` per axis."""
+    from forestslam.io.stems_table import write_stem_table
+
+    xy = ref.xy_m[rows] + np.random.default_rng(10_000 + seed).normal(0, noise_m, (len(rows), 2))
+    columns = {"id": ref.id[rows], "x": xy[:, 0], "y": xy[:, 1], "dbh": ref.dbh_m[rows]}
+    return write_stem_table(path, columns, origin_m=np.zeros(3))
+
+
 def accuracy(survey_dir: Path, corrected_dir: Path) -> dict:
     """Trajectory RMSE inside the plot and stem error, before and after, against the simulator's truth."""
     from forestslam.io.stems_table import read_reference_stems
@@ -522,18 +566,9 @@ def run_case(args, spec: dict, out: Path, *, floor: bool) -> dict:
     if args.control:
         from forestslam.io.stems_table import read_reference_stems
 
-        from bench_correct import pick_control, write_control
-
         ref = read_reference_stems(survey_dir / "reference_stems.csv", origin_m=np.zeros(3))
         rows = pick_control(ref.xy_m, ref.dbh_m, args.control)
-        control = write_control(
-            out / f"control{args.control}.csv",
-            ref.id[rows],
-            ref.xy_m[rows],
-            ref.dbh_m[rows],
-            args.control_noise,
-            spec["seed"],
-        )
+        control = write_control(out / f"control{args.control}.csv", ref, rows, args.control_noise, spec["seed"])
         print(f"  control: {len(rows)} reference stems as control stems ({control}; they count in the stem error too)")
     cor = run_child(
         "correct",
@@ -586,14 +621,59 @@ def print_table(head: tuple, rows: list[tuple]) -> None:
             print("  " + "-+-".join("-" * w for w in widths))
 
 
-def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tuple[str, bool | str | None, str]]:
+class Tables:
+    """The run's titles, tables and lines: printed as they come and kept, so that the results Markdown holds
+    the same numbers as the console."""
+
+    def __init__(self) -> None:
+        self.blocks: list[tuple] = []
+
+    def title(self, text: str) -> None:
+        print(f"\n{text}")
+        self.blocks.append(("title", text))
+
+    def table(self, head: tuple, rows: list[tuple]) -> None:
+        print_table(head, rows)
+        self.blocks.append(("table", head, rows))
+
+    def note(self, text: str) -> None:
+        """A line under the table before it."""
+        print(f"  {text}")
+        self.blocks.append(("line", text))
+
+    def paragraph(self, text: str) -> None:
+        print(f"\n{text}")
+        self.blocks.append(("line", text))
+
+    def markdown(self) -> list[str]:
+        lines: list[str] = []
+        for kind, *body in self.blocks:
+            if kind == "title":
+                lines += ["", f"## {body[0]}", ""]
+            elif kind == "table":
+                head, rows = body
+                # Aligned as on the console: names and notes left, numbers right.
+                align = [":---" if i in (0, len(head) - 1) else "---:" for i in range(len(head))]
+                lines += [_md_row(head), _md_row(align)] + [_md_row(r) for r in rows]
+            else:
+                lines += ["", body[0]]
+        return lines
+
+
+def _md_row(cells) -> str:
+    return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
+
+
+def print_case(
+    out: Tables, case: dict, targets: Targets, baseline: dict | None
+) -> list[tuple[str, bool | str | None, str]]:
     """Print the tables of one case; return the checks against the targets (name, passed, detail)."""
     n, sim, fl, cor = case["points"], case["simulate"], case["floor"], case["correct"]
     rep = cor["report"]
     tm = rep["timings_s"]
     peaks = cor["stage_peak_rss_bytes"]
     cpu = cor["cpu_user_s"] + cor["cpu_sys_s"]
-    print(f"\nstages ({n:,} points, {case['poses']:,} poses)")
+    out.title(f"stages ({n:,} points, {case['poses']:,} poses)")
     rows = []
     if not sim.get("reused") or "simulate_s" in sim:
         sp = sim.get("stage_peak_rss_bytes", {})
@@ -645,9 +725,9 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
             f"CPU {cpu:.0f} s = {cpu / cor['wall_s']:.2f} cores (imports included)",
         )
     )
-    print_table(("stage", "wall s", "points/s", "peak RSS GB", "note"), rows)
+    out.table(("stage", "wall s", "points/s", "peak RSS GB", "note"), rows)
 
-    print("\ngraph rounds")
+    out.title("graph rounds")
     g_rows = []
     for i, r in enumerate(rep["rounds"], 1):
         g, a = r["graph"], r["association"]
@@ -667,7 +747,7 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
                 f"{g['initial_error']:.4g} -> {g['final_error']:.4g}",
             )
         )
-    print_table(
+    out.table(
         (
             "round",
             "gate m",
@@ -684,13 +764,13 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
         ),
         g_rows,
     )
-    print(
-        f"  observations {rep['observations']['total']:,}, stems detected {rep['stems_detected']:,}, "
+    out.note(
+        f"observations {rep['observations']['total']:,}, stems detected {rep['stems_detected']:,}, "
         f"constrained fraction {rep['constrained_fraction']:.3f}"
     )
 
     acc = case["accuracy"]
-    print(f"\naccuracy (truth platform inside the plot: {100 * acc['inside_fraction']:.0f} % of poses)")
+    out.title(f"accuracy (truth platform inside the plot: {100 * acc['inside_fraction']:.0f} % of poses)")
     a_rows = [
         (
             "this survey",
@@ -721,7 +801,7 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
                 b["matched_after"],
             )
         )
-    print_table(
+    out.table(
         (
             "survey",
             "traj RMSE before m",
@@ -737,6 +817,7 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
         a_rows,
     )
     print_from_open_sky(
+        out,
         acc,
         baseline["accuracy"] if baseline else None,
         f"short survey ({baseline['spec']['duration_s']:.0f} s)" if baseline else "",
@@ -805,7 +886,7 @@ def print_case(case: dict, targets: Targets, baseline: dict | None) -> list[tupl
     return checks
 
 
-def print_from_open_sky(acc: dict, short: dict | None, short_name: str) -> None:
+def print_from_open_sky(out: Tables, acc: dict, short: dict | None, short_name: str) -> None:
     """Trajectory RMSE inside the plot by time from the nearest open-sky fix, this survey beside the short one."""
 
     def key(b):
@@ -828,22 +909,124 @@ def print_from_open_sky(acc: dict, short: dict | None, short_name: str) -> None:
     head = ["from open sky", "poses", "RMSE before m", "after m"]
     if short:
         head += [f"{short_name}: poses", "before m", "after m"]
-    print(
-        "\naccuracy by time from the nearest open-sky fix (reported 1-sigma <= "
+    out.title(
+        "accuracy by time from the nearest open-sky fix (reported 1-sigma <= "
         f"{100 * OPEN_SKY_SIGMA_M:.0f} cm), inside the plot"
     )
-    print_table(tuple(head), rows)
+    out.table(tuple(head), rows)
 
 
-def print_checks(checks) -> None:
-    print("\ntargets")
-    print_table(
+def print_checks(out: Tables, checks) -> None:
+    out.title("targets")
+    out.table(
         ("check", "result", "detail"),
         [
             (name, "info" if ok is None else ok if isinstance(ok, str) else "PASS" if ok else "FAIL", detail)
             for name, ok, detail in checks
         ],
     )
+
+
+# --- results Markdown -------------------------------------------------------------------------------
+
+
+def command_line() -> str:
+    """The command as typed from the repository root (the interpreter relative to it), with PYTHONPATH when set:
+    it decides which forestslam the children import."""
+    exe = os.path.relpath(sys.executable, REPO) if sys.executable.startswith(str(REPO)) else sys.executable
+    script = os.path.relpath(Path(sys.argv[0]).resolve(), REPO)
+    env = [f"PYTHONPATH={os.environ['PYTHONPATH']}"] if os.environ.get("PYTHONPATH") else []
+    return shlex.join([*env, exe, script, *sys.argv[1:]])
+
+
+def machine() -> str:
+    """Platform, CPU count and model, total memory (Linux /proc) and Python version."""
+    model = memory = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
+        with open("/proc/meminfo") as f:
+            kib = next((int(line.split()[1]) for line in f if line.startswith("MemTotal:")), None)
+        memory = f"{kib * 1024 / GB:.1f} GB memory" if kib else None
+    except OSError:
+        pass
+    cpus = f"{os.cpu_count()} CPUs" + (f" ({model})" if model else "")
+    return "; ".join(
+        [platform.platform(), cpus, memory or "total memory unknown", f"Python {platform.python_version()}"]
+    )
+
+
+def code_version() -> str:
+    """The commit of the forestslam the children import, and whether its forestslam/ or configs/ had uncommitted
+    changes; where it is imported from when that is not this checkout."""
+    found = importlib.util.find_spec("forestslam")
+    package = Path(found.origin).resolve().parent if found and found.origin else REPO / "forestslam"
+    tree = package.parent
+    where = "" if tree == REPO else f" (forestslam imported from {package})"
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(tree), "status", "--porcelain", "--", "forestslam", "configs"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (no git)" + where
+    return head + (" with uncommitted changes in forestslam/ or configs/" if dirty else "") + where
+
+
+def run_facts() -> dict:
+    """What the results Markdown says made the numbers."""
+    return {
+        "command": command_line(),
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
+        "machine": machine(),
+        "code": code_version(),
+    }
+
+
+def default_results(hour: bool, suffix: str) -> Path:
+    return REPO / "bench" / "results" / f"scale{'_hour' if hour else ''}{suffix}.md"
+
+
+def write_results(path: Path, saved: dict, tables: Tables, rewritten: dict | None = None) -> None:
+    """The run's tables as Markdown under the command, date, machine and code that made them (``rewritten``: the
+    facts of the --print-only run writing them again from the saved JSON)."""
+    case = saved["case"]
+    spec = case["spec"]
+    scanner = [f"{k} {spec[k]:g}" for k in ("profile_rate_hz", "angular_step_deg") if spec.get(k) is not None]
+    facts = saved.get("run") or dict.fromkeys(("command", "date", "machine", "code"), "not recorded")
+    lines = [
+        f"# bench_scale: {'hour' if saved['hour'] else '10-minute'} case",
+        "",
+        f"`{facts['command']}`",
+        "",
+        f"- survey: {spec['scene']}, seed {spec['seed']}, {spec['duration_s']:.0f} s"
+        + (f", scanner {', '.join(scanner)}" if scanner else ""),
+        f"- date: {facts['date']}",
+        f"- machine: {facts['machine']}",
+        f"- code: {facts['code']}",
+    ]
+    load = saved.get("load_average")
+    if load:
+        wall = saved.get("bench_wall_s")
+        lines.append(
+            f"- load average (1 min) at start {load[0][0]:.2f}, at end {load[1][0]:.2f}"
+            + (f"; bench wall {wall:.0f} s" if wall is not None else "")
+            + ": timings are contended when the load exceeds what this bench uses"
+        )
+    if rewritten:
+        lines.append(
+            f"- written again from the saved run (accuracy recomputed) by `{rewritten['command']}` on "
+            f"{rewritten['date']}, code {rewritten['code']}"
+        )
+    lines += tables.markdown()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    print(f"results: {path}")
 
 
 # --- main -----------------------------------------------------------------------------------------
@@ -896,6 +1079,15 @@ def main() -> None:
         metavar="M",
         help="1-sigma per axis of the control stems' surveyed positions (m)",
     )
+    ap.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the results Markdown (default bench/results/scale.md, scale_hour.md with --hour; _controlN before "
+        ".md with --control N)",
+    )
+    ap.add_argument("--no-results", action="store_true", help="write no results Markdown")
     ap.add_argument("--child", nargs=3, metavar=("STAGE", "SPEC", "RESULT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -911,9 +1103,11 @@ def main() -> None:
         step = HOUR_ANGULAR_STEP_DEG
     out = args.out or Path("bench/out/scale_hour" if args.hour else "bench/out/scale")
     targets = TARGETS_HOUR if args.hour else TARGETS_10MIN
+    results = None if args.no_results else args.results or default_results(args.hour, _control_suffix(args))
     if args.print_only:
-        print_saved(out, args.hour, _control_suffix(args))
+        print_saved(out, args.hour, _control_suffix(args), results)
         return
+    facts = run_facts()
     out.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()
     t_all = time.perf_counter()
@@ -928,47 +1122,54 @@ def main() -> None:
         baseline = run_case(
             args, survey_spec(args, args.baseline, step), out / f"baseline_{args.baseline:.0f}s", floor=False
         )
-    print_results(case, baseline, targets)
+    tables = print_results(case, baseline, targets)
     load1 = os.getloadavg()
+    wall = time.perf_counter() - t_all
     print(
-        f"\nbench wall {time.perf_counter() - t_all:.0f} s; load average now {load1[0]:.2f} / {load1[1]:.2f} / "
+        f"\nbench wall {wall:.0f} s; load average now {load1[0]:.2f} / {load1[1]:.2f} / "
         f"{load1[2]:.2f}: timings are contended when the load exceeds what this bench uses"
     )
-    saved = out / f"bench_scale{_control_suffix(args)}.json"
-    saved.write_text(
-        json.dumps(
-            {"hour": args.hour, "case": case, "baseline": baseline, "load_average": [load0, load1]},
-            indent=1,
-            default=str,
-        )
-    )
-    print(f"all numbers: {saved}")
+    saved = {
+        "hour": args.hour,
+        "case": case,
+        "baseline": baseline,
+        "load_average": [load0, load1],
+        "bench_wall_s": wall,
+        "run": facts,
+    }
+    saved_path = out / f"bench_scale{_control_suffix(args)}.json"
+    saved_path.write_text(json.dumps(saved, indent=1, default=str))
+    print(f"all numbers: {saved_path}")
+    if results:
+        write_results(results, saved, tables)
 
 
-def print_results(case: dict, baseline: dict | None, targets: Targets) -> None:
-    checks = print_case(case, targets, baseline)
+def print_results(case: dict, baseline: dict | None, targets: Targets) -> Tables:
+    out = Tables()
+    checks = print_case(out, case, targets, baseline)
     if case["read_back"] is not None:
         rb = case["read_back"]
-        print(
-            f"\nread back: {'ok' if not rb['problems'] else 'DIFFERENT: ' + '; '.join(rb['problems'])} "
+        out.paragraph(
+            f"read back: {'ok' if not rb['problems'] else 'DIFFERENT: ' + '; '.join(rb['problems'])} "
             f"({rb['points']:,} points, {rb['seconds']:.0f} s; horizontal move of the correction: mean "
             f"{rb['moved_mean_m']:.3f} m, max {rb['moved_max_m']:.3f} m)"
         )
     if targets.min_points is not None and case["points"] < targets.min_points:
         scene = effective_scene(case["spec"])
         want = scene.scanner.profile_rate_hz * targets.min_points / case["points"] * 1.05
-        print(
-            f"\nWARNING: the survey has {case['points']:,} points, fewer than the {targets.min_points:,} issue 6 "
+        out.paragraph(
+            f"WARNING: the survey has {case['points']:,} points, fewer than the {targets.min_points:,} issue 6 "
             f"asks for a 10-minute survey: scene {scene.name!r} at {case['spec']['duration_s']:.0f} s is too "
             f"sparse. Use a denser scanner, e.g. --profile-rate-hz {math.ceil(want / 5) * 5:.0f}, or a denser "
             "scene TOML (--scene PATH)."
         )
-    print_checks(checks)
+    print_checks(out, checks)
+    return out
 
 
-def print_saved(out: Path, hour: bool, suffix: str = "") -> None:
+def print_saved(out: Path, hour: bool, suffix: str = "", results: Path | None = None) -> None:
     """Print the tables of the run saved in OUT/bench_scale.json again, accuracy recomputed from its files
-    (``suffix``: the run with control stems, OUT/bench_scale_controlN.json)."""
+    (``suffix``: the run with control stems, OUT/bench_scale_controlN.json), and write them to ``results``."""
     path = out / f"bench_scale{suffix}.json"
     if not path.exists():
         raise SystemExit(f"{path} does not exist: run the benchmark into {out} first")
@@ -985,8 +1186,11 @@ def print_saved(out: Path, hour: bool, suffix: str = "") -> None:
         f"{case['spec']['duration_s']:.0f} s"
         + (f"; load average at start {load[0][0]:.2f}, at end {load[1][0]:.2f}" if load else "")
     )
-    print_results(case, baseline, TARGETS_HOUR if hour else TARGETS_10MIN)
-    path.write_text(json.dumps({**saved, "case": case, "baseline": baseline}, indent=1, default=str))
+    tables = print_results(case, baseline, TARGETS_HOUR if hour else TARGETS_10MIN)
+    saved = {**saved, "hour": hour, "case": case, "baseline": baseline}
+    path.write_text(json.dumps(saved, indent=1, default=str))
+    if results:
+        write_results(results, saved, tables, rewritten=run_facts())
 
 
 if __name__ == "__main__":
