@@ -22,6 +22,9 @@ def correct(
     reference: str | Path | None = None,
     truth_trajectory: str | Path | None = None,
     overwrite: bool = False,
+    smrmsg_path: str | Path | None = None,
+    crs: str | None = None,
+    geoid_offset_m: float = 0.0,
 ) -> CorrectionResult:
     """Correct a survey's trajectory with its stems; write the corrected cloud, tables and report.
 
@@ -41,6 +44,10 @@ def correct(
     reference : optional reference stems (CSV ``id,x,y,dbh[,z]``) to measure the stem map against.
     truth_trajectory : optional true trajectory (same format and time base) to measure trajectory errors.
     overwrite : replace a non-empty ``out_dir`` as a whole (refused otherwise).
+    smrmsg_path, crs, geoid_offset_m : for an Applanix SBET trajectory (``*.out``, found by name or
+        content): its smrmsg accuracy file (the 1-σ columns), the map CRS when the cloud names none
+        (e.g. ``"EPSG:3067"``), and the geoid height N that turns ellipsoidal heights into the cloud's
+        (z = h − N).
 
     Returns
     -------
@@ -48,25 +55,33 @@ def correct(
         With ``accuracy`` (an :class:`~forestslam.report.AccuracyReport`) when a reference or truth was given.
     """
     from .io.output_folder import check_output_target, whole_or_absent
+    from .io.sbet import SbetOptions
     from .pipeline import correct as run_correction
     from .report import accuracy_report, check_report_inputs
 
     start = time.perf_counter()
     measured = reference is not None or truth_trajectory is not None
+    sbet = (
+        SbetOptions(None if smrmsg_path is None else Path(smrmsg_path), crs, geoid_offset_m)
+        if smrmsg_path is not None or crs is not None or geoid_offset_m
+        else None
+    )
     if measured and out_dir is None:
         raise ValueError("a reference or truth trajectory is measured from an output folder: give out_dir")
     inputs = tuple(
-        Path(p) for p in (survey_path, trajectory_path, control_path, reference, truth_trajectory) if p is not None
+        Path(p)
+        for p in (survey_path, trajectory_path, control_path, reference, truth_trajectory, smrmsg_path)
+        if p is not None
     )
     if out_dir is not None:
         check_output_target(out_dir, overwrite=overwrite, inputs=inputs)
     if measured:
         check_report_inputs(survey_path, reference=reference, truth_trajectory=truth_trajectory)
     if out_dir is None:
-        return run_correction(survey_path, trajectory_path, None, config, progress, control_path)
+        return run_correction(survey_path, trajectory_path, None, config, progress, control_path, sbet)
     final = Path(out_dir)
     with whole_or_absent(final, overwrite=overwrite, inputs=inputs) as staging:
-        result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path)
+        result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path, sbet)
         accuracy, report_s = None, 0.0
         if measured:
             if progress is not None:

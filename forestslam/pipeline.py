@@ -28,6 +28,7 @@ from .frontend.stems import StemFits
 from .geometry.pose import Trajectory
 
 if TYPE_CHECKING:
+    from .io.sbet import SbetOptions
     from .io.stems_table import StemTable
 
 logger = logging.getLogger(__name__)
@@ -167,6 +168,7 @@ def correct(
     config: Config | None = None,
     progress: Progress | None = None,
     control_path: str | Path | None = None,
+    sbet: SbetOptions | None = None,
 ) -> CorrectionResult:
     """Correct a survey's trajectory with its stems and write the corrected cloud and tables.
 
@@ -181,6 +183,7 @@ def correct(
     control_path : optional control stems, surveyed independently (CSV ``id,x,y,dbh[,z][,sigma_xy]``,
         world metres at 1.3 m, same CRS as the cloud): where they can be tied to stems of the corrected
         cloud one to one, they hold the stand's absolute position instead of the GNSS alone.
+    sbet : how to read an SBET trajectory (smrmsg, CRS, geoid); an SBET is recognised without it too.
     """
     from .frontend.run import run_frontend
     from .validation import validate_inputs
@@ -188,7 +191,7 @@ def correct(
     cfg = config if config is not None else Config()
     clock = _Clock()
     # 0. Inputs, checked before the long stages; the output folder too (a full disk is found now).
-    checked = validate_inputs(survey_path, trajectory_path, cfg)
+    checked = validate_inputs(survey_path, trajectory_path, cfg, sbet)
     trajectory = checked.trajectory
     if out_dir is not None:
         _check_room_for_outputs(Path(out_dir), checked.info.path, Path(trajectory_path))

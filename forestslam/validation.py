@@ -32,6 +32,7 @@ from .config import Config
 from .errors import InputFormatError
 from .geometry.pose import Trajectory
 from .io.las_header import LasInfo, check_survey_header, read_las_info
+from .io.sbet import SbetOptions, looks_like_sbet, read_sbet_trajectory
 from .io.survey_scan import PointScan, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary
@@ -158,7 +159,7 @@ class CheckedInputs:
 
 
 def validate_inputs(
-    survey_path: str | Path, trajectory_path: str | Path, config: Config | None = None
+    survey_path: str | Path, trajectory_path: str | Path, config: Config | None = None, sbet: SbetOptions | None = None
 ) -> CheckedInputs:
     """Read and check a survey and its trajectory before any long work; raise on the first problem.
 
@@ -188,7 +189,7 @@ def validate_inputs(
     info = read_las_info(survey_path)
     check_survey_header(info)
     # 2. The trajectory, around the cloud's origin and in its time base.
-    trajectory = read_trajectory(trajectory_path, origin_m=info.default_origin(), time_offset_s=cfg.io.time_offset_s)
+    trajectory = _read_any_trajectory(trajectory_path, info, cfg, sbet)
     # 3. One look at the points: times finite, their span, points outside the trajectory's span.
     scan = scan_points(survey_path, span_s=trajectory.span_s, chunk_points=cfg.io.chunk_points)
     _check_point_times(scan)
@@ -224,6 +225,29 @@ def validate_inputs(
         )
     return CheckedInputs(
         info, trajectory, scan, overlap, int(n_outside), scan.exact, tuple(notes), survey_path, trajectory_path
+    )
+
+
+def _read_any_trajectory(path: Path, info: LasInfo, cfg: Config, sbet: SbetOptions | None) -> Trajectory:
+    """CSV or TUM as the project writes them; an Applanix SBET (and its smrmsg), from geodetic to the
+    cloud's CRS (or ``sbet.crs``) through pyproj."""
+    if sbet is None and not looks_like_sbet(path):
+        return read_trajectory(path, origin_m=info.default_origin(), time_offset_s=cfg.io.time_offset_s)
+    options = sbet or SbetOptions()
+    crs = options.crs or info.crs_wkt
+    if crs is None:
+        raise InputFormatError(
+            f"{path.name} is an SBET (latitude, longitude, ellipsoidal height) and {info.path.name} names no "
+            "coordinate system to map it into: pass --crs (e.g. --crs EPSG:3067)"
+        )
+    return read_sbet_trajectory(
+        path,
+        crs,
+        smrmsg_path=options.smrmsg_path,
+        origin_m=info.default_origin(),
+        geoid_offset_m=options.geoid_offset_m,
+        geoid_grid=options.geoid_grid,
+        time_offset_s=cfg.io.time_offset_s,
     )
 
 

@@ -224,6 +224,15 @@ def correct(
         "id,x,y,dbh[,z][,sigma_xy], world metres at 1.3 m, the cloud's CRS): "
         "tied to the corrected stems, they hold the stand's absolute position.",
     ),
+    smrmsg: Optional[Path] = typer.Option(
+        None, "--smrmsg", help="With an Applanix SBET trajectory (*.out): its smrmsg accuracy file (the 1-sigma)."
+    ),
+    crs: Optional[str] = typer.Option(
+        None, "--crs", help="With an SBET: the map CRS when the cloud names none, e.g. EPSG:3067."
+    ),
+    geoid_offset_m: float = typer.Option(
+        0.0, "--geoid-offset-m", help="With an SBET: geoid height N, z = ellipsoidal height - N (e.g. N2000)."
+    ),
 ):
     """Correct the trajectory with the stems as landmarks and reproject the cloud.
 
@@ -239,6 +248,8 @@ def correct(
 
     Example: forestslam correct survey.laz --trajectory trajectory.csv --out corrected/ --reference reference_stems.csv
     Example: forestslam correct survey.laz -t trajectory.csv -o corrected/ --control control_stems.csv
+
+    Example: forestslam correct survey.laz -t trajectory_sbet.out --smrmsg smrmsg.out -o corrected/
     """
     from .. import api
     from ..config import load_config
@@ -264,6 +275,9 @@ def correct(
             reference=reference,
             truth_trajectory=truth_trajectory,
             overwrite=overwrite,
+            smrmsg_path=smrmsg,
+            crs=crs,
+            geoid_offset_m=geoid_offset_m,
         )
     finally:
         progress.close()

@@ -635,3 +635,34 @@ def trajectory_to_smrmsg(
         arcmin[:, 1],
         arcmin[:, 2],
     )
+
+
+@dataclass(frozen=True)
+class SbetOptions:
+    """How an SBET trajectory is read beside a cloud: its smrmsg (the 1-σ columns), the map CRS (None: the
+    cloud's own), and the geoid height N of z = h − N (or a grid PROJ reads)."""
+
+    smrmsg_path: Path | None = None
+    crs: str | None = None
+    geoid_offset_m: float = 0.0
+    geoid_grid: Path | None = None
+
+
+def looks_like_sbet(path: str | Path) -> bool:
+    """An SBET by its name (``*.out``, ``*sbet*``) or its content: binary, a whole number of 136-byte
+    records, the first record's latitude and longitude in radians."""
+    path = Path(path)
+    if path.suffix.lower() == ".out" or "sbet" in path.name.lower():
+        return True
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(SBET_RECORD_BYTES)
+    except OSError:
+        return False
+    if size == 0 or size % SBET_RECORD_BYTES or len(head) < SBET_RECORD_BYTES:
+        return False
+    if b"," in head[:64] or head[:1] in (b"#", b"t"):  # a text trajectory
+        return False
+    first = np.frombuffer(head, "<f8")
+    return bool(np.all(np.isfinite(first)) and abs(first[1]) <= np.pi / 2 and abs(first[2]) <= 2 * np.pi)
