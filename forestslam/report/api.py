@@ -22,10 +22,10 @@ from .metrics import (
     ReportParams,
     StemSetAccuracy,
     TrajectoryAccuracy,
-    _clean,
     auto_arrow_scale,
     error_histograms,
     inside_stand,
+    json_ready,
     stem_accuracy,
     thin_index,
     trajectory_accuracy,
@@ -148,7 +148,7 @@ class AccuracyReport:
                 "before": None if self.before is None else self.before.to_dict(),
                 "after": self.after.to_dict(),
             }
-        return _clean(
+        return json_ready(
             {
                 "schema": SCHEMA_VERSION,
                 "parameters": {**dataclasses.asdict(self.params), "dbh_class_labels": self.params.class_labels()},
@@ -411,7 +411,7 @@ def accuracy_report(
         traj,
         double,
         figures,
-        _clean(numbers),
+        json_ready(numbers),
         tuple(warnings),
         inputs,
         {},
