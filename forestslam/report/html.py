@@ -169,53 +169,71 @@ def _control_section(control: Mapping) -> str:
 def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
     """The report page from report.json (with its ``accuracy`` section) and the figures' PNG bytes."""
     acc = report["accuracy"]
-    survey = report.get("inputs", {}).get("survey", "")
-    parts = [
-        f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>forestslam accuracy report"
-        f"</title><style>{CSS}</style></head><body>",
-        "<h1>Accuracy report</h1>",
-        f"<p class='muted'>Survey <code>{_e(survey)}</code>, trajectory <code>{_e(acc['inputs']['trajectory'])}"
-        f"</code>; reference <code>{_e(acc['inputs']['reference'] or 'none')}</code>; truth trajectory "
-        f"<code>{_e(acc['inputs']['truth_trajectory'] or 'none')}</code>.</p>",
-    ]
+    parts = _head(report.get("inputs", {}).get("survey", ""), acc["inputs"])
     if acc["warnings"]:
         parts.append("<h2>Warnings</h2>" + "".join(f"<div class='warn'>{_e(w)}</div>" for w in acc["warnings"]))
     stems = acc.get("stems")
     if stems is not None:
-        r = stems["reference"]
-        p = acc["parameters"]
-        parts.append("<h2>Stems against the reference</h2>")
-        parts.append(
-            f"<p>{r['total']} reference stems, {r['counted']} of them with DBH ≥ "
-            f"{100 * p['detection_limit_m']:g} cm (the detection limit; only these count for completeness). "
-            f"Detected stems are matched one-to-one to reference stems within {100 * p['gate_m']:g} cm "
-            "(Hungarian assignment). Errors are detected − reference.</p>"
-        )
-        parts.append(
-            "<table><tr><th class='l'></th><th>before correction</th><th>after correction</th></tr>"
-            + "".join(_stem_rows(stems["before"], stems["after"]))
-            + "</table>"
-        )
-        parts.append("<h3>By DBH class (reference DBH; correctness by detected DBH)</h3>")
-        parts.append(_class_table(stems["before"], stems["after"]))
+        parts += _stems_section(stems, acc["parameters"])
     ds = acc.get("double_stems")
     if ds is not None:
-        parts.append("<h2>Double stems</h2>")
-        parts.append(
-            f"<p>{ds['stems']} stems of the corrected cloud were seen on two or more passes in the "
-            f"breast-height slice. Largest distance between the circle centres of one stem's passes: median "
-            f"{_num(ds['before']['median'], 100, '.1f', ' cm')} before, "
-            f"{_num(ds['after']['median'], 100, '.1f', ' cm')} after the correction "
-            f"(95th percentile {_num(ds['before']['p95'], 100, '.1f', ' cm')} → "
-            f"{_num(ds['after']['p95'], 100, '.1f', ' cm')}).</p>"
-        )
+        parts += _double_stems_section(ds)
     control = report.get("control")
     if control:
         parts.append(_control_section(control))
-    traj = acc["trajectory"]
-    parts.append("<h2>Trajectory</h2>")
+    parts += _trajectory_section(acc["trajectory"])
+    parts += _figures_section(figures)
+    parts += _settings_sections(acc["parameters"], report.get("config"), acc["software"])
+    return "\n".join(parts)
+
+
+def _head(survey: str, inputs: Mapping) -> list[str]:
+    """The document's head and the line naming the inputs."""
+    return [
+        f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>forestslam accuracy report"
+        f"</title><style>{CSS}</style></head><body>",
+        "<h1>Accuracy report</h1>",
+        f"<p class='muted'>Survey <code>{_e(survey)}</code>, trajectory <code>{_e(inputs['trajectory'])}"
+        f"</code>; reference <code>{_e(inputs['reference'] or 'none')}</code>; truth trajectory "
+        f"<code>{_e(inputs['truth_trajectory'] or 'none')}</code>.</p>",
+    ]
+
+
+def _stems_section(stems: Mapping, p: Mapping) -> list[str]:
+    """Stems against the reference: the counts, the overall table and the table by DBH class."""
+    r = stems["reference"]
+    return [
+        "<h2>Stems against the reference</h2>",
+        f"<p>{r['total']} reference stems, {r['counted']} of them with DBH ≥ "
+        f"{100 * p['detection_limit_m']:g} cm (the detection limit; only these count for completeness). "
+        f"Detected stems are matched one-to-one to reference stems within {100 * p['gate_m']:g} cm "
+        "(Hungarian assignment). Errors are detected − reference.</p>",
+        "<table><tr><th class='l'></th><th>before correction</th><th>after correction</th></tr>"
+        + "".join(_stem_rows(stems["before"], stems["after"]))
+        + "</table>",
+        "<h3>By DBH class (reference DBH; correctness by detected DBH)</h3>",
+        _class_table(stems["before"], stems["after"]),
+    ]
+
+
+def _double_stems_section(ds: Mapping) -> list[str]:
+    """How far apart one stem's passes lie, before and after."""
+    return [
+        "<h2>Double stems</h2>",
+        f"<p>{ds['stems']} stems of the corrected cloud were seen on two or more passes in the "
+        f"breast-height slice. Largest distance between the circle centres of one stem's passes: median "
+        f"{_num(ds['before']['median'], 100, '.1f', ' cm')} before, "
+        f"{_num(ds['after']['median'], 100, '.1f', ' cm')} after the correction "
+        f"(95th percentile {_num(ds['before']['p95'], 100, '.1f', ' cm')} → "
+        f"{_num(ds['after']['p95'], 100, '.1f', ' cm')}).</p>",
+    ]
+
+
+def _trajectory_section(traj: Mapping) -> list[str]:
+    """The correction's size and, with a truth, the errors over the whole trajectory and in the stand."""
     c = traj["correction"]
-    parts.append(
+    parts = [
+        "<h2>Trajectory</h2>",
         "<h3>Correction (corrected − input)</h3><table><tr><th class='l'></th><th>mean</th><th>p95</th>"
         "<th>max</th></tr>"
         + "".join(
@@ -228,8 +246,8 @@ def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
                 ("heading", "heading_deg", 1, ".3f", " deg"),
             )
         )
-        + "</table>"
-    )
+        + "</table>",
+    ]
     if "error" in traj:
         e = traj["error"]
         parts.append(
@@ -239,7 +257,12 @@ def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
             _trajectory_table("Error against the truth, in the stand", e["in_stand"]["before"], e["in_stand"]["after"])
         )
         parts.append(f"<p class='muted'>In the stand: {_e(e['in_stand']['definition'])}.</p>")
-    parts.append("<h2>Figures</h2>")
+    return parts
+
+
+def _figures_section(figures: Mapping[str, bytes]) -> list[str]:
+    """Every figure drawn, in the page's order, as an inline PNG with its title and caption."""
+    parts = ["<h2>Figures</h2>"]
     for name in ("stem_map", "error_histograms", "slice_examples", "slice_3d", "correction", "trajectory_error"):
         png = figures.get(name)
         if png is None:
@@ -249,14 +272,16 @@ def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
             f"<figure id='{name}'><h3>{_e(TITLES[name])}</h3><img alt='{_e(TITLES[name])}' "
             f"src='data:image/png;base64,{data}'><figcaption>{_e(CAPTIONS[name])}</figcaption></figure>"
         )
-    parts.append(
+    return parts
+
+
+def _settings_sections(parameters: Mapping, correction_config: Mapping | None, software: Mapping) -> list[str]:
+    """The report's parameters, the correction's configuration, the software, and the page's end."""
+    parts = [
         "<h2>Parameters</h2><table>"
-        + "".join(
-            f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in acc["parameters"].items()
-        )
+        + "".join(f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in parameters.items())
         + "</table>"
-    )
-    correction_config = report.get("config")
+    ]
     if correction_config is not None:
         parts.append(
             "<details><summary>Configuration of the correction</summary><pre>"
@@ -265,11 +290,11 @@ def render_html(report: Mapping, figures: Mapping[str, bytes]) -> str:
         )
     parts.append(
         "<h2>Software</h2><table>"
-        + "".join(f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in acc["software"].items())
+        + "".join(f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(v)}</td></tr>" for k, v in software.items())
         + "</table>"
     )
     parts.append(
         "<p class='muted'>Written by forestslam; the numbers of every table and figure are in "
         "report.json under <code>accuracy</code>.</p></body></html>"
     )
-    return "\n".join(parts)
+    return parts
