@@ -308,25 +308,42 @@ def write_points(
     header = _new_header(
         version, point_format_id, scales, offsets, gps_time_type, crs_wkt, system_identifier, generating_software
     )
-    for name, values in (extra_fields or {}).items():
-        if name in header.point_format.dimension_names:
-            raise ValueError(f"extra field {name!r} clashes with a dimension of point format {point_format_id}")
-        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.asarray(values).dtype))
+    _add_extra_dims(header, extra_fields or {}, point_format_id)
     gps_time_s, arrays = _check_write_arrays(header, xyz, gps_time_s, {**(fields or {}), **(extra_fields or {})})
     counts = _integers_from_shifted(xyz - header.offsets, header.scales, header.offsets, path, "")
 
     with atomic_output(path) as tmp, _open_writer(tmp, header, compress, path) as writer:
         for start in range(0, len(xyz), chunk_points):
             stop = min(start + chunk_points, len(xyz))
-            points = laspy.ScaleAwarePointRecord.zeros(stop - start, header=header)
-            for i, name in enumerate("XYZ"):
-                points.array[name] = counts[start:stop, i]
-            if gps_time_s is not None:
-                points.array["gps_time"] = gps_time_s[start:stop]
-            for name, values in arrays.items():
-                points[name] = values[start:stop]
-            _write_record(writer, points, path)
+            _write_record(writer, _chunk_record(header, counts, gps_time_s, arrays, start, stop), path)
     logger.debug("wrote %d points to %s", len(xyz), path)
+
+
+def _add_extra_dims(header: laspy.LasHeader, extra_fields: Mapping[str, np.ndarray], point_format_id: int) -> None:
+    """Declare each extra field as an extra-bytes dimension of the array's dtype; none may shadow a standard one."""
+    for name, values in extra_fields.items():
+        if name in header.point_format.dimension_names:
+            raise ValueError(f"extra field {name!r} clashes with a dimension of point format {point_format_id}")
+        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.asarray(values).dtype))
+
+
+def _chunk_record(
+    header: laspy.LasHeader,
+    counts: NDArray[np.int32],
+    gps_time_s: Times | None,
+    arrays: Mapping[str, np.ndarray],
+    start: int,
+    stop: int,
+) -> laspy.ScaleAwarePointRecord:
+    """Points ``start:stop`` as a record: the stored coordinates, the times, every other field."""
+    points = laspy.ScaleAwarePointRecord.zeros(stop - start, header=header)
+    for i, name in enumerate("XYZ"):
+        points.array[name] = counts[start:stop, i]
+    if gps_time_s is not None:
+        points.array["gps_time"] = gps_time_s[start:stop]
+    for name, values in arrays.items():
+        points[name] = values[start:stop]
+    return points
 
 
 def rewrite_xyz(
@@ -388,14 +405,7 @@ def rewrite_xyz(
         with atomic_output(dst, protect=(src,)) as tmp, _open_writer(tmp, header, compress, dst) as writer:
             for start, points in _iter_records(reader, src, chunk_points):
                 block = _block(points, header, origin, fields, start, gps_time=True)
-                xyz_new = np.asarray(new_xyz(block), dtype=np.float64)
-                if xyz_new.shape != block.xyz_m.shape:
-                    raise ValueError(f"new_xyz returned shape {xyz_new.shape} for a block of shape {block.xyz_m.shape}")
-                # Straight into the record; the numpy path only to name what does not fit (it raises).
-                if not _store_counts(xyz_new, shift_m, scales, _xyz_fields(points)):
-                    counts = _integers_from_shifted(xyz_new + shift_m, scales, header.offsets, dst, "new ")
-                    for i, name in enumerate("XYZ"):
-                        points.array[name] = counts[:, i]
+                _replace_xyz(points, new_xyz(block), block.xyz_m.shape, shift_m, scales, header.offsets, dst)
                 _write_record(writer, points, dst)
                 done += len(points)
                 if progress is not None:
@@ -405,6 +415,18 @@ def rewrite_xyz(
                 writer.write_evlrs(header.evlrs)
     logger.debug("rewrote %d points of %s into %s", done, src, dst)
     return done
+
+
+def _replace_xyz(points, new_xyz_m, block_shape: tuple, shift_m, scales, offsets, dst: Path) -> None:
+    """Store a chunk's new local coordinates in its record, as counts of the scale from the offset."""
+    xyz_new = np.asarray(new_xyz_m, dtype=np.float64)
+    if xyz_new.shape != block_shape:
+        raise ValueError(f"new_xyz returned shape {xyz_new.shape} for a block of shape {block_shape}")
+    # Straight into the record; the numpy path only to name what does not fit (it raises).
+    if not _store_counts(xyz_new, shift_m, scales, _xyz_fields(points)):
+        counts = _integers_from_shifted(xyz_new + shift_m, scales, offsets, dst, "new ")
+        for i, name in enumerate("XYZ"):
+            points.array[name] = counts[:, i]
 
 
 def _restore_extra_bytes_vlr(writer_header: laspy.LasHeader, source_vlrs: list) -> None:

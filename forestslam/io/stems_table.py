@@ -110,12 +110,17 @@ def read_reference_stems(
                 f"({','.join(names)})"
             )
     text_columns = {name: [r[j].strip() for r in rows] for j, name in enumerate(names)}
-    lines = np.asarray(line_no, dtype=np.int64)
+    return _checked_table(path, text_columns, np.asarray(line_no, dtype=np.int64), origin_m)
 
+
+def _checked_table(
+    path: Path, text_columns: dict[str, list[str]], lines: NDArray[np.int64], origin_m: ArrayLike | None
+) -> StemTable:
+    """The table of the rows' text columns: ids and numbers checked, coordinates around the local origin."""
     ids = _check_ids(path, text_columns["id"], lines)
     numbers = {
         name: _numeric_column(path, text_columns[name], lines, name)
-        for name in ("x", "y", "dbh", *(c for c in OPTIONAL_COLUMNS if c in names))
+        for name in ("x", "y", "dbh", *(c for c in OPTIONAL_COLUMNS if c in text_columns))
     }
     _check_dbh(path, numbers["dbh"], lines)
 

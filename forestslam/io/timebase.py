@@ -179,15 +179,7 @@ def check_time_overlap(
     r0, r1 = _check_span(trajectory_span_s, trajectory_name)
     if cloud_time_type is not None and cloud_time_type not in TIME_TYPES:
         raise ValueError(f"cloud_time_type must be one of {TIME_TYPES}, got {cloud_time_type!r}")
-    value_type = classify_time_values(c0, c1)
-    cloud_type = cloud_time_type or value_type
-    header_note = ""
-    if cloud_time_type is not None and value_type not in (UNKNOWN, cloud_time_type):
-        # The header's encoding bit is wrong surprisingly often; the values decide the diagnosis.
-        header_note = (
-            f" (its header declares {_TYPE_LABEL[cloud_time_type]}, but the values look like {_TYPE_LABEL[value_type]})"
-        )
-        cloud_type = value_type
+    cloud_type, header_note = _cloud_time_base(c0, c1, cloud_time_type)
     traj_type = classify_time_values(r0, r1)
     fraction = _covered_fraction((c0, c1), (r0, r1))
     o0, o1 = max(c0, r0), min(c1, r1)
@@ -196,26 +188,9 @@ def check_time_overlap(
         cause = _likely_cause((c0, c1), cloud_type, (r0, r1), traj_type, applied_offset_s)
         cloud_part = f"{cloud_name} times {_fmt_span(c0, c1)} ({_TYPE_LABEL[cloud_type]}){header_note}"
         traj_part = f"{trajectory_name} times {_fmt_span(r0, r1)} ({_TYPE_LABEL[traj_type]})"
-        if fraction <= 0.0:
-            where = f"{cloud_part} do not overlap {traj_part}"
-        else:
-            where = (
-                f"only {fraction:.1%} of {cloud_part} lie within {traj_part}, "
-                f"below the required {min_overlap_fraction:.1%}"
-            )
-        if not cause and fraction <= 0.0:
-            gap_s = c0 - r1 if c0 > r1 else r0 - c1
-            cause = (
-                f"the spans are {gap_s:.3f} s apart and no usual cause (week seconds vs standard time, "
-                f"1e9 s, leap seconds, time zone) explains it: check that both come from the same "
-                f"survey, or if they differ by a known constant, {_OFFSET_HINT}"
-            )
-        elif not cause:
-            cause = (
-                "check that the trajectory covers the whole survey, or if the two differ by a known "
-                f"constant, {_OFFSET_HINT}"
-            )
-        raise TimeBaseError(f"{where}; {cause}.")
+        raise TimeBaseError(
+            _overlap_failure(cloud_part, traj_part, (c0, c1), (r0, r1), fraction, min_overlap_fraction, cause)
+        )
 
     return TimeOverlap(
         cloud_span_s=(c0, c1),
@@ -228,6 +203,48 @@ def check_time_overlap(
         n_points=n_points,
         n_points_outside=n_points_outside,
     )
+
+
+def _cloud_time_base(c0: float, c1: float, declared: str | None) -> tuple[str, str]:
+    """The cloud's time base, and a note when the header declares another than its values show."""
+    value_type = classify_time_values(c0, c1)
+    if declared is not None and value_type not in (UNKNOWN, declared):
+        # The header's encoding bit is wrong surprisingly often; the values decide the diagnosis.
+        note = f" (its header declares {_TYPE_LABEL[declared]}, but the values look like {_TYPE_LABEL[value_type]})"
+        return value_type, note
+    return declared or value_type, ""
+
+
+def _overlap_failure(
+    cloud_part: str,
+    traj_part: str,
+    cloud_span_s: tuple[float, float],
+    trajectory_span_s: tuple[float, float],
+    fraction: float,
+    min_overlap_fraction: float,
+    cause: str,
+) -> str:
+    """The message of spans that do not overlap (enough): both spans, and the likely cause or what to check."""
+    (c0, c1), (r0, r1) = cloud_span_s, trajectory_span_s
+    if fraction <= 0.0:
+        where = f"{cloud_part} do not overlap {traj_part}"
+    else:
+        where = (
+            f"only {fraction:.1%} of {cloud_part} lie within {traj_part}, below the required {min_overlap_fraction:.1%}"
+        )
+    if not cause and fraction <= 0.0:
+        gap_s = c0 - r1 if c0 > r1 else r0 - c1
+        cause = (
+            f"the spans are {gap_s:.3f} s apart and no usual cause (week seconds vs standard time, "
+            f"1e9 s, leap seconds, time zone) explains it: check that both come from the same "
+            f"survey, or if they differ by a known constant, {_OFFSET_HINT}"
+        )
+    elif not cause:
+        cause = (
+            "check that the trajectory covers the whole survey, or if the two differ by a known "
+            f"constant, {_OFFSET_HINT}"
+        )
+    return f"{where}; {cause}."
 
 
 def partial_overlap_cause(overlap: TimeOverlap) -> str:
