@@ -27,7 +27,7 @@ from ..geometry.pose import (
 from .forest import Stand, Terrain, make_stand, make_terrain, reference_stems
 from .gnss import navigation_solution
 from .platform import drive, path_duration_s, plan_path, road_x_m
-from .scanner import GROUND, KIND_NAMES, STEM, build_ray_scene, cast_beams
+from .scanner import GROUND, KIND_NAMES, STEM, RayScene, build_ray_scene, cast_beams
 from .scene import ScannerSection, Scene
 
 F64 = NDArray[np.float64]
@@ -194,47 +194,8 @@ def simulate_survey(
     #    georeferenced with the erroneous trajectory at once, as the survey's own processing did:
     #    p_nav = T_nav(t) · T_true(t)⁻¹ · p_true, with both poses taken once per firing time.
     ray_scene = build_ray_scene(stand, terrain, bounds)
-    sc = scene.scanner
-    R_body_scanner = scanner_mount_rotation(sc)
-    lever = np.asarray(sc.lever_arm_m, dtype=np.float64)
-    t_end = truth.time_s[-1]
-    chunks: list[dict[str, np.ndarray]] = []
     beam_seed = int(rng.integers(0, 2**63 - 1))
-    for c0 in np.arange(t0, t_end, SCAN_CHUNK_S):
-        c1 = min(c0 + SCAN_CHUNK_S, t_end)
-        t_beam, dir_scanner, ids = scanner_beams(scene, c0, c1, t0)
-        keep = t_beam <= t_end
-        t_beam, dir_scanner, ids = t_beam[keep], dir_scanner[keep], ids[keep]
-        # Beams are in time order; a spinning head fires all its channels at one time.
-        first = np.ones(len(t_beam), dtype=bool)
-        first[1:] = t_beam[1:] != t_beam[:-1]
-        firing = np.cumsum(first) - 1
-        xyz_f, rot_f = truth.interpolate(t_beam[first])
-        rot = rot_f[firing]
-        dirs = rot.apply(R_body_scanner.apply(dir_scanner))
-        origins = (xyz_f + rot_f.apply(np.tile(lever, (len(xyz_f), 1))))[firing]
-        rng_m, kind, obj, cos_inc = cast_beams(
-            ray_scene,
-            origins,
-            dirs,
-            ids,
-            seed=beam_seed,
-            min_range_m=sc.min_range_m,
-            max_range_m=sc.max_range_m,
-            range_noise_m=sc.range_noise_m,
-            second_return_probability=sc.second_return_probability,
-        )
-        pts, beam = _returns_to_points(origins, dirs, t_beam, ids, beam_seed, rng_m, kind, obj, cos_inc)
-        nav_xyz_f, nav_rot_f = navigation.interpolate(t_beam[first])
-        f = firing[beam]
-        pts["xyz_nav"] = transform_points(
-            nav_xyz_f[f], nav_rot_f[f], inverse_transform_points(xyz_f[f], rot_f[f], pts.pop("xyz_true"))
-        )
-        chunks.append(pts)
-        if progress:
-            progress(c1 - t0, t_end - t0)
-    pts = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
-    chunks.clear()
+    pts = _scan(scene, ray_scene, truth, navigation, t0, beam_seed, progress)
     xyz_nav, gps_time = pts.pop("xyz_nav"), pts.pop("gps_time")
     reference = reference_stems(stand.trees)
     survey = SimulatedSurvey(
@@ -243,6 +204,86 @@ def simulate_survey(
     summary = summarize(survey)
     summary["generation_time_s"] = round(time.perf_counter() - started, 2)
     return dataclasses.replace(survey, summary=summary)
+
+
+@dataclass(frozen=True)
+class _Beams:
+    """One chunk's beams in the world, in time order, with the true pose of each firing."""
+
+    time_s: F64  # (n,) firing time of each beam
+    ids: NDArray[np.int64]  # (n,) global beam ids
+    first: NDArray[np.bool_]  # (n,) True for the first beam of each firing
+    firing: NDArray[np.int64]  # (n,) the firing each beam belongs to
+    firing_xyz_m: F64  # (f, 3) true position of the body at each firing
+    firing_rot: Rotation  # (f,) true attitude at each firing
+    origins_m: F64  # (n, 3) where each beam leaves the scanner
+    dirs: F64  # (n, 3) unit directions in the world
+
+
+def _scan(
+    scene: Scene,
+    ray_scene: RayScene,
+    truth: Trajectory,
+    navigation: Trajectory,
+    t0: float,
+    beam_seed: int,
+    progress: Callable[[float, float], None] | None,
+) -> dict[str, np.ndarray]:
+    """Every return of the survey, chunk by chunk of time, georeferenced with ``navigation``."""
+    t_end = truth.time_s[-1]
+    chunks: list[dict[str, np.ndarray]] = []
+    for c0 in np.arange(t0, t_end, SCAN_CHUNK_S):
+        c1 = min(c0 + SCAN_CHUNK_S, t_end)
+        beams = _fire(scene, truth, c0, c1, t0)
+        chunks.append(_georeferenced_returns(scene.scanner, ray_scene, beams, navigation, beam_seed))
+        if progress:
+            progress(c1 - t0, t_end - t0)
+    pts = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    chunks.clear()
+    return pts
+
+
+def _fire(scene: Scene, truth: Trajectory, c0: float, c1: float, t0: float) -> _Beams:
+    """The beams of the profiles/rotations starting in [c0, c1), from the scanner on the true platform."""
+    sc = scene.scanner
+    t_beam, dir_scanner, ids = scanner_beams(scene, c0, c1, t0)
+    keep = t_beam <= truth.time_s[-1]
+    t_beam, dir_scanner, ids = t_beam[keep], dir_scanner[keep], ids[keep]
+    # Beams are in time order; a spinning head fires all its channels at one time.
+    first = np.ones(len(t_beam), dtype=bool)
+    first[1:] = t_beam[1:] != t_beam[:-1]
+    firing = np.cumsum(first) - 1
+    xyz_f, rot_f = truth.interpolate(t_beam[first])
+    rot = rot_f[firing]
+    dirs = rot.apply(scanner_mount_rotation(sc).apply(dir_scanner))
+    lever = np.asarray(sc.lever_arm_m, dtype=np.float64)
+    origins = (xyz_f + rot_f.apply(np.tile(lever, (len(xyz_f), 1))))[firing]
+    return _Beams(t_beam, ids, first, firing, xyz_f, rot_f, origins, dirs)
+
+
+def _georeferenced_returns(
+    sc: ScannerSection, ray_scene: RayScene, beams: _Beams, navigation: Trajectory, beam_seed: int
+) -> dict[str, np.ndarray]:
+    """What the beams hit in the true world, each return placed where the navigation solution puts it."""
+    b = beams
+    rng_m, kind, obj, cos_inc = cast_beams(
+        ray_scene,
+        b.origins_m,
+        b.dirs,
+        b.ids,
+        seed=beam_seed,
+        min_range_m=sc.min_range_m,
+        max_range_m=sc.max_range_m,
+        range_noise_m=sc.range_noise_m,
+        second_return_probability=sc.second_return_probability,
+    )
+    pts, beam = _returns_to_points(b.origins_m, b.dirs, b.time_s, b.ids, beam_seed, rng_m, kind, obj, cos_inc)
+    nav_xyz_f, nav_rot_f = navigation.interpolate(b.time_s[b.first])
+    f = b.firing[beam]
+    pts["xyz_nav"] = transform_points(
+        nav_xyz_f[f], nav_rot_f[f], inverse_transform_points(b.firing_xyz_m[f], b.firing_rot[f], pts.pop("xyz_true"))
+    )
+    return pts
 
 
 def _returns_to_points(
