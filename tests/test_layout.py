@@ -54,7 +54,7 @@ LAYER = {
 SIMULATE = "simulate"
 CORE = {part for part, layer in LAYER.items() if layer < TOP}
 NEVER_IN_CORE = {"report", "api", "cli", "batch", SIMULATE, ROOT}
-# A real cloud surveyed again (simulate/real.py) finds its ground and stems with the front-end.
+# A real cloud surveyed again (simulate/real/) finds its ground and stems with the front-end.
 SIMULATE_MAY_IMPORT = {"errors", "config", "geometry", "io", "frontend", SIMULATE}
 # The front-end's data types the back-end may import (found so on issue 15's layout): classes only.
 BACKEND_MAY_TAKE = {"StemFits", "Observations"}
