@@ -136,9 +136,11 @@ def test_campaign_on_a_local_cluster(tmp_path, saved_survey):
             )
         else:
             assert not (tmp_path / "out2" / name).exists(), name
-    assert not [p for p in (tmp_path / "out2").iterdir() if p.name.startswith(".")]  # no staging left
+    # A survey still running when the cluster closed may leave its hidden staging folder (its worker was
+    # stopped): the resumed run removes it (its process is gone) and finishes the survey.
     resumed = run_batch(read_manifest(manifest), tmp_path / "out2", Config(), resume=True)
     assert [r.status for r in resumed.rows] == [STATUS_OK, STATUS_FAILED, STATUS_OK, STATUS_FAILED]
+    assert not [p for p in (tmp_path / "out2").iterdir() if p.name.startswith(".")]  # no staging left
 
 
 def test_job_errors_become_rows(tmp_path, monkeypatch):
