@@ -36,7 +36,8 @@ CAPTIONS = {
     "colour per pass, before and after the correction. Dashed: the stems the uncorrected cloud "
     "gave here; solid: the stem of the corrected cloud; crosses: each pass's circle centre.",
     "slice_3d": "The breast-height slice around the first example stem, before and after, coloured by point "
-    "time (each pass its own colour): offset copies of a stem merge into one.",
+    "time since the survey start (passes minutes apart differ in colour; axes in metres): offset copies of a stem "
+    "merge into one.",
 }
 TITLES = {
     "stem_map": "Stem map",
@@ -113,12 +114,14 @@ def _class_table(b: Mapping | None, a: Mapping) -> str:
     before_classes = b["by_dbh_class"] if b is not None else [None] * len(a["by_dbh_class"])
     for cb, ca in zip(before_classes, a["by_dbh_class"]):
 
-        def pair(keys, scale, fmt):
-            return f"{_num(_dig(cb, keys) if cb else None, scale, fmt)} → {_num(_dig(ca, keys), scale, fmt)}"
+        def pair(keys, scale, fmt, unit=""):
+            # The unit goes with each number, so a missing one reads "50 % → –", not "50 → – %".
+            before = _num(_dig(cb, keys) if cb else None, scale, fmt, unit)
+            return f"{before} → {_num(_dig(ca, keys), scale, fmt, unit)}"
 
         rows.append(
             f"<tr><td class='l'>{_e(ca['label'])}</td><td>{ca['reference']}</td>"
-            f"<td>{pair(('completeness',), 100, '.0f')} %</td><td>{pair(('correctness',), 100, '.0f')} %</td>"
+            f"<td>{pair(('completeness',), 100, '.0f', ' %')}</td><td>{pair(('correctness',), 100, '.0f', ' %')}</td>"
             f"<td>{pair(('position_m', 'rmse'), 100, '.1f')}</td><td>{pair(('dbh', 'rmse_m'), 100, '.2f')}</td>"
             f"<td>{pair(('dbh', 'bias_m'), 100, '+.2f')}</td></tr>"
         )

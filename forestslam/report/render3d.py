@@ -40,7 +40,7 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
             render_points_as_spheres=True,
             show_scalar_bar=col == 1,
             scalar_bar_args={
-                "title": "point time since the start (s): one colour per pass",
+                "title": "point time since the survey start (s): passes minutes apart differ in colour",
                 "vertical": False,
                 "position_x": 0.2,
                 "position_y": 0.03,
@@ -53,6 +53,10 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
             },
         )
         plotter.add_text(f"DBH slice, {title}", font_size=13, position="upper_left", color="black")
+        # A scale: the slice's extent in metres around the first example stem (local coordinates).
+        plotter.show_bounds(
+            xtitle="x (m)", ytitle="y (m)", ztitle="z (m)", color="black", font_size=10, grid=False, location="outer"
+        )
         plotter.add_axes(color="black", line_width=2, labels_off=False)
         # Oblique from the south-south-east, above: the stems stand up, the passes' arcs show side by side.
         plotter.view_vector((0.35, -1.0, 1.2), viewup=(0, 0, 1))

@@ -16,7 +16,7 @@ def _shade(ax, time_s: F64, mask: NDArray[np.bool_] | None, label: str | None) -
     m = np.concatenate([[False], mask, [False]]).astype(np.int8)
     starts, ends = np.flatnonzero(np.diff(m) == 1), np.flatnonzero(np.diff(m) == -1) - 1
     for n, (a, b) in enumerate(zip(starts, ends)):
-        ax.axvspan(time_s[a], time_s[b], color="#2ca02c", alpha=0.08, lw=0, label=label if n == 0 else None)
+        ax.axvspan(time_s[a], time_s[b], color="#2ca02c", alpha=0.22, lw=0, label=label if n == 0 else None)
 
 
 def correction_png(series: dict, in_stand: NDArray[np.bool_] | None = None) -> bytes:

@@ -110,7 +110,8 @@ def _row_legend(row) -> None:
 
 
 def slice_3d_png(before_xyz_m: F64, after_xyz_m: F64, time_s: F64, *, timeout_s: float = RENDER_TIMEOUT_S) -> bytes:
-    """3D view of a DBH slice before and after the correction, coloured by time (one colour per pass).
+    """3D view of a DBH slice before and after the correction, coloured by point time (passes minutes
+    apart differ in colour), with axes in metres.
 
     Rendered with pyvista off screen in a child process (see the module docstring).
 

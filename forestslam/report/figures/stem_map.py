@@ -53,11 +53,17 @@ def stem_map_png(
         before = _exaggerated(reference_xy_m, detected_before_xy_m, reference_of_before, arrow_scale)
         after = _exaggerated(reference_xy_m, detected_after_xy_m, reference_of_after, arrow_scale)
         _draw_errors(ax, reference_xy_m, before, after, arrow_scale)
+        missed_before = (
+            reference_xy_m[~np.all(np.isfinite(before), axis=1) & big]
+            if detected_before_xy_m is not None
+            else np.empty((0, 2))
+        )
         _draw_unmatched(
             ax,
             reference_xy_m[~np.all(np.isfinite(after), axis=1) & big],
             _unmatched(detected_before_xy_m, reference_of_before),
             _unmatched(detected_after_xy_m, reference_of_after),
+            missed_before,
         )
         # Zoom on the stems; the trajectory beyond is only orientation.
         _zoom(ax, np.concatenate([reference_xy_m, before[np.isfinite(before[:, 0])], after[np.isfinite(after[:, 0])]]))
@@ -126,8 +132,23 @@ def _draw_errors(ax, reference_xy_m: F64, before: F64, after: F64, k: float) -> 
     ax.scatter(*after.T, s=16, color=AFTER_COLOUR, zorder=5, label=f"after correction (error ×{k:g})")
 
 
-def _draw_unmatched(ax, missed_xy_m: F64, commission_before_xy_m: F64, commission_after_xy_m: F64) -> None:
-    """Reference stems not found after the correction; stems detected with no reference stem in the gate."""
+def _draw_unmatched(
+    ax, missed_xy_m: F64, commission_before_xy_m: F64, commission_after_xy_m: F64, missed_before_xy_m: F64
+) -> None:
+    """Reference stems not found before, or after, the correction; stems detected with no reference stem
+    in the gate."""
+    if len(missed_before_xy_m):
+        ax.scatter(
+            *missed_before_xy_m.T,
+            s=150,
+            marker="o",
+            facecolors="none",
+            edgecolors=BEFORE_COLOUR,
+            linestyle="--",
+            lw=1.2,
+            zorder=3,
+            label="reference stem not found before correction",
+        )
     if len(missed_xy_m):
         ax.scatter(
             *missed_xy_m.T,
