@@ -13,16 +13,16 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
 from numpy.typing import NDArray
+
+from .circle_kernels import best_hypothesis, lm_circle
 
 __all__ = [
     "CircleFit",
     "HUBER_FACTOR",
     "MAX_TILT",
     "NOISE_GROUPS",
-    "STEP_TOLERANCE_M",
     "arc_fraction",
     "fit_circle",
     "fit_circle_algebraic",
@@ -36,7 +36,6 @@ Points2 = NDArray[np.float64]  # (n, 2) metres
 
 _RANSAC_SCORE_POINTS = 1500  # hypotheses are scored on at most this many points of a cluster
 HUBER_FACTOR = 0.5  # geometric fits: residuals beyond this fraction of the inlier threshold get Huber weights
-STEP_TOLERANCE_M = 1e-9  # LM stops when a step moves the parameters less than this
 _INSIDE_PENALTY = 3.0  # RANSAC cost of a point inside the circle, in units of threshold²
 MAX_TILT = 0.35  # tan(19°): fitted leans beyond this are noise (a circle is refitted upright)
 _NOISE_FACTOR = 2.5  # adaptive inlier threshold: this many robust sigmas of the residuals ...
@@ -153,7 +152,7 @@ def fit_circle_geometric(
     tilted = height_m is not None
     h = np.asarray(height_m, dtype=np.float64) if tilted else np.zeros(len(xy))
     p = np.concatenate([np.asarray(centre_xy_m, dtype=np.float64) - mean, [radius_m], np.zeros(2 if tilted else 0)])
-    p = _lm_circle(
+    p = lm_circle(
         np.ascontiguousarray(d0),
         np.ascontiguousarray(h),
         p,
@@ -164,109 +163,6 @@ def fit_circle_geometric(
     )
     tilt = p[3:5].copy() if tilted else np.zeros(2)
     return p[:2] + mean, float(abs(p[2])), tilt
-
-
-# The LM loop in numba: thousands of fits of a few hundred points each, where numpy's per-call
-# overhead cost more than the arithmetic (40 % of fit_stems before).
-@nb.njit(cache=True, nogil=True)
-def _lm_residuals(d0, h, q, tilted, huber, res, ux, uy, w):  # pragma: no cover - numba
-    """Residuals, unit directions and Huber weights (1 without ``huber`` > 0) at q; returns the cost."""
-    cost = 0.0
-    for i in range(d0.shape[0]):
-        cx, cy = q[0], q[1]
-        if tilted:
-            cx += h[i] * q[3]
-            cy += h[i] * q[4]
-        dx, dy = d0[i, 0] - cx, d0[i, 1] - cy
-        rho = max(np.hypot(dx, dy), 1e-12)
-        r = rho - q[2]
-        a = abs(r)
-        wi = 1.0 if huber <= 0.0 or a <= huber else huber / max(a, 1e-15)
-        res[i], ux[i], uy[i], w[i] = r, dx / rho, dy / rho, wi
-        cost += wi * r * r
-    return cost
-
-
-@nb.njit(cache=True, nogil=True)
-def _solve_small(a, b):  # pragma: no cover - numba
-    """x with a·x = b by Gaussian elimination with partial pivoting (a, b copied); ok False if singular."""
-    k = b.shape[0]
-    m = a.copy()
-    x = b.copy()
-    for c in range(k):
-        piv = c
-        for r in range(c + 1, k):
-            if abs(m[r, c]) > abs(m[piv, c]):
-                piv = r
-        if m[piv, c] == 0.0:
-            return x, False
-        if piv != c:
-            for j in range(k):
-                m[c, j], m[piv, j] = m[piv, j], m[c, j]
-            x[c], x[piv] = x[piv], x[c]
-        for r in range(c + 1, k):
-            f = m[r, c] / m[c, c]
-            for j in range(c, k):
-                m[r, j] -= f * m[c, j]
-            x[r] -= f * x[c]
-    for c in range(k - 1, -1, -1):
-        acc = x[c]
-        for j in range(c + 1, k):
-            acc -= m[c, j] * x[j]
-        x[c] = acc / m[c, c]
-    return x, True
-
-
-@nb.njit(cache=True, nogil=True)
-def _lm_circle(d0, h, p, tilted, huber, iterations, fix_radius):  # pragma: no cover - numba
-    """Levenberg–Marquardt on the parameters p = (cx, cy, r[, tilt_x, tilt_y]) of centred points d0."""
-    n, k = d0.shape[0], p.shape[0]
-    res, ux, uy, w = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    res_q, ux_q, uy_q, w_q = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    p = p.copy()
-    current = _lm_residuals(d0, h, p, tilted, huber, res, ux, uy, w)
-    lam = 1e-3
-    jrow = np.zeros(k)
-    step = np.zeros(k)
-    for _ in range(iterations):
-        A = np.zeros((k, k))
-        g = np.zeros(k)
-        for i in range(n):
-            jrow[0], jrow[1] = -ux[i], -uy[i]
-            jrow[2] = 0.0 if fix_radius else -1.0
-            if tilted:
-                jrow[3], jrow[4] = -ux[i] * h[i], -uy[i] * h[i]
-            for a in range(k):
-                wa = w[i] * jrow[a]
-                g[a] += wa * res[i]
-                for b in range(k):
-                    A[a, b] += wa * jrow[b]
-        if fix_radius:
-            A[2, 2] = 1.0  # the radius column is zero: pin it
-        improved = False
-        for _ in range(10):
-            damped = A.copy()
-            for a in range(k):
-                damped[a, a] += lam * (A[a, a] + 1e-12)
-            step, ok = _solve_small(damped, -g)
-            if not ok:
-                lam *= 10
-                continue
-            q = p + step
-            cost_q = _lm_residuals(d0, h, q, tilted, huber, res_q, ux_q, uy_q, w_q)
-            if cost_q <= current:
-                p, current = q, cost_q
-                res, res_q = res_q, res
-                ux, ux_q = ux_q, ux
-                uy, uy_q = uy_q, uy
-                w, w_q = w_q, w
-                lam = max(lam / 10, 1e-9)
-                improved = True
-                break
-            lam *= 10
-        if not improved or np.sqrt(np.sum(step * step)) < STEP_TOLERANCE_M:
-            break
-    return p
 
 
 def arc_fraction(xy_m: Points2, centre_xy_m: NDArray[np.float64], bin_deg: float = 10.0) -> float:
@@ -285,42 +181,6 @@ def arc_fraction(xy_m: Points2, centre_xy_m: NDArray[np.float64], bin_deg: float
     ang = np.sort(np.arctan2(xy[:, 1] - centre_xy_m[1], xy[:, 0] - centre_xy_m[0]))
     gaps = np.diff(np.append(ang, ang[0] + 2 * np.pi))
     return float(np.clip(1.0 - gaps[gaps > np.radians(bin_deg)].sum() / (2 * np.pi), 0.0, 1.0))
-
-
-@nb.njit(cache=True, nogil=True)
-def _best_hypothesis(d, triples, score_idx, lo, hi, threshold, inside_penalty):  # pragma: no cover - numba
-    """(k, centre, radius) of the triple whose circumcircle (radius in [lo, hi]) has the least MSAC cost
-    on the points ``score_idx`` (k = −1: none in range). A hypothesis stops being scored once its
-    partial cost reaches the best so far: costs are non-negative, so it could not win (the first of
-    equal costs wins, as with argmin)."""
-    best, best_cost = -1, np.inf
-    centre = np.zeros(2)
-    radius = 0.0
-    inside_cost = inside_penalty * threshold * threshold
-    for k in range(triples.shape[0]):
-        ax, ay = d[triples[k, 0], 0], d[triples[k, 0], 1]
-        bx, by = d[triples[k, 1], 0], d[triples[k, 1], 1]
-        cx, cy = d[triples[k, 2], 0], d[triples[k, 2], 1]
-        den = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
-        if den == 0.0:
-            continue  # collinear: no circle
-        a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
-        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / den
-        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / den
-        r = np.hypot(ax - ux, ay - uy)
-        if not (r >= lo and r <= hi):  # also drops NaN
-            continue
-        cost = 0.0
-        for m in score_idx:
-            ex, ey = d[m, 0] - ux, d[m, 1] - uy
-            e = np.sqrt(ex * ex + ey * ey) - r  # not hypot: 3x slower, and no overflow to guard against here
-            cost += inside_cost if e < -threshold else min(abs(e), threshold) ** 2
-            if cost >= best_cost:
-                break
-        if cost < best_cost:
-            best, best_cost, radius = k, cost, r
-            centre[0], centre[1] = ux, uy
-    return best, centre, radius
 
 
 def fit_circle(
@@ -362,21 +222,62 @@ def fit_circle(
     mean = xy.mean(axis=0)
     d = xy - mean
     # 1. RANSAC: circumcircles of random triples, scored (MSAC) on a subset of the points.
+    start = _ransac_circle(d, threshold_m, iterations, lo, hi, rng)
+    if start is None:
+        return None
+    # 2. Algebraic fit on the consensus, then geometric refinement; inliers re-chosen each round,
+    #    with the threshold following the measured noise (bark and scanners differ: 5 mm to 3 cm).
+    h = None if height_m is None else np.asarray(height_m, dtype=np.float64)
+    refined = _refine_circle(d, h, *start, threshold_m, lo, hi, adaptive_threshold)
+    if refined is None:
+        return None
+    centre, radius, tilt, inliers, thr = refined
+    shift = np.outer(h if h is not None else np.zeros(n), tilt)
+    resid = np.hypot(*(d - centre - shift).T) - radius
+    rmse = float(np.sqrt(np.mean(resid[inliers] ** 2)))
+    # Arc coverage around the centre at each point's own height.
+    arc = arc_fraction((d - shift)[inliers], centre, bin_deg)
+    n_inside = int(np.count_nonzero(resid < -thr))
+    return CircleFit(centre + mean, radius, rmse, inliers, arc, tilt, n_inside, thr)
+
+
+def _ransac_circle(
+    d: Points2, threshold_m: float, iterations: int, lo: float, hi: float, rng: np.random.Generator
+) -> tuple[NDArray[np.float64], float] | None:
+    """Step 1 of :func:`fit_circle`: (centre, radius) of the best circumcircle of ``iterations`` random
+    triples of the centred points ``d`` with its radius in [lo, hi]; without one, the algebraic fit of
+    all the points (more than 5 of them) if its radius is in range; else None."""
+    n = len(d)
     score_idx = rng.choice(n, _RANSAC_SCORE_POINTS, replace=False) if n > _RANSAC_SCORE_POINTS else np.arange(n)
     triples = rng.integers(0, n, size=(iterations, 3))
     # MSAC cost; points inside the circle cost more than other outliers: a stem is opaque, so a
     # circle drawn through a blob of foliage or shrub returns (points on both sides) scores badly.
-    best, centre, radius = _best_hypothesis(d, triples, score_idx, lo, hi, threshold_m, _INSIDE_PENALTY)
+    best, centre, radius = best_hypothesis(d, triples, score_idx, lo, hi, threshold_m, _INSIDE_PENALTY)
     if best < 0:  # no circumcircle within the radius range
         if n <= 5:
             return None
         centre, radius = fit_circle_algebraic(d)
         if not (np.all(np.isfinite(centre)) and lo <= radius <= hi):
             return None
-    # 2. Algebraic fit on the consensus, then geometric refinement; inliers re-chosen each round,
-    #    with the threshold following the measured noise (bark and scanners differ: 5 mm to 3 cm).
+    return centre, radius
+
+
+def _refine_circle(
+    d: Points2,
+    h: NDArray[np.float64] | None,
+    centre: NDArray[np.float64],
+    radius: float,
+    threshold_m: float,
+    lo: float,
+    hi: float,
+    adaptive_threshold: bool,
+) -> tuple[NDArray[np.float64], float, NDArray[np.float64], NDArray[np.bool_], float] | None:
+    """Step 2 of :func:`fit_circle`: up to four rounds of an algebraic fit on the inliers, a geometric
+    fit (leaning when the inliers span heights ``h``), and the inliers (and, ``adaptive_threshold``,
+    the threshold) chosen again. Returns (centre, radius, tilt, inliers, threshold), or None when
+    fewer than 3 inliers remain."""
+    n = len(d)
     tilt = np.zeros(2)
-    h = None if height_m is None else np.asarray(height_m, dtype=np.float64)
     thr = threshold_m
     inliers = np.abs(np.hypot(*(d - centre).T) - radius) <= thr
     for _ in range(4):
@@ -397,23 +298,24 @@ def fit_circle(
             centre, radius, tilt = fit_circle_geometric(d[inliers], centre, radius, huber_m=HUBER_FACTOR * thr)
         resid = np.hypot(*(d - centre - np.outer(h if h is not None else np.zeros(n), tilt)).T) - radius
         if adaptive_threshold:
-            near = np.abs(resid) <= _MAX_THRESHOLD_FACTOR * threshold_m
-            if near.sum() >= 3:
-                sigma = 1.4826 * np.median(np.abs(resid[near]))
-                thr = float(np.clip(_NOISE_FACTOR * sigma, threshold_m, _MAX_THRESHOLD_FACTOR * threshold_m))
+            thr = _noise_adapted_threshold(resid, threshold_m, thr)
         new = np.abs(resid) <= thr
         if np.array_equal(new, inliers):
             break
         inliers = new
     if inliers.sum() < 3:
         return None
-    shift = np.outer(h if h is not None else np.zeros(n), tilt)
-    resid = np.hypot(*(d - centre - shift).T) - radius
-    rmse = float(np.sqrt(np.mean(resid[inliers] ** 2)))
-    # Arc coverage around the centre at each point's own height.
-    arc = arc_fraction((d - shift)[inliers], centre, bin_deg)
-    n_inside = int(np.count_nonzero(resid < -thr))
-    return CircleFit(centre + mean, radius, rmse, inliers, arc, tilt, n_inside, thr)
+    return centre, radius, tilt, inliers, thr
+
+
+def _noise_adapted_threshold(resid: NDArray[np.float64], threshold_m: float, thr: float) -> float:
+    """The inlier threshold at 2.5 robust sigmas of the residuals near the circle, between ``threshold_m``
+    and 3 × ``threshold_m``; ``thr`` (the current one) when fewer than 3 residuals are near."""
+    near = np.abs(resid) <= _MAX_THRESHOLD_FACTOR * threshold_m
+    if near.sum() >= 3:
+        sigma = 1.4826 * np.median(np.abs(resid[near]))
+        thr = float(np.clip(_NOISE_FACTOR * sigma, threshold_m, _MAX_THRESHOLD_FACTOR * threshold_m))
+    return thr
 
 
 def radius_search_range(min_diameter_m: float, max_diameter_m: float) -> tuple[float, float]:

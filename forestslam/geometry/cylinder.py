@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from .circles import STEP_TOLERANCE_M
+from .circle_kernels import STEP_TOLERANCE_M
 
 __all__ = ["fit_tapered_axis"]
 
@@ -55,34 +55,47 @@ def fit_tapered_axis(
     t0 = np.zeros(2) if tilt_xy is None else np.asarray(tilt_xy, dtype=np.float64)
     p = np.concatenate([np.asarray(centre_xy_m, dtype=np.float64) - mean, [radius_m], t0, [taper]])
 
-    def evaluate(q):
-        dx = d - q[:2] - np.outer(h, q[3:5])
-        rho = np.maximum(np.hypot(*dx.T), 1e-12)
-        res = rho - (q[2] + q[5] * h)
-        w = np.ones(len(res)) if huber_m is None else np.minimum(1.0, huber_m / np.maximum(np.abs(res), 1e-15))
-        return res, dx / rho[:, None], w, float(np.sum(w * res * res))
-
-    res, u, w, cost = evaluate(p)
+    state = _tapered_residuals(p, d, h, huber_m)
     lam = 1e-3
     for _ in range(iterations):
-        J = np.column_stack([-u, -np.ones(len(h)), -u * h[:, None], -h])
-        A = J.T @ (w[:, None] * J)
-        g = J.T @ (w * res)
-        improved = False
-        for _ in range(10):
-            try:
-                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            q = p + step
-            res_q, u_q, w_q, cost_q = evaluate(q)
-            if cost_q <= cost:
-                p, res, u, w, cost = q, res_q, u_q, w_q, cost_q
-                lam = max(lam / 10, 1e-9)
-                improved = True
-                break
-            lam *= 10
-        if not improved or np.sqrt(np.sum(step * step)) < STEP_TOLERANCE_M:
+        p, state, lam, step = _damped_step(p, state, lam, d, h, huber_m)
+        if step is None or np.sqrt(np.sum(step * step)) < STEP_TOLERANCE_M:
             break
     return p[:2] + mean, float(p[2]), p[3:5].copy(), float(p[5])
+
+
+_State = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float]  # res, u, w, cost
+
+
+def _tapered_residuals(q: NDArray[np.float64], d: Points2, h: NDArray[np.float64], huber_m: float | None) -> _State:
+    """At the parameters q = (c, r, t, k) of the centred points ``d``: the residuals ρ_i − (r + k·h_i),
+    the unit directions from the axis, the Huber weights (ones without ``huber_m``) and the weighted cost."""
+    dx = d - q[:2] - np.outer(h, q[3:5])
+    rho = np.maximum(np.hypot(*dx.T), 1e-12)
+    res = rho - (q[2] + q[5] * h)
+    w = np.ones(len(res)) if huber_m is None else np.minimum(1.0, huber_m / np.maximum(np.abs(res), 1e-15))
+    return res, dx / rho[:, None], w, float(np.sum(w * res * res))
+
+
+def _damped_step(
+    p: NDArray[np.float64], state: _State, lam: float, d: Points2, h: NDArray[np.float64], huber_m: float | None
+) -> tuple[NDArray[np.float64], _State, float, NDArray[np.float64] | None]:
+    """One Levenberg–Marquardt iteration from ``p`` (``state`` its residuals): the damping raised
+    tenfold until a step lowers the cost, at most ten times. Returns the new parameters, their
+    state, the damping and the step taken (None, and ``p`` unchanged, when no step lowered the cost)."""
+    res, u, w, cost = state
+    J = np.column_stack([-u, -np.ones(len(h)), -u * h[:, None], -h])
+    A = J.T @ (w[:, None] * J)
+    g = J.T @ (w * res)
+    for _ in range(10):
+        try:
+            step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+        except np.linalg.LinAlgError:
+            lam *= 10
+            continue
+        q = p + step
+        trial = _tapered_residuals(q, d, h, huber_m)
+        if trial[3] <= cost:
+            return q, trial, max(lam / 10, 1e-9), step
+        lam *= 10
+    return p, state, lam, None
