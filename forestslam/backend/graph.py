@@ -26,6 +26,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +35,7 @@ from ..config import GraphConfig
 from ..errors import OptimizationError
 from ..geometry.pose import Trajectory
 from .gnss_error import (
+    ErrorTransitions,
     MotionModel,
     add_independent_anchors,
     add_smooth_error_prior,
@@ -44,6 +46,7 @@ from .gnss_error import (
 from .landmarks import (
     LANDMARK_DIM,
     StemConstraints,
+    StemTerms,
     linearize_stem_terms,
     stem_factors,
     stem_heights,
@@ -227,64 +230,91 @@ def optimize(
     Returns the result and the optimised gtsam poses (for warm starts).
     """
     import gtsam
-    from gtsam.symbol_shorthand import L
 
     t0 = time.perf_counter()
     base, values, motion, transitions = build_graph(trajectory, constraints, cfg, initial_poses, initial_landmarks)
     kernel_m = cfg.observation_kernel_m if kernel_m is None else kernel_m
     t_build = time.perf_counter() - t0
-    # With the stems linearised, each solve is nearly linear: Gauss-Newton converges in a few steps and
-    # costs one elimination each; Levenberg-Marquardt takes over if a step ever raises the error.
-    params_gn, params_lm = gtsam.GaussNewtonParams(), gtsam.LevenbergMarquardtParams()
-    for params in (params_gn, params_lm):
-        params.setOrderingType("METIS")  # COLAMD on a 100k+ chain recurses past the default stack
-        params.setMaxIterations(cfg.lm_iterations)
-        params.setRelativeErrorTol(cfg.relative_error_tol)
-    nodes = constraints.node
     t1 = time.perf_counter()
+    solved = _relinearise_until_still(gtsam, base, values, transitions, trajectory, constraints, cfg, kernel_m, coarse)
+    t_solve = time.perf_counter() - t1
+    placement = (
+        _run_with_big_stack(lambda: stand_placement(gtsam, solved.graph, solved.values, placement_nodes))
+        if placement_nodes is not None and len(placement_nodes)
+        else None
+    )
+    n = len(trajectory)
+    from scipy.spatial.transform import Rotation
+
+    quat = Rotation.from_matrix(solved.rotations).as_quat()
+    landmarks = _landmark_array(gtsam, solved.values, constraints.n_landmarks)
+    stats = _solve_stats(n, constraints, solved, t_build, t_solve)
+    if placement is not None:
+        stats["stand_placement"] = placement
+    logger.info(
+        "graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
+        n,
+        stats["factors"],
+        solved.initial_error,
+        solved.final_error,
+        solved.relinearisations,
+        solved.iterations,
+        t_solve,
+    )
+    return GraphResult(trajectory.with_poses(solved.translations, quat), landmarks, motion, stats)
+
+
+@dataclass(frozen=True)
+class _Solved:
+    """Where the outer loop of :func:`optimize` stopped."""
+
+    values: Any  # gtsam.Values: the poses, landmarks and error states
+    graph: Any  # gtsam.NonlinearFactorGraph: the last relinearisation
+    terms: StemTerms  # the stem terms of the last relinearisation
+    jumps: int | None  # error transitions the last relinearisation downweighted (None: independent anchors)
+    initial_error: float
+    final_error: float
+    relinearisations: int
+    iterations: int  # the solver's, over every relinearisation
+    last_update_m: float  # the largest pose update of the last solve
+    rotations: F64  # (n, 3, 3) of the poses
+    translations: F64  # (n, 3)
+
+
+def _relinearise_until_still(
+    gtsam,
+    base,
+    values,
+    transitions: ErrorTransitions | None,
+    trajectory: Trajectory,
+    constraints: StemConstraints,
+    cfg: GraphConfig,
+    kernel_m: float,
+    coarse: bool,
+) -> _Solved:
+    """Step 5's outer loop: linearise the stem terms at the current estimate, solve, repeat until no
+    pose moves by more than ``graph.convergence_m`` (20 times that in the ``coarse`` round) or
+    ``graph.max_iterations`` times."""
+    params_gn, params_lm = _solver_params(gtsam, cfg)
+    nodes = constraints.node
     initial_error = final_error = float("nan")
     inner = 0
     step = float("inf")
     R_all, t_all = _pose_arrays(gtsam, values)
     heights = stem_heights(trajectory, constraints)
     for outer in range(1, cfg.max_iterations + 1):
-        landmarks = np.array([values.atVector(L(j)) for j in range(constraints.n_landmarks)]).reshape(-1, LANDMARK_DIM)
+        landmarks = _landmark_array(gtsam, values, constraints.n_landmarks)
         terms = linearize_stem_terms(R_all[nodes], t_all[nodes], landmarks, constraints, heights, cfg, kernel_m, coarse)
-        graph = base.clone()
-        for f in stem_factors(gtsam, terms, constraints, values):
-            graph.add(f)
-        if transitions is not None:
-            from gtsam.symbol_shorthand import S
-
-            states = np.array([values.atVector(S(j)) for j in range(len(transitions.A_a) + 1)])
-            prior_factors, jumps = transitions.factors(gtsam, states, cfg.gnss_huber_k)
-            for f in prior_factors:
-                graph.add(f)
-        if constraints.control is not None:
-            for f in constraints.control.factors(gtsam, landmarks):
-                graph.add(f)
+        graph, jumps = _relinearised_graph(gtsam, base, values, terms, landmarks, constraints, transitions, cfg)
         if outer == 1:
             initial_error = float(graph.error(values))
-
-        if outer == 1:
             # One METIS ordering per round: the graph's structure is the same in every relinearisation.
             ordering = gtsam.Ordering.MetisNonlinearFactorGraph(graph)
             params_gn.setOrdering(ordering)
             params_lm.setOrdering(ordering)
-
-        def solve(graph=graph, values=values):
-            # The optimizers know the error before and after: no extra pass over ~10^5 factors for it.
-            if cfg.solver == "gauss_newton":
-                opt = gtsam.GaussNewtonOptimizer(graph, values, params_gn)
-                start_error = opt.error()
-                out = opt.optimize()
-                if opt.error() <= start_error:
-                    return out, opt.iterations(), opt.error()
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params_lm)
-            out = opt.optimize()
-            return out, opt.iterations(), opt.error()
-
-        values, iterations, final_error = _run_with_big_stack(solve)
+        values, iterations, final_error = _run_with_big_stack(
+            lambda graph=graph, values=values: _solve_once(gtsam, graph, values, cfg, params_gn, params_lm)
+        )
         inner += int(iterations)
         final_error = float(final_error)
         if not np.isfinite(final_error):
@@ -305,50 +335,98 @@ def optimize(
         # The coarse round only has to bring the passes within the next, tighter gate.
         if step < cfg.convergence_m * (COARSE_CONVERGENCE_FACTOR if coarse else 1.0):
             break
-    t_solve = time.perf_counter() - t1
-    placement = (
-        _run_with_big_stack(lambda: stand_placement(gtsam, graph, values, placement_nodes))
-        if placement_nodes is not None and len(placement_nodes)
-        else None
-    )
-    n = len(trajectory)
-    from scipy.spatial.transform import Rotation
+    return _Solved(values, graph, terms, jumps, initial_error, final_error, outer, inner, step, R_all, t_all)
 
-    quat = Rotation.from_matrix(R_all).as_quat()
-    landmarks = np.array([values.atVector(L(j)) for j in range(constraints.n_landmarks)]).reshape(-1, LANDMARK_DIM)
-    stats = {
+
+def _solver_params(gtsam, cfg: GraphConfig):
+    """Gauss-Newton and Levenberg–Marquardt parameters, both ordered by METIS.
+
+    With the stems linearised, each solve is nearly linear: Gauss-Newton converges in a few steps and
+    costs one elimination each; Levenberg-Marquardt takes over if a step ever raises the error.
+    """
+    params_gn, params_lm = gtsam.GaussNewtonParams(), gtsam.LevenbergMarquardtParams()
+    for params in (params_gn, params_lm):
+        params.setOrderingType("METIS")  # COLAMD on a 100k+ chain recurses past the default stack
+        params.setMaxIterations(cfg.lm_iterations)
+        params.setRelativeErrorTol(cfg.relative_error_tol)
+    return params_gn, params_lm
+
+
+def _landmark_array(gtsam, values, n_landmarks: int) -> F64:
+    """(k, 6) the landmarks in ``values``."""
+    from gtsam.symbol_shorthand import L
+
+    return np.array([values.atVector(L(j)) for j in range(n_landmarks)]).reshape(-1, LANDMARK_DIM)
+
+
+def _relinearised_graph(
+    gtsam,
+    base,
+    values,
+    terms: StemTerms,
+    landmarks: F64,
+    constraints: StemConstraints,
+    transitions: ErrorTransitions | None,
+    cfg: GraphConfig,
+):
+    """Steps 5 and 6 at the current estimate: the graph without its stem factors (``base``) with the
+    linearised stem terms, the error prior's robust transitions and the control priors added. Returns
+    it and how many transitions the Huber kernel downweighted (None without the smooth prior)."""
+    graph = base.clone()
+    for f in stem_factors(gtsam, terms, constraints, values):
+        graph.add(f)
+    jumps = None
+    if transitions is not None:
+        from gtsam.symbol_shorthand import S
+
+        states = np.array([values.atVector(S(j)) for j in range(len(transitions.A_a) + 1)])
+        prior_factors, jumps = transitions.factors(gtsam, states, cfg.gnss_huber_k)
+        for f in prior_factors:
+            graph.add(f)
+    if constraints.control is not None:
+        for f in constraints.control.factors(gtsam, landmarks):
+            graph.add(f)
+    return graph, jumps
+
+
+def _solve_once(gtsam, graph, values, cfg: GraphConfig, params_gn, params_lm):
+    """The relinearised graph solved from ``values``: Gauss-Newton when ``graph.solver`` says so and it
+    does not raise the error, else Levenberg–Marquardt. Returns the values, iterations and error."""
+    # The optimizers know the error before and after: no extra pass over ~10^5 factors for it.
+    if cfg.solver == "gauss_newton":
+        opt = gtsam.GaussNewtonOptimizer(graph, values, params_gn)
+        start_error = opt.error()
+        out = opt.optimize()
+        if opt.error() <= start_error:
+            return out, opt.iterations(), opt.error()
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params_lm)
+    out = opt.optimize()
+    return out, opt.iterations(), opt.error()
+
+
+def _solve_stats(n: int, constraints: StemConstraints, solved: _Solved, t_build: float, t_solve: float) -> dict:
+    """The optimizer's statistics (report.json's ``graph`` of a round)."""
+    terms = solved.terms
+    return {
         "poses": n,
         "landmarks": constraints.n_landmarks,
         "observations": constraints.n_observations,
-        "factors": int(graph.size()),
-        "initial_error": initial_error,
-        "final_error": final_error,
-        "relinearisations": outer,
-        "iterations": inner,
-        "last_update_m": step,
+        "factors": int(solved.graph.size()),
+        "initial_error": solved.initial_error,
+        "final_error": solved.final_error,
+        "relinearisations": solved.relinearisations,
+        "iterations": solved.iterations,
+        "last_update_m": solved.last_update_m,
         "observation_rms_m": {
             "median": float(np.median(terms.rms_m)) if len(terms.rms_m) else None,
             "p90": float(np.percentile(terms.rms_m, 90)) if len(terms.rms_m) else None,
         },
         "observations_downweighted": int(np.count_nonzero(terms.weight < 0.5)),
-        "error_transitions_downweighted": jumps if transitions is not None else None,
+        "error_transitions_downweighted": solved.jumps,
         "control_ties": len(constraints.control.landmark) if constraints.control is not None else 0,
         "build_s": round(t_build, 3),
         "solve_s": round(t_solve, 3),
     }
-    if placement is not None:
-        stats["stand_placement"] = placement
-    logger.info(
-        "graph: %d poses, %d factors, error %.4g -> %.4g, %d relinearisations, %d LM iterations (%.1f s)",
-        n,
-        stats["factors"],
-        initial_error,
-        final_error,
-        outer,
-        inner,
-        t_solve,
-    )
-    return GraphResult(trajectory.with_poses(t_all, quat), landmarks, motion, stats)
 
 
 __all__ = ["GraphResult", "build_graph", "gtsam_poses", "optimize", "stand_placement"]
