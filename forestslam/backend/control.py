@@ -4,6 +4,7 @@ round, and the residuals a surveyor checks afterwards."""
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
@@ -63,78 +64,125 @@ def control_tie(
             "support": match.support,
         }
         tied = np.flatnonzero(match.stem >= 0)
-        stem_xy = stems.xy_m[match.stem[tied]]
-        # Each tied tree's landmark (its circle 3-3.5 m up): the nearest to its 1.3 m centre within the
-        # last association gate, clearly nearer than any other; a tree seen on one pass only has none,
-        # and its one unassociated observation there becomes one.
-        gate, ratio = cfg.association.gates_m[-1], cfg.association.ambiguity_ratio
         centres = world_centres(att, current)[:, :2]
-        landmark = landmark.copy()
-        targets: list[F64] = []
-        lm_of: list[int] = []
-        rows: list[np.integer] = []
-        for i, xy, dbh in zip(tied, stem_xy, control.dbh_m[tied]):
-            d = np.hypot(*(landmarks[:, :2] - xy).T) if len(landmarks) else np.empty(0)
-            near = np.argsort(d)[:2]
-            near = near[d[near] <= gate]
-            if len(near) == 2 and d[near[1]] < ratio * max(d[near[0]], cfg.association.min_separation_m):
-                status[str(control.id[i])] = "ambiguous landmark"
-                continue
-            if len(near):
-                j = int(near[0])
-                lean = landmarks[j, :2] - xy
-            else:
-                alone = np.flatnonzero(
-                    (landmark == UNMATCHED_OBSERVATION)
-                    & (np.hypot(*(centres - xy).T) <= gate)
-                    & (
-                        np.abs(att.radius_m - dbh / 2)
-                        <= np.maximum(
-                            cfg.association.radius_tolerance_m, cfg.association.radius_tolerance_fraction * att.radius_m
-                        )
-                    )
-                )
-                # One pass's observations: its bands (one stack), not two stems'.
-                lone = len(alone) > 0 and (
-                    att.stack is None
-                    and len(alone) == 1
-                    or att.stack is not None
-                    and len(np.unique(att.stack[alone])) == 1
-                )
-                if not lone:
-                    status[str(control.id[i])] = "no landmark" if len(alone) == 0 else "ambiguous landmark"
-                    continue
-                j = int(landmark.max()) + 1
-                landmark[alone] = j
-                lean = centres[alone].mean(axis=0) - xy
-            if j in lm_of:  # two control stems on one landmark: neither is trusted
-                status[str(control.id[i])] = status[str(control.id[rows[lm_of.index(j)]])] = "ambiguous landmark"
-                continue
-            status[str(control.id[i])] = "tied"
-            targets.append(control.xy_m[i] + lean)
-            lm_of.append(j)
-            rows.append(i)
-        keep = [k for k, i in enumerate(rows) if status[str(control.id[i])] == "tied"]
-        report.update(tied=len(keep), status=status)
-        report.update({name: sum(1 for v in status.values() if v == name) for name in CONTROL_LEFT_OUT})
-        if len(keep) < min(cfg.control.min_ties, len(control)):
-            # One tie cannot be checked against another: a blunder in it would move the whole stand.
-            for k in keep:
-                status[str(control.id[rows[k]])] = "too few ties"
-            report.update(tied=0, ties_found=len(keep))
-            logger.warning(
-                "control stems: %d tie(s) found, fewer than control.min_ties = %d; the GNSS alone holds the stand",
-                len(keep),
-                cfg.control.min_ties,
-            )
-            return None, report, landmark
-        rows_kept = np.asarray(rows)[keep]
-        priors = ControlPriors(
-            np.asarray(lm_of, np.int64)[keep], np.asarray(targets)[keep], sigma[rows_kept], cfg.control.huber_k
+        ties = _landmark_ties(
+            control, tied, stems.xy_m[match.stem[tied]], landmarks, centres, att, landmark, status, cfg
         )
-        return priors, report, landmark
+        return _kept_ties(control, ties, status, report, sigma, cfg)
 
     return tie
+
+
+@dataclass(frozen=True)
+class _Ties:
+    """The control stems tied to landmarks: control row, landmark and target (the surveyed position
+    carried up the lean) of each tie, in the order found; and the landmark of every observation."""
+
+    rows: list[np.integer]
+    landmark_of: list[int]
+    targets: list[F64]
+    landmark: I64
+
+
+def _landmark_ties(
+    control: "StemTable",
+    tied: I64,
+    stem_xy: F64,
+    landmarks: F64,
+    centres: F64,
+    att: AttachedObservations,
+    landmark: I64,
+    status: dict,
+    cfg: Config,
+) -> _Ties:
+    """Each matched control stem (rows ``tied``, matched to the stems at ``stem_xy``) tied to its
+    tree's landmark (:func:`_tree_landmark`), unless it has none or shares it with another control
+    stem: then neither is trusted. ``status`` gets each one's outcome."""
+    landmark = landmark.copy()
+    targets: list[F64] = []
+    lm_of: list[int] = []
+    rows: list[np.integer] = []
+    for i, xy, dbh in zip(tied, stem_xy, control.dbh_m[tied]):
+        found = _tree_landmark(xy, dbh, landmarks, centres, att, landmark, cfg)
+        if isinstance(found, str):
+            status[str(control.id[i])] = found
+            continue
+        j, lean = found
+        if j in lm_of:  # two control stems on one landmark: neither is trusted
+            status[str(control.id[i])] = status[str(control.id[rows[lm_of.index(j)]])] = "ambiguous landmark"
+            continue
+        status[str(control.id[i])] = "tied"
+        targets.append(control.xy_m[i] + lean)
+        lm_of.append(j)
+        rows.append(i)
+    return _Ties(rows, lm_of, targets, landmark)
+
+
+def _tree_landmark(
+    xy: F64, dbh: float, landmarks: F64, centres: F64, att: AttachedObservations, landmark: I64, cfg: Config
+) -> tuple[int, F64] | str:
+    """The landmark of the tree whose refitted 1.3 m centre is ``xy``, and the lean from there up to it;
+    or why there is none ("ambiguous landmark", "no landmark").
+
+    The nearest landmark within the last association gate, clearly nearer than any other; a tree seen
+    on one pass only has none, and its one pass's unassociated observations there (``centres`` of the
+    observations) become one: ``landmark`` is updated in place.
+    """
+    gate, ratio = cfg.association.gates_m[-1], cfg.association.ambiguity_ratio
+    d = np.hypot(*(landmarks[:, :2] - xy).T) if len(landmarks) else np.empty(0)
+    near = np.argsort(d)[:2]
+    near = near[d[near] <= gate]
+    if len(near) == 2 and d[near[1]] < ratio * max(d[near[0]], cfg.association.min_separation_m):
+        return "ambiguous landmark"
+    if len(near):
+        j = int(near[0])
+        return j, landmarks[j, :2] - xy
+    alone = np.flatnonzero(
+        (landmark == UNMATCHED_OBSERVATION)
+        & (np.hypot(*(centres - xy).T) <= gate)
+        & (
+            np.abs(att.radius_m - dbh / 2)
+            <= np.maximum(cfg.association.radius_tolerance_m, cfg.association.radius_tolerance_fraction * att.radius_m)
+        )
+    )
+    # One pass's observations: its bands (one stack), not two stems'.
+    lone = len(alone) > 0 and (
+        att.stack is None and len(alone) == 1 or att.stack is not None and len(np.unique(att.stack[alone])) == 1
+    )
+    if not lone:
+        return "no landmark" if len(alone) == 0 else "ambiguous landmark"
+    j = int(landmark.max()) + 1
+    landmark[alone] = j
+    return j, centres[alone].mean(axis=0) - xy
+
+
+def _kept_ties(
+    control: "StemTable", ties: _Ties, status: dict, report: dict, sigma: F64, cfg: Config
+) -> tuple[ControlPriors | None, dict, I64]:
+    """The tie's answer: the priors of the ties still "tied" (None when fewer than ``control.min_ties``:
+    one tie cannot be checked against another, and a blunder in it would move the whole stand), the
+    report, and the landmark of every observation."""
+    keep = [k for k, i in enumerate(ties.rows) if status[str(control.id[i])] == "tied"]
+    report.update(tied=len(keep), status=status)
+    report.update({name: sum(1 for v in status.values() if v == name) for name in CONTROL_LEFT_OUT})
+    if len(keep) < min(cfg.control.min_ties, len(control)):
+        for k in keep:
+            status[str(control.id[ties.rows[k]])] = "too few ties"
+        report.update(tied=0, ties_found=len(keep))
+        logger.warning(
+            "control stems: %d tie(s) found, fewer than control.min_ties = %d; the GNSS alone holds the stand",
+            len(keep),
+            cfg.control.min_ties,
+        )
+        return None, report, ties.landmark
+    rows_kept = np.asarray(ties.rows)[keep]
+    priors = ControlPriors(
+        np.asarray(ties.landmark_of, np.int64)[keep],
+        np.asarray(ties.targets)[keep],
+        sigma[rows_kept],
+        cfg.control.huber_k,
+    )
+    return priors, report, ties.landmark
 
 
 def control_residuals(control: "StemTable", stems: StemFits, match_m: float) -> dict:
