@@ -16,7 +16,7 @@ from ..config import Config
 from ..errors import NothingToCorrectError
 from ..frontend.observations import Observations
 from ..geometry.pose import CorrectionField, Trajectory, inverse_transform_points
-from .association import Association, associate, consensus_shifts, stack_passes
+from .association import Association, PassStacks, associate, consensus_shifts, stack_passes
 from .gnss_error import MotionModel
 from .graph import GraphResult, gtsam_poses, optimize
 from .landmarks import LANDMARK_DIM, ControlPriors, StemConstraints
@@ -251,36 +251,10 @@ def run_backend(
     once the stand is one sharp block, which landmarks to tie to surveyed positions; the round's
     full-rate solve holds them.
     """
-    att = attach_observations(obs, trajectory)
-    a_cfg = cfg.association
-    # The bands of one pass over one stem are stacked first (as the input places them: within a pass
-    # the drift barely moves); passes are then associated stack to stack, at one height.
-    centres_in = world_centres(att, trajectory)
-    stacks = stack_passes(
-        centres_in[:, :2],
-        centres_in[:, 2],
-        obs.band,
-        obs.bands_m.mean(axis=1),
-        att.radius_m,
-        att.t_start_s,
-        att.t_end_s,
-        a_cfg,
-        same_pass_gap_s=cfg.observations.gap_s,
-    )
-    att = dataclasses.replace(att, stack=stacks.stack, lean_xy=stacks.lean_xy[stacks.stack])
+    att, stacks = _stacked_observations(obs, trajectory, cfg)
     stack_node = nearest_sample(trajectory, 0.5 * (stacks.t_start_s + stacks.t_end_s))
-    # The drift is smooth over seconds: every round is solved first on the trajectory thinned to
-    # graph.coarse_rate_hz (a twentieth of the cost) and its correction carried to every sample; the
-    # last round then solves every sample from there (measured: 3 full-rate steps instead of 2 + 4).
-    rate = cfg.graph.coarse_rate_hz
-    thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
-    att_thin = (
-        dataclasses.replace(attach_observations(obs, thin_chain), stack=att.stack, lean_xy=att.lean_xy)
-        if thin_chain is not None
-        else None
-    )
-    ctx = _Rounds(trajectory, att, obs, thin_chain, att_thin, rate, cfg, tie)
-
+    ctx = _rounds_context(obs, trajectory, att, cfg, tie)
+    a_cfg = cfg.association
     control: dict = {}
     current = trajectory
     rounds: list[RoundReport] = []
@@ -290,19 +264,7 @@ def run_backend(
     for r, (gate, kernel) in enumerate(zip(a_cfg.gates_m, a_cfg.kernels_m)):
         # The first round pulls passes together through circle centres; later ones fit circles.
         coarse = r == 0
-        centres = world_centres(att, current)
-        xy = stacks.centres(centres[:, :2], centres[:, 2])
-        if r == 0:
-            # Undo most of the drift first, so the loose first gate finds the right trees in dense stands.
-            xy = xy + consensus_shifts(
-                xy,
-                stacks.radius_m,
-                0.5 * (stacks.t_start_s + stacks.t_end_s),
-                horizontal_sigma(trajectory, cfg.graph.default_sigma_xy_m)[stack_node],
-                a_cfg,
-            )
-        by_stack = associate(xy, stacks.radius_m, stacks.t_start_s, stacks.t_end_s, gate, a_cfg)
-        assoc = Association(by_stack.landmark[stacks.stack], gate)
+        assoc = _round_association(r == 0, gate, att, current, stacks, stack_node, trajectory, cfg)
         if assoc.n_landmarks == 0 or r == 0 and not _revisited(assoc.landmark, att, cfg.observations.gap_s):
             if r == 0:
                 raise NothingToCorrectError(
@@ -344,3 +306,71 @@ def run_backend(
         verdict,
         control,
     )
+
+
+def _stacked_observations(
+    obs: Observations, trajectory: Trajectory, cfg: Config
+) -> tuple[AttachedObservations, PassStacks]:
+    """The observations attached to their poses, and the bands of one pass over one stem stacked (as
+    the input places them: within a pass the drift barely moves), each observation with its stack's
+    lean; passes are then associated stack to stack, at one height."""
+    att = attach_observations(obs, trajectory)
+    centres_in = world_centres(att, trajectory)
+    stacks = stack_passes(
+        centres_in[:, :2],
+        centres_in[:, 2],
+        obs.band,
+        obs.bands_m.mean(axis=1),
+        att.radius_m,
+        att.t_start_s,
+        att.t_end_s,
+        cfg.association,
+        same_pass_gap_s=cfg.observations.gap_s,
+    )
+    return dataclasses.replace(att, stack=stacks.stack, lean_xy=stacks.lean_xy[stacks.stack]), stacks
+
+
+def _rounds_context(
+    obs: Observations, trajectory: Trajectory, att: AttachedObservations, cfg: Config, tie: ControlTie | None
+) -> _Rounds:
+    """What every round's solve shares.
+
+    The drift is smooth over seconds: every round is solved first on the trajectory thinned to
+    graph.coarse_rate_hz (a twentieth of the cost) and its correction carried to every sample; the
+    last round then solves every sample from there (measured: 3 full-rate steps instead of 2 + 4).
+    """
+    rate = cfg.graph.coarse_rate_hz
+    thin_chain = trajectory.thinned(rate) if 0 < rate < trajectory.rate_hz else None
+    att_thin = (
+        dataclasses.replace(attach_observations(obs, thin_chain), stack=att.stack, lean_xy=att.lean_xy)
+        if thin_chain is not None
+        else None
+    )
+    return _Rounds(trajectory, att, obs, thin_chain, att_thin, rate, cfg, tie)
+
+
+def _round_association(
+    first: bool,
+    gate: float,
+    att: AttachedObservations,
+    current: Trajectory,
+    stacks: PassStacks,
+    stack_node: I64,
+    trajectory: Trajectory,
+    cfg: Config,
+) -> Association:
+    """One round's association of the stacks at their centres as the ``current`` trajectory places
+    them, within ``gate``; the ``first`` round undoes most of the drift first (consensus shifts), so
+    its loose gate finds the right trees in dense stands."""
+    centres = world_centres(att, current)
+    xy = stacks.centres(centres[:, :2], centres[:, 2])
+    if first:
+        xy = xy + consensus_shifts(
+            xy,
+            stacks.radius_m,
+            0.5 * (stacks.t_start_s + stacks.t_end_s),
+            horizontal_sigma(trajectory, cfg.graph.default_sigma_xy_m)[stack_node],
+            cfg.association,
+        )
+    by_stack = associate(xy, stacks.radius_m, stacks.t_start_s, stacks.t_end_s, gate, cfg.association)
+    return Association(by_stack.landmark[stacks.stack], gate)
