@@ -316,14 +316,31 @@ def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: 
     pairs = cKDTree(centre_xy_m).query_pairs(cfg.consensus_radius_m, output_type="ndarray")
     if len(pairs) == 0:
         return shifts
+    a, b = _pairs_across_stretches(pairs, seg, radius_m, cfg)
+    drifts = _relative_drifts(centre_xy_m, a, b, seg, n_seg, cfg)
+    if not drifts:
+        return shifts
+    return _stretch_shifts(drifts, seg, n_seg, sigma_xy_m)[seg]
+
+
+def _pairs_across_stretches(pairs: I64, seg: I64, radius_m: F64, cfg: AssociationConfig) -> tuple[I64, I64]:
+    """The pairs (a, b) of observations of two different stretches (``seg``), a's the earlier, whose
+    radii agree."""
     a, b = pairs[:, 0], pairs[:, 1]
     swap = seg[a] > seg[b]
     a, b = np.where(swap, b, a), np.where(swap, a, b)
     r_a, r_b = radius_m[a], radius_m[b]
     tol = np.maximum(cfg.radius_tolerance_m, cfg.radius_tolerance_fraction * 0.5 * (r_a + r_b))
     keep = (seg[a] != seg[b]) & (np.abs(r_a - r_b) <= tol)
-    a, b = a[keep], b[keep]
-    rows, rhs, weights = [], [], []
+    return a[keep], b[keep]
+
+
+def _relative_drifts(
+    centre_xy_m: F64, a: I64, b: I64, seg: I64, n_seg: int, cfg: AssociationConfig
+) -> list[tuple[int, int, F64, float]]:
+    """(earlier stretch, later stretch, the shift of the later minus the earlier's that undoes their
+    relative drift, votes) of every pair of stretches whose offsets pile up in one clear consensus."""
+    out = []
     key = seg[a] * n_seg + seg[b]
     for k in np.unique(key):
         sel = np.flatnonzero(key == k)
@@ -340,24 +357,23 @@ def consensus_shifts(centre_xy_m: F64, radius_m: F64, t_mid_s: F64, sigma_xy_m: 
         rival = votes[~(np.hypot(*(delta - delta[best]).T) <= 2 * cfg.consensus_tolerance_m)]
         if len(rival) and rival.max() >= 0.6 * votes[best]:
             continue  # two piles of comparable size: a lattice-like stand, no consensus
-        rows.append((int(k // n_seg), int(k % n_seg)))
-        rhs.append(-delta[close].mean(axis=0))  # shift_b - shift_a undoes the relative drift
-        weights.append(float(support))
-    if not rows:
-        return shifts
-    # Least squares over stretches: relative drifts (weighted by votes, ~5 cm each) and a prior of
-    # each stretch's reported 1-sigma towards no shift.
+        out.append((int(k // n_seg), int(k % n_seg), -delta[close].mean(axis=0), float(support)))
+    return out
+
+
+def _stretch_shifts(drifts: list[tuple[int, int, F64, float]], seg: I64, n_seg: int, sigma_xy_m: F64) -> F64:
+    """(n_seg, 2) one shift per stretch by least squares: the relative drifts (weighted by votes, ~5 cm
+    each) and a prior of each stretch's reported 1-sigma towards no shift."""
     sig_seg = np.array([np.median(sigma_xy_m[seg == j]) if np.any(seg == j) else 1.0 for j in range(n_seg)])
-    n_rows = len(rows) + n_seg
+    n_rows = len(drifts) + n_seg
     A = np.zeros((n_rows, n_seg))
     y = np.zeros((n_rows, 2))
-    for i, ((sa, sb), d, w) in enumerate(zip(rows, rhs, weights)):
+    for i, (sa, sb, d, w) in enumerate(drifts):
         sw = np.sqrt(w) / 0.05
         A[i, sb], A[i, sa] = sw, -sw
         y[i] = sw * d
-    A[len(rows) + np.arange(n_seg), np.arange(n_seg)] = 1.0 / np.maximum(sig_seg, 0.01)
-    x = np.linalg.lstsq(A, y, rcond=None)[0]
-    return x[seg]
+    A[len(drifts) + np.arange(n_seg), np.arange(n_seg)] = 1.0 / np.maximum(sig_seg, 0.01)
+    return np.asarray(np.linalg.lstsq(A, y, rcond=None)[0], dtype=np.float64)
 
 
 # --- control stems: surveyed stem positions tied to the corrected stand --------------------------------
