@@ -72,7 +72,7 @@ class ControlPriors:
     ``xy_m[i]`` (local metres) with 1-σ ``sigma_m[i]``, Huber-robust at ``huber_k`` σ.
 
     The target is the surveyed position at 1.3 m carried up the tree's own lean, as the corrected cloud
-    shows it (see :func:`forestslam.pipeline.control_tie`): the landmark's lean, fitted on a half-metre slice, is
+    shows it (see :func:`forestslam.backend.control.control_tie`): the landmark's lean, fitted on a half-metre slice, is
     too loose to carry a 1.3 m position two metres up.
     """
 

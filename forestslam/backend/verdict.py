@@ -70,50 +70,11 @@ def correction_verdict(
         lines.append(f"{len(free)} stretch(es) of 10 s or more without such stems, e.g. {free[0][0]}-{free[0][1]} s")
     if source.sigma_xyz_m is not None:
         sig = np.maximum(horizontal_sigma(source, 0.0), 1e-3)
-        ratio = dh / sig
-        beyond = _stretches(ratio > 3.0, source.time_s, 0.5)
-        out.update(
-            correction_over_sigma={
-                "p95": round(float(np.percentile(ratio, 95)), 2),
-                "max": round(float(ratio.max()), 2),
-            },
-            beyond_3_sigma_stretches_s=beyond,
-        )
-        if beyond:
-            lines.append(
-                f"the correction exceeds 3x the trajectory's reported 1-sigma in {len(beyond)} stretch(es), "
-                f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there"
-            )
-        else:
-            lines.append(
-                f"the correction stays within 3x the trajectory's reported 1-sigma "
-                f"(p95 {np.percentile(ratio, 95):.1f}x)"
-            )
+        over_sigma, line = _correction_over_sigma(dh / sig, source.time_s)
+        out.update(over_sigma)
+        lines.append(line)
         absolute = _absolute_reference(source.time_s, target.xyz_m[:, :2], sig, used_times_s)
-        if control_ties:
-            # Surveyed stems hold the block now, not only the GNSS around it.
-            absolute.update(
-                control_stems_tied=control_ties,
-                summary=(
-                    f"absolute position: held by {control_ties} control stem(s) tied to the stand, with "
-                    f"{absolute['open_sky_before_s']:.0f} s of open-sky GNSS before the stems and "
-                    f"{absolute['open_sky_after_s']:.0f} s after"
-                ),
-            )
-            if control_ties >= 2:  # two tied stems hold the block's heading as well
-                absolute.pop("orientation", None)
-        if placement is not None:
-            # What the survey knows of the block's place: the posterior of its common shift and turn.
-            sx, sy = placement["shift_sigma_m"]
-            absolute.update(
-                stand_shift_sigma_m=[sx, sy],
-                stand_turn_sigma_deg=placement["turn_sigma_deg"],
-                placement=(
-                    f"the stand's common shift has a posterior 1-sigma of {100 * sx:.1f} cm (x) "
-                    f"and {100 * sy:.1f} cm (y), its turn {placement['turn_sigma_deg']:.3f} deg "
-                    "(the graph's marginal covariance): its absolute place is known no better"
-                ),
-            )
+        absolute = _held_by(absolute, control_ties, placement)
         out["absolute_reference"] = absolute
         lines.append(absolute["summary"])
         if "placement" in absolute:
@@ -122,6 +83,57 @@ def correction_verdict(
             lines.append(absolute["orientation"])
     out["summary"] = lines
     return out
+
+
+def _correction_over_sigma(ratio: F64, time_s: F64) -> tuple[dict, str]:
+    """The correction over the reported horizontal 1-σ (``ratio`` per sample): its p95 and maximum and
+    the stretches beyond 3 σ, and the summary line saying so."""
+    beyond = _stretches(ratio > 3.0, time_s, 0.5)
+    entries = {
+        "correction_over_sigma": {
+            "p95": round(float(np.percentile(ratio, 95)), 2),
+            "max": round(float(ratio.max()), 2),
+        },
+        "beyond_3_sigma_stretches_s": beyond,
+    }
+    if beyond:
+        line = (
+            f"the correction exceeds 3x the trajectory's reported 1-sigma in {len(beyond)} stretch(es), "
+            f"e.g. {beyond[0][0]}-{beyond[0][1]} s: check the stems there"
+        )
+    else:
+        line = f"the correction stays within 3x the trajectory's reported 1-sigma (p95 {np.percentile(ratio, 95):.1f}x)"
+    return entries, line
+
+
+def _held_by(absolute: dict, control_ties: int, placement: dict | None) -> dict:
+    """:func:`_absolute_reference`'s account, with what else holds the block: the control stems tied to
+    it (``control_ties``), and what the graph's posterior knows of its common shift and turn."""
+    absolute = dict(absolute)
+    if control_ties:
+        # Surveyed stems hold the block now, not only the GNSS around it.
+        absolute.update(
+            control_stems_tied=control_ties,
+            summary=(
+                f"absolute position: held by {control_ties} control stem(s) tied to the stand, with "
+                f"{absolute['open_sky_before_s']:.0f} s of open-sky GNSS before the stems and "
+                f"{absolute['open_sky_after_s']:.0f} s after"
+            ),
+        )
+        if control_ties >= 2:  # two tied stems hold the block's heading as well
+            absolute.pop("orientation", None)
+    if placement is not None:
+        sx, sy = placement["shift_sigma_m"]
+        absolute.update(
+            stand_shift_sigma_m=[sx, sy],
+            stand_turn_sigma_deg=placement["turn_sigma_deg"],
+            placement=(
+                f"the stand's common shift has a posterior 1-sigma of {100 * sx:.1f} cm (x) "
+                f"and {100 * sy:.1f} cm (y), its turn {placement['turn_sigma_deg']:.3f} deg "
+                "(the graph's marginal covariance): its absolute place is known no better"
+            ),
+        )
+    return absolute
 
 
 def _absolute_reference(time_s: F64, xy_m: F64, sigma_h_m: F64, used_times_s: F64) -> dict:
