@@ -43,8 +43,8 @@ from scipy.spatial.distance import cdist
 
 from forestslam.config import Config
 from forestslam.frontend import run_frontend_points
-from forestslam.frontend.ground import extract_slice
 from forestslam.frontend.quality import FROM_COLUMN
+from forestslam.frontend.slices import extract_slice
 from forestslam.frontend.stems import fit_stems
 from forestslam.geometry.circles import arc_fraction
 from forestslam.report.metrics import match_stems

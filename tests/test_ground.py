@@ -11,13 +11,8 @@ import pytest
 import forestslam.frontend.ground as ground_module
 from forestslam.config import GroundConfig, config_from_dict
 from forestslam.errors import ConfigError
-from forestslam.frontend.ground import (
-    DtmAccumulator,
-    DtmRefiner,
-    GroundModel,
-    SlicePoints,
-    extract_slice,
-)
+from forestslam.frontend.ground import DtmAccumulator, DtmRefiner, GroundModel
+from forestslam.frontend.slices import SlicePoints, extract_slice
 
 SLOPE_DEG = 25.0
 SIZE_M = 24.0

@@ -11,9 +11,9 @@ import pytest
 import forestslam.frontend.observations as observations_module
 from forestslam.config import ObservationConfig, StemConfig, config_from_dict
 from forestslam.errors import ConfigError
-from forestslam.frontend.ground import SlicePoints
 from forestslam.frontend.observations import build_observations
 from forestslam.frontend.quality import RADIUS_PRIOR
+from forestslam.frontend.slices import SlicePoints
 from forestslam.geometry.clusters import split_by_time_gaps
 from forestslam.geometry.pose import Trajectory
 

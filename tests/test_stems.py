@@ -15,8 +15,9 @@ import forestslam.geometry.clusters as clusters_module
 import forestslam.geometry.cylinder as cylinder_module
 from forestslam.config import SliceConfig, StemConfig, config_from_dict
 from forestslam.errors import ConfigError
-from forestslam.frontend.ground import GroundModel, SlicePoints
+from forestslam.frontend.ground import GroundModel
 from forestslam.frontend.quality import FROM_COLUMN, PARTIAL_ARC, QUALITY_FLAGS
+from forestslam.frontend.slices import SlicePoints
 from forestslam.frontend.stems import StemFits, fit_stems
 from forestslam.geometry.circles import arc_fraction, fit_circle, fit_circle_algebraic, fit_circle_geometric
 

@@ -1,7 +1,8 @@
 """The front-end: from the cloud to what the graph sees.
 
-ground (DTM, height above ground, slices) → stems (circles at breast height; :mod:`.column`: the stems
-it misses, on the stem column) → observations (one circle per pass and band over each stem), their
+ground (the streamed DTM and height above ground; :mod:`.ground_surface` its robust surface fits) and
+slices (bands of points above it) → stems (circles at breast height; :mod:`.column`: the stems it
+misses, on the stem column) → observations (one circle per pass and band over each stem), their
 quality flags in :mod:`.quality`; :mod:`.run` streams a cloud through them, :mod:`.refit` finds the
 stems in the corrected cloud, :mod:`.passes` measures double stems before and after a correction.
 """

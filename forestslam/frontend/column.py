@@ -33,8 +33,9 @@ from ..geometry.circles import HUBER_FACTOR, MAX_TILT, CircleFit, arc_fraction, 
 from ..geometry.clusters import cluster_xy
 from ..geometry.cylinder import fit_tapered_axis
 from ..geometry.normals import stem_surface_mask
-from .ground import GroundModel, SlicePoints
+from .ground import GroundModel
 from .quality import FROM_COLUMN, PASSES_DISAGREE, passes_disagree, quality_flags
+from .slices import SlicePoints
 
 __all__ = ["stems_from_column"]
 

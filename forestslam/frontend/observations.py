@@ -36,8 +36,8 @@ from ..geometry.circles import (
 from ..geometry.clusters import cluster_xy, connected_parts, split_by_time_gaps
 from ..geometry.normals import stem_surface_mask
 from ..geometry.pose import Trajectory
-from .ground import SlicePoints
 from .quality import RADIUS_PRIOR, quality_flags
+from .slices import SlicePoints
 
 __all__ = ["Observations", "build_observations"]
 

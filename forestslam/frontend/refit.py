@@ -10,9 +10,9 @@ from scipy.spatial import cKDTree
 
 from ..config import Config
 from ..geometry.pose import CorrectionField, Trajectory
-from .ground import SlicePoints
 from .passes import ReportData, report_data
 from .run import FrontEnd
+from .slices import SlicePoints
 from .stems import StemFits, fit_stems
 
 F64 = NDArray[np.float64]

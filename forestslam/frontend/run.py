@@ -5,8 +5,9 @@ decompressing only what it uses (x, y, z; then x, y, z and gps_time):
 
 1. ground candidates → first DTM (:class:`~forestslam.frontend.ground.DtmAccumulator`);
 2. DTM refinement with every ground point (:class:`~forestslam.frontend.ground.DtmRefiner`), and, in the same
-   pass, the breast-height slice and the correction slice (gathered a little wider than asked, since
-   the refinement still moves the ground by centimetres; cut to the exact bands afterwards);
+   pass, the breast-height slice and the correction slice (:func:`~forestslam.frontend.slices.extract_slice`,
+   gathered a little wider than asked, since the refinement still moves the ground by centimetres; cut
+   to the exact bands afterwards);
 
 then stems and DBH from the breast-height slice (:func:`~forestslam.frontend.stems.fit_stems`) and one
 observation per pass and band over each stem from the stem column (the correction slice)
@@ -27,8 +28,9 @@ from ..config import Config
 from ..errors import InputFormatError
 from ..geometry.normals import stem_surface_mask
 from ..geometry.pose import Trajectory
-from .ground import DtmAccumulator, DtmRefiner, GroundModel, SlicePoints, extract_slice
+from .ground import DtmAccumulator, DtmRefiner, GroundModel
 from .observations import Observations, build_observations
+from .slices import SlicePoints, extract_slice
 from .stems import StemFits, fit_stems
 
 __all__ = ["FrontEnd", "detect_stems", "run_frontend", "run_frontend_points"]

@@ -34,8 +34,9 @@ from ..geometry.circles import NOISE_GROUPS, fit_circle, inside_circle, noise_th
 from ..geometry.clusters import cluster_xy
 from ..geometry.normals import stem_surface_mask
 from .column import stems_from_column
-from .ground import GroundModel, SlicePoints
+from .ground import GroundModel
 from .quality import PASSES_DISAGREE, passes_disagree, quality_flags
+from .slices import SlicePoints
 
 __all__ = ["StemFits", "fit_stems"]
 
@@ -159,7 +160,7 @@ def fit_stems(
         slice before a trajectory correction moved it: normals are local to a pass, and a pass moves
         rigidly.
     column : optional points of the taller stem, about 1.0–4.0 m above ground (with gps_time and
-        heights above ground, as :func:`~forestslam.frontend.ground.extract_slice` gives them). Where the
+        heights above ground, as :func:`~forestslam.frontend.slices.extract_slice` gives them). Where the
         column shows a stem that the breast-height slice did not give (too few points there, too
         short an arc, neighbours merged), the stem is fitted on the column with a leaning axis and a
         linear taper and reported at 1.3 m, flagged ``FROM_COLUMN`` (:mod:`.column`); its
