@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import SliceConfig, StemConfig
-from ..geometry.circles import NOISE_GROUPS, fit_circle, inside_circle, noise_threshold, radius_search_range
+from ..geometry.circles import NOISE_GROUPS, CircleFit, fit_circle, inside_circle, noise_threshold, radius_search_range
 from ..geometry.clusters import cluster_xy
 from ..geometry.normals import stem_surface_mask
 from .column import stems_from_column
@@ -183,6 +183,37 @@ def fit_stems(
     if len(dbh_slice) < cfg.min_points and (column is None or len(column) < cfg.min_points):
         return StemFits.empty(origin)
     # 1. Stem surface only, 2. clusters in x, y.
+    pts, clusters = _surface_clusters(dbh_slice, surface_mask, cfg)
+    # Every slice point, filtered or not, counts when looking inside a circle: shrubs and foliage
+    # put returns inside the circles drawn through their edges, opaque stems do not.
+    from scipy.spatial import cKDTree
+
+    all_xy = cKDTree(dbh_slice.xyz_m[:, :2])
+    rng = np.random.default_rng(0)
+    radius_range = radius_search_range(cfg.min_diameter_m, cfg.max_diameter_m)
+    # 3. The cloud's noise sets one inlier threshold for all its stems: adapted per cluster, a
+    #    threshold would also widen for shrubs and let them pass as rough stems.
+    threshold_m = _cloud_threshold(pts, clusters, cfg, slices, radius_range, rng)
+    ctx = _SliceFit(model, cfg, slices, radius_range, rng, all_xy, dbh_slice.xyz_m[:, 2], threshold_m, gap_s)
+    # 3-4. Circles per cluster, kept when they pass the tests.
+    rows = _slice_stems(pts, clusters, ctx)
+    # 5. The taller stem as evidence where the breast-height slice gave no stem.
+    if column is not None:
+        if column_surface_mask is not None and len(column_surface_mask) != len(column):
+            raise ValueError(
+                f"column_surface_mask has {len(column_surface_mask)} entries for a column of {len(column)} points"
+            )
+        rows += stems_from_column(
+            column, column_surface_mask, rows, model, cfg, slices, radius_range, rng, threshold_m, gap_s
+        )
+    return _stem_table(rows, origin)
+
+
+def _surface_clusters(
+    dbh_slice: SlicePoints, surface_mask: NDArray[np.bool_] | None, cfg: StemConfig
+) -> tuple[SlicePoints, list[NDArray[np.int64]]]:
+    """Steps 1 and 2: the slice's stem-surface points (``surface_mask``, or computed here) and their
+    clusters in x, y (indices into them; DBSCAN noise left out)."""
     surface = (
         stem_surface_mask(dbh_slice.xyz_m, cfg.normal_neighbours, cfg.max_normal_z)
         if surface_mask is None
@@ -191,42 +222,53 @@ def fit_stems(
     if len(surface) != len(dbh_slice):
         raise ValueError(f"surface_mask has {len(surface)} entries for a slice of {len(dbh_slice)} points")
     pts = dbh_slice.subset(surface)
-    # Every slice point, filtered or not, counts when looking inside a circle: shrubs and foliage
-    # put returns inside the circles drawn through their edges, opaque stems do not.
-    from scipy.spatial import cKDTree
-
-    all_xy = cKDTree(dbh_slice.xyz_m[:, :2])
     labels = cluster_xy(pts.xyz_m[:, :2], cfg.cluster_eps_m, cfg.cluster_min_samples)
     order = np.argsort(labels, kind="stable")
     bounds = np.flatnonzero(np.diff(labels[order])) + 1
-    clusters = [m for m in np.split(order, bounds) if len(m) and labels[m[0]] >= 0]
+    return pts, [m for m in np.split(order, bounds) if len(m) and labels[m[0]] >= 0]
+
+
+@dataclass(frozen=True)
+class _SliceFit:
+    """What every cluster's circles share: the DTM, the parameters, the RANSAC radii and generator (one
+    for the whole slice, drawn from in order), every slice point (x, y tree and heights: to look
+    inside circles), the cloud's inlier threshold and the gap that separates passes."""
+
+    model: GroundModel
+    cfg: StemConfig
+    slices: SliceConfig
+    radius_range: tuple[float, float]
+    rng: np.random.Generator
+    all_xy: Any  # scipy.spatial.cKDTree
+    all_z: NDArray[np.float64]
+    threshold_m: float
+    gap_s: float
+
+    def fit_args(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`~forestslam.geometry.circles.fit_circle` for the slice's stems."""
+        return dict(
+            threshold_m=self.threshold_m,
+            iterations=self.cfg.ransac_iterations,
+            radius_range_m=self.radius_range,
+            bin_deg=self.cfg.arc_bin_deg,
+            adaptive_threshold=False,
+            rng=self.rng,
+        )
+
+
+def _slice_stems(pts: SlicePoints, clusters: list[NDArray[np.int64]], ctx: _SliceFit) -> list[tuple]:
+    """Steps 3 and 4: the rows of the stems found in the clusters of the slice's surface points ``pts``."""
     rows: list[tuple] = []
-    rng = np.random.default_rng(0)
-    radius_range = radius_search_range(cfg.min_diameter_m, cfg.max_diameter_m)
-    # 3. The cloud's noise sets one inlier threshold for all its stems: adapted per cluster, a
-    #    threshold would also widen for shrubs and let them pass as rough stems.
-    threshold_m = _cloud_threshold(pts, clusters, cfg, slices, radius_range, rng)
     rejected = {"points": 0, "fit": 0, "tests": 0}
     for members in clusters:
         # Clusters may hold more than one stem (neighbours closer than eps): fit circles one after
         # the other, each on the points the previous ones did not explain.
         remaining = members
         for _ in range(_MAX_STEMS_PER_CLUSTER):
-            if len(remaining) < cfg.min_points:
+            if len(remaining) < ctx.cfg.min_points:
                 rejected["points"] += 1
                 break
-            row, used = _fit_one_stem(
-                pts.subset(remaining),
-                model,
-                cfg,
-                slices,
-                radius_range,
-                rng,
-                all_xy,
-                dbh_slice.xyz_m[:, 2],
-                threshold_m,
-                gap_s,
-            )
+            row, used = _fit_one_stem(pts.subset(remaining), ctx)
             if row is None:
                 rejected["fit"] += 1
                 break
@@ -242,15 +284,11 @@ def fit_stems(
         rejected["fit"],
         rejected["tests"],
     )
-    # 5. The taller stem as evidence where the breast-height slice gave no stem.
-    if column is not None:
-        if column_surface_mask is not None and len(column_surface_mask) != len(column):
-            raise ValueError(
-                f"column_surface_mask has {len(column_surface_mask)} entries for a column of {len(column)} points"
-            )
-        rows += stems_from_column(
-            column, column_surface_mask, rows, model, cfg, slices, radius_range, rng, threshold_m, gap_s
-        )
+    return rows
+
+
+def _stem_table(rows: list[tuple], origin: NDArray[np.float64]) -> StemFits:
+    """The stems of ``rows`` (as :func:`_fit_one_stem` gives them), numbered 1, 2, … in order."""
     if not rows:
         return StemFits.empty(origin)
     cols = list(zip(*rows))
@@ -309,79 +347,87 @@ def _cloud_threshold(
     return threshold
 
 
-def _fit_one_stem(
-    pts: SlicePoints,
-    model: GroundModel,
-    cfg: StemConfig,
-    slices: SliceConfig,
-    radius_range: tuple[float, float],
-    rng: np.random.Generator,
-    all_xy,
-    all_z,
-    threshold_m: float,
-    gap_s: float,
-):
+def _fit_one_stem(pts: SlicePoints, ctx: _SliceFit):
     """One cluster → (row, used) with row = (x, y, z, r, n, arc, rmse, t0, t1, quality, tilt), None (no
     circle) or "rejected"; ``used`` (n,) marks the points the circle explains (inliers and inside)."""
     used = np.zeros(len(pts), dtype=bool)
-    fit_args: dict[str, Any] = dict(
-        threshold_m=threshold_m,
-        iterations=cfg.ransac_iterations,
-        radius_range_m=radius_range,
-        bin_deg=cfg.arc_bin_deg,
-        adaptive_threshold=False,
-        rng=rng,
-    )
+    located = _breast_height_circle(pts, ctx)
+    if located is None:
+        return None, used
+    fit, ground_z, h_all, band = located
+    resid = np.hypot(*(pts.xyz_m[:, :2] - fit.centre_xy_m - np.outer(h_all - 1.3, fit.tilt_xy)).T) - fit.radius_m
+    used = resid <= fit.threshold_m
+    if not _passes_stem_tests(fit, _points_inside(fit, ground_z, ctx), ctx.cfg):
+        return "rejected", used
+    return _stem_row(pts, band, fit, ground_z, ctx), used
+
+
+def _breast_height_circle(
+    pts: SlicePoints, ctx: _SliceFit
+) -> tuple[CircleFit, float, NDArray[np.float64], NDArray[np.int64]] | None:
+    """The circle of a cluster's points ``pts`` in the breast-height band above the ground at the stem:
+    (circle, ground height at its centre, every point's height above it, the band's points), or None."""
+    cfg, slices, fit_args = ctx.cfg, ctx.slices, ctx.fit_args()
     # First circle on the band above the ground below each point, only to locate the stem.
     hag = pts.height_above_ground_m
     sel = np.flatnonzero((hag >= slices.dbh_min_m) & (hag < slices.dbh_max_m))
     if len(sel) < cfg.min_points:
-        return None, used
+        return None
     first = fit_circle(pts.xyz_m[sel, :2], height_m=hag[sel] - 1.3, **fit_args)
     if first is None:
-        return None, used
+        return None
     # Then heights above the ground *at the stem*, not below each point: on a slope the ground under
     # the uphill and downhill sides of a thick stem differs by decimetres.
-    ground_z = float(model.height_at(np.array(first.centre_xy_m[0]), np.array(first.centre_xy_m[1])))
+    ground_z = float(ctx.model.height_at(np.array(first.centre_xy_m[0]), np.array(first.centre_xy_m[1])))
     h_all = pts.xyz_m[:, 2] - ground_z
     band = np.flatnonzero((h_all >= slices.dbh_min_m) & (h_all < slices.dbh_max_m))
     if len(band) < cfg.min_points:
-        return None, used
-    xy, h = pts.xyz_m[band, :2], h_all[band]
-    fit = fit_circle(xy, height_m=h - 1.3, **fit_args)
+        return None
+    fit = fit_circle(pts.xyz_m[band, :2], height_m=h_all[band] - 1.3, **fit_args)
     if fit is None:
-        return None, used
-    resid = np.hypot(*(pts.xyz_m[:, :2] - fit.centre_xy_m - np.outer(h_all - 1.3, fit.tilt_xy)).T) - fit.radius_m
-    used = resid <= fit.threshold_m
-    d = 2 * fit.radius_m
-    # Points inside the circle, at each point's own height (the axis may lean).
+        return None
+    return fit, ground_z, h_all, band
+
+
+def _points_inside(fit: CircleFit, ground_z: float, ctx: _SliceFit) -> int:
+    """Slice points (surface or not) in the breast-height band inside the circle, at each point's own
+    height (the axis may lean)."""
+    slices = ctx.slices
     tilt_reach = float(np.hypot(*fit.tilt_xy)) * max(slices.dbh_max_m - 1.3, 1.3 - slices.dbh_min_m)
-    near = np.asarray(all_xy.query_ball_point(fit.centre_xy_m, fit.radius_m + tilt_reach), dtype=np.int64)
-    near_h = all_z[near] - ground_z
+    near = np.asarray(ctx.all_xy.query_ball_point(fit.centre_xy_m, fit.radius_m + tilt_reach), dtype=np.int64)
+    near_h = ctx.all_z[near] - ground_z
     near = near[(near_h >= slices.dbh_min_m) & (near_h < slices.dbh_max_m)]
-    near_h = all_z[near] - ground_z
-    n_inside = int(
-        np.count_nonzero(
-            inside_circle(all_xy.data[near], near_h - 1.3, fit.centre_xy_m, fit.tilt_xy, fit.radius_m, fit.threshold_m)
-        )
+    near_h = ctx.all_z[near] - ground_z
+    inside = inside_circle(
+        ctx.all_xy.data[near], near_h - 1.3, fit.centre_xy_m, fit.tilt_xy, fit.radius_m, fit.threshold_m
     )
-    if not (
+    return int(np.count_nonzero(inside))
+
+
+def _passes_stem_tests(fit: CircleFit, n_inside: int, cfg: StemConfig) -> bool:
+    """Step 4's tests: diameter, arc, few points inside, RMSE, inliers."""
+    d = 2 * fit.radius_m
+    return bool(
         cfg.min_diameter_m <= d <= cfg.max_diameter_m
         and fit.arc_fraction >= cfg.min_arc_fraction
         and n_inside <= cfg.max_inside_fraction * fit.n_inliers
         and fit.rmse_m <= cfg.max_rmse_m
         and fit.n_inliers >= cfg.min_points
-    ):
-        return "rejected", used
+    )
+
+
+def _stem_row(pts: SlicePoints, band: NDArray[np.int64], fit: CircleFit, ground_z: float, ctx: _SliceFit) -> tuple:
+    """A stem's row, with its quality flags and the time span of its inliers (band points ``band``)."""
+    cfg = ctx.cfg
     quality = int(quality_flags(fit.arc_fraction, fit.rmse_m, fit.n_inliers, cfg.max_rmse_m, cfg.min_points))
     t0 = t1 = np.nan
     if pts.gps_time_s is not None:
         times = pts.gps_time_s[band]
         t_in = times[fit.inliers]
         t0, t1 = float(t_in.min()), float(t_in.max())
-        if passes_disagree(xy, times, fit, cfg, rng, gap_s):
+        if passes_disagree(pts.xyz_m[band, :2], times, fit, cfg, ctx.rng, ctx.gap_s):
             quality |= PASSES_DISAGREE
-    row = (
+    return (
         float(fit.centre_xy_m[0]),
         float(fit.centre_xy_m[1]),
         ground_z + 1.3,
@@ -394,4 +440,3 @@ def _fit_one_stem(
         quality,
         fit.tilt_xy,
     )
-    return row, used
