@@ -10,7 +10,8 @@ from forestslam.backend.association import stack_passes
 from forestslam.backend.landmarks import circle_residuals
 from forestslam.config import AssociationConfig, ObservationConfig, SliceConfig, StemConfig
 from forestslam.errors import ConfigError
-from forestslam.frontend.observations import _cut_long_pass, build_observations
+from forestslam.frontend.observations import build_observations
+from forestslam.frontend.pass_circles import _cut_long_pass
 from forestslam.frontend.slices import SlicePoints
 
 LEAN = np.array([0.06, -0.03])  # centre shift per metre of height (3.4°, 1.7°)
