@@ -191,57 +191,16 @@ def report_data(
         return empty
     after = np.asarray(slice_after_xyz_m, dtype=np.float64)
     t0 = float(time_origin_s)
-    tree = cKDTree(after[:, :2])
-    rows = []
-    for s in range(len(stems_after)):
-        centre, radius = stems_after.xy_m[s], float(stems_after.radius_m[s])
-        near = np.asarray(tree.query_ball_point(centre, radius + SURFACE_BAND_M), dtype=np.int64)
-        passes = _stem_passes(after[:, :2], times, centre, radius, near, gap_s)
-        if len(passes) < 2:
-            continue
-        # Before: start each pass's fit where its points moved from, so a 0.5 m drift is no problem.
-        c_before = np.array(
-            [_pass_centre(xyz[p, :2], centre + (xyz[p, :2] - after[p, :2]).mean(axis=0), radius) for p in passes]
-        )
-        c_after = np.array([_pass_centre(after[p, :2], centre, radius) for p in passes])
-        rows.append((s, passes, c_before, c_after))
+    sl = _Slice(xyz, after, times, cKDTree(after[:, :2]))
+    rows = _pass_centres(sl, stems_after, gap_s)
     if not rows:
         return empty
     offset_before = np.array([_largest_distance(r[2]) for r in rows])
     offset_after = np.array([_largest_distance(r[3]) for r in rows])
-    examples = []
-    for k in np.argsort(-offset_before, kind="stable")[:n_examples]:
-        s, passes, c_before, c_after = rows[k]
-        centre = stems_after.xy_m[s]
-        near = np.asarray(tree.query_ball_point(centre, float(stems_after.radius_m[s]) + 0.25), dtype=np.int64)
-        order = np.argsort(times[near], kind="stable")
-        near = near[order]
-        # Each point of the neighbourhood takes the pass its time falls in (by the passes' time windows).
-        windows = np.array([[times[p].min(), times[p].max()] for p in passes])
-        pass_of = np.full(len(near), -1, np.int64)
-        for j, (a, b) in enumerate(windows):
-            pass_of[(times[near] >= a - 1e-6) & (times[near] <= b + 1e-6)] = j
-        keep = near[pass_of >= 0]
-
-        def rel(p):
-            return np.column_stack([p[:, :2] - centre, p[:, 2]])
-
-        close = np.hypot(*(stems_before.xy_m - centre).reshape(-1, 2).T) < BEFORE_SEARCH_M
-        before_circles = np.column_stack([stems_before.xy_m[close] - centre, stems_before.radius_m[close]])
-        examples.append(
-            ExampleStem(
-                int(stems_after.id[s]),
-                centre.copy(),
-                float(stems_after.radius_m[s]),
-                rel(xyz[keep]),
-                rel(after[keep]),
-                pass_of[pass_of >= 0],
-                c_before - centre,
-                c_after - centre,
-                before_circles,
-                windows[:, 0] - t0,
-            )
-        )
+    examples = [
+        _example_stem(sl, rows[k], stems_after, stems_before, t0)
+        for k in np.argsort(-offset_before, kind="stable")[:n_examples]
+    ]
     # The 3D view: the slice around the first example, thinned with a fixed seed.
     c = examples[0].centre_xy_m
     crop = np.flatnonzero(np.all(np.abs(after[:, :2] - c) <= CROP_HALF_M, axis=1))
@@ -257,6 +216,77 @@ def report_data(
         xyz[crop],
         after[crop],
         times[crop] - t0,
+    )
+
+
+@dataclass(frozen=True)
+class _Slice:
+    """The DBH slice before (``xyz``) and after (``after``) the correction, its times, and the x, y tree
+    of its corrected points."""
+
+    xyz: F64
+    after: F64
+    times: F64
+    tree: Any  # scipy.spatial.cKDTree
+
+
+#: (stem row, the rows of its points per pass, each pass's centre before (p, 2), after (p, 2))
+_PassRow = tuple[int, list[I64], F64, F64]
+
+
+def _pass_centres(sl: _Slice, stems_after: StemFits, gap_s: float) -> list[_PassRow]:
+    """Every corrected stem seen on 2+ passes, with its passes and their centres before and after."""
+    rows = []
+    for s in range(len(stems_after)):
+        centre, radius = stems_after.xy_m[s], float(stems_after.radius_m[s])
+        near = np.asarray(sl.tree.query_ball_point(centre, radius + SURFACE_BAND_M), dtype=np.int64)
+        passes = _stem_passes(sl.after[:, :2], sl.times, centre, radius, near, gap_s)
+        if len(passes) < 2:
+            continue
+        # Before: start each pass's fit where its points moved from, so a 0.5 m drift is no problem.
+        c_before = np.array(
+            [
+                _pass_centre(sl.xyz[p, :2], centre + (sl.xyz[p, :2] - sl.after[p, :2]).mean(axis=0), radius)
+                for p in passes
+            ]
+        )
+        c_after = np.array([_pass_centre(sl.after[p, :2], centre, radius) for p in passes])
+        rows.append((s, passes, c_before, c_after))
+    return rows
+
+
+def _example_stem(sl: _Slice, row: _PassRow, stems_after: StemFits, stems_before: StemFits, t0: float) -> ExampleStem:
+    """One stem kept with its points: its neighbourhood's points of its passes, before and after, and
+    the uncorrected cloud's circles nearby; times from ``t0``."""
+    s, passes, c_before, c_after = row
+    times = sl.times
+    centre = stems_after.xy_m[s]
+    near = np.asarray(sl.tree.query_ball_point(centre, float(stems_after.radius_m[s]) + 0.25), dtype=np.int64)
+    order = np.argsort(times[near], kind="stable")
+    near = near[order]
+    # Each point of the neighbourhood takes the pass its time falls in (by the passes' time windows).
+    windows = np.array([[times[p].min(), times[p].max()] for p in passes])
+    pass_of = np.full(len(near), -1, np.int64)
+    for j, (a, b) in enumerate(windows):
+        pass_of[(times[near] >= a - 1e-6) & (times[near] <= b + 1e-6)] = j
+    keep = near[pass_of >= 0]
+
+    def rel(p):
+        return np.column_stack([p[:, :2] - centre, p[:, 2]])
+
+    close = np.hypot(*(stems_before.xy_m - centre).reshape(-1, 2).T) < BEFORE_SEARCH_M
+    before_circles = np.column_stack([stems_before.xy_m[close] - centre, stems_before.radius_m[close]])
+    return ExampleStem(
+        int(stems_after.id[s]),
+        centre.copy(),
+        float(stems_after.radius_m[s]),
+        rel(sl.xyz[keep]),
+        rel(sl.after[keep]),
+        pass_of[pass_of >= 0],
+        c_before - centre,
+        c_after - centre,
+        before_circles,
+        windows[:, 0] - t0,
     )
 
 
