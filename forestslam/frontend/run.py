@@ -173,53 +173,9 @@ def _frontend(
 ) -> FrontEnd:
     sl = cfg.slices
     # 1. Ground candidates, streamed (coordinates only).
-    acc = DtmAccumulator(cfg.ground)
-    done = 0
-    for xyz, _, _ in chunks(False):
-        acc.add(xyz)
-        done += len(xyz)
-        if progress is not None:
-            progress("ground", done, total)
-    try:
-        first = acc.finish()
-    except ValueError as exc:  # no point, or none a ground surface can rest on
-        raise InputFormatError(f"no ground surface could be built from the {total:,} points: {exc}") from None
+    first = _first_dtm(chunks, total, cfg, progress)
     # 2. The DTM refined, and the two slices (with their times), in one more pass.
-    refine = cfg.ground.refine_band_m > 0
-    refiner = DtmRefiner(first, cfg.ground) if refine else None
-    dbh_parts, corr_parts = [], []
-    done = 0
-    for xyz, t, start in chunks(True):
-        hag = first.height_above_ground(xyz)  # once per chunk, for the refinement and both slices
-        if refiner is not None:
-            refiner.add(xyz, hag)
-        dbh_parts.append(
-            extract_slice(xyz, t, first, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M, start, hag)
-        )
-        if observe:
-            corr_parts.append(
-                extract_slice(
-                    xyz,
-                    t,
-                    first,
-                    sl.correction_min_m - _SLICE_MARGIN_M,
-                    sl.correction_max_m + _SLICE_MARGIN_M,
-                    start,
-                    hag,
-                )
-            )
-        done += len(xyz)
-        if progress is not None:
-            progress("slices", done, total)
-    ground = refiner.finish() if refiner is not None else first
-    dbh_slice = _recut(
-        SlicePoints.concatenate(dbh_parts), ground, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M
-    )
-    corr = (
-        _recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
-        if observe
-        else None
-    )
+    ground, dbh_slice, corr = _refined_dtm_and_slices(chunks, total, first, cfg, progress, observe)
     corr_surface = (
         stem_surface_mask(corr.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
         if corr is not None and len(corr)
@@ -271,6 +227,65 @@ def _frontend(
         column,
         corr_surface if column is not None else None,
     )
+
+
+def _first_dtm(chunks: Chunks, total: int, cfg: Config, progress: Progress | None) -> GroundModel:
+    """Step 1: the first DTM from the ground candidates of one streamed pass (coordinates only)."""
+    acc = DtmAccumulator(cfg.ground)
+    done = 0
+    for xyz, _, _ in chunks(False):
+        acc.add(xyz)
+        done += len(xyz)
+        if progress is not None:
+            progress("ground", done, total)
+    try:
+        return acc.finish()
+    except ValueError as exc:  # no point, or none a ground surface can rest on
+        raise InputFormatError(f"no ground surface could be built from the {total:,} points: {exc}") from None
+
+
+def _refined_dtm_and_slices(
+    chunks: Chunks, total: int, first: GroundModel, cfg: Config, progress: Progress | None, observe: bool
+) -> tuple[GroundModel, SlicePoints, SlicePoints | None]:
+    """Step 2, one more streamed pass (with times): the DTM refined, the breast-height slice and (to
+    ``observe``) the stem column, each gathered wider on the first DTM and cut again on the final one."""
+    sl = cfg.slices
+    refine = cfg.ground.refine_band_m > 0
+    refiner = DtmRefiner(first, cfg.ground) if refine else None
+    dbh_parts, corr_parts = [], []
+    done = 0
+    for xyz, t, start in chunks(True):
+        hag = first.height_above_ground(xyz)  # once per chunk, for the refinement and both slices
+        if refiner is not None:
+            refiner.add(xyz, hag)
+        dbh_parts.append(
+            extract_slice(xyz, t, first, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M, start, hag)
+        )
+        if observe:
+            corr_parts.append(
+                extract_slice(
+                    xyz,
+                    t,
+                    first,
+                    sl.correction_min_m - _SLICE_MARGIN_M,
+                    sl.correction_max_m + _SLICE_MARGIN_M,
+                    start,
+                    hag,
+                )
+            )
+        done += len(xyz)
+        if progress is not None:
+            progress("slices", done, total)
+    ground = refiner.finish() if refiner is not None else first
+    dbh_slice = _recut(
+        SlicePoints.concatenate(dbh_parts), ground, sl.dbh_min_m - _DBH_MARGIN_M, sl.dbh_max_m + _DBH_MARGIN_M
+    )
+    corr = (
+        _recut(SlicePoints.concatenate(corr_parts), ground, sl.correction_min_m, sl.correction_max_m)
+        if observe
+        else None
+    )
+    return ground, dbh_slice, corr
 
 
 def _read_ahead(items: Iterable[T]) -> Iterator[T]:
