@@ -4,8 +4,9 @@ interpolation between the nodes of a grid.
 
 Every fit is a weighted least-squares plane per node, evaluated at the node, with a small ridge on
 its slopes so that nearly collinear supports stay solvable. The candidate pyramid keeps the lowest
-candidate of each 2 x 2 block (:func:`fit_ground_surface`); a level's nodes without support take the
-coarser level's surface, the finest the nearest measured node.
+candidate of each 2 x 2 block (:func:`fit_ground_surface`); nodes without support take the coarser
+level's surface, or, at the coarsest level and where the DTM's nodes still lack one, the nearest
+supported node.
 """
 
 from __future__ import annotations

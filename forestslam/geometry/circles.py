@@ -5,7 +5,9 @@ minimal samples inside RANSAC finds the consensus, then a geometric Levenberg–
 (:func:`fit_circle_geometric`) refines centre and radius on the inliers, optionally with a leaning axis.
 Around it: the arc a circle's points cover (:func:`arc_fraction`), the points inside a circle
 (:func:`inside_circle`), the radii worth a hypothesis (:func:`radius_search_range`) and one inlier
-threshold for a whole cloud from its noise (:func:`noise_threshold`).
+threshold for a whole cloud from its noise (:func:`noise_threshold`). The loops that run thousands of
+times per cloud (the LM iterations, the scoring of RANSAC's hypotheses) are numba kernels in
+:mod:`.circle_kernels`.
 """
 
 from __future__ import annotations
