@@ -55,7 +55,7 @@ def correct(
         With ``accuracy`` (an :class:`~forestslam.report.AccuracyReport`) when a reference or truth was given.
     """
     from .io.output_folder import check_output_target, whole_or_absent
-    from .io.sbet import SbetOptions
+    from .io.sbet_trajectory import SbetOptions
     from .pipeline import correct as run_correction
     from .report import accuracy_report, check_report_inputs
 

@@ -28,7 +28,7 @@ from .frontend.stems import StemFits
 from .geometry.pose import Trajectory
 
 if TYPE_CHECKING:
-    from .io.sbet import SbetOptions
+    from .io.sbet_trajectory import SbetOptions
     from .io.stems_table import StemTable
 
 logger = logging.getLogger(__name__)
@@ -210,31 +210,13 @@ def correct(
     assert obs is not None
     clock.lap("frontend")
     # 4-5. Back-end: associate, optimise, re-associate (control stems tied in the last round).
-    tie = None
-    if control is not None:
-        tie = control_tie(
-            lambda field, xy, reach: refit_stems_near(fe, field, xy, reach, cfg),
-            trajectory,
-            control.table,
-            control.sigma_m,
-            cfg,
-        )
-    be = run_backend(obs, trajectory, cfg, progress, tie=tie)
+    be = run_backend(obs, trajectory, cfg, progress, tie=_control_tie(fe, trajectory, control, cfg))
     clock.lap("backend")
     # 6. The stems of the corrected cloud (its DBH slice moved with the correction, fitted again), while
     #    the cloud streams through p' = T'(t)·T(t)⁻¹·p beside them.
-    reprojection: dict = {}
-    double_stems = None
-    if out_dir is None:
-        stems, clock.timings["stems_corrected"] = _timed(refit_stems, fe, trajectory, be.trajectory, cfg)
-    else:
-        from .outputs import write_corrected_cloud
-
-        with _beside(refit_stems_and_double_stems, fe, trajectory, be.trajectory, cfg) as refit:
-            reprojection = write_corrected_cloud(
-                survey_path, Path(out_dir), trajectory, be.trajectory, cfg.io.chunk_points, progress, fe.points
-            )
-            (stems, double_stems), clock.timings["stems_corrected"] = refit()
+    stems, double_stems, reprojection = _stems_and_cloud(
+        fe, trajectory, be.trajectory, cfg, survey_path, out_dir, progress, clock
+    )
     control_part = (
         control_report(be.control, control.table, control.sigma_m, control.path, stems, cfg)
         if control is not None
@@ -260,6 +242,44 @@ def correct(
         clock.lap("write")
     clock.timings["total"] = clock.total()
     return result
+
+
+def _control_tie(fe: FrontEnd, trajectory: Trajectory, control: "ControlStems | None", cfg: Config):
+    """The back-end's tie to the control stems (None without), refitting the stems near them as it goes."""
+    if control is None:
+        return None
+    return control_tie(
+        lambda field, xy, reach: refit_stems_near(fe, field, xy, reach, cfg),
+        trajectory,
+        control.table,
+        control.sigma_m,
+        cfg,
+    )
+
+
+def _stems_and_cloud(
+    fe: FrontEnd,
+    source: Trajectory,
+    target: Trajectory,
+    cfg: Config,
+    survey_path: str | Path,
+    out_dir: str | Path | None,
+    progress: Progress | None,
+    clock: "_Clock",
+):
+    """(stems of the corrected cloud, the double stems measured on them or None, the reprojection's record):
+    with an output folder the cloud is rewritten while a forked process refits the stems beside it."""
+    if out_dir is None:
+        stems, clock.timings["stems_corrected"] = _timed(refit_stems, fe, source, target, cfg)
+        return stems, None, {}
+    from .outputs import write_corrected_cloud
+
+    with _beside(refit_stems_and_double_stems, fe, source, target, cfg) as refit:
+        reprojection = write_corrected_cloud(
+            survey_path, Path(out_dir), source, target, cfg.io.chunk_points, progress, fe.points
+        )
+        (stems, double_stems), clock.timings["stems_corrected"] = refit()
+    return stems, double_stems, reprojection
 
 
 class _Clock:

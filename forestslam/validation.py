@@ -32,7 +32,8 @@ from .config import Config
 from .errors import InputFormatError
 from .geometry.pose import Trajectory
 from .io.las_header import LasInfo, check_survey_header, read_las_info
-from .io.sbet import SbetOptions, looks_like_sbet, read_sbet_trajectory
+from .io.sbet import looks_like_sbet
+from .io.sbet_trajectory import SbetOptions, read_sbet_trajectory
 from .io.survey_scan import PointScan, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary

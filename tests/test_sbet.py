@@ -25,15 +25,17 @@ from forestslam.io.sbet import (
     SMRMSG_RECORD_BYTES,
     SbetRecords,
     SmrmsgRecords,
-    interpolate_smrmsg,
     read_sbet,
-    read_sbet_trajectory,
     read_smrmsg,
+    write_sbet,
+    write_smrmsg,
+)
+from forestslam.io.sbet_trajectory import (
+    interpolate_smrmsg,
+    read_sbet_trajectory,
     sbet_to_trajectory,
     trajectory_to_sbet,
     trajectory_to_smrmsg,
-    write_sbet,
-    write_smrmsg,
 )
 
 CRS = "EPSG:3067"  # ETRS89 / TM35FIN(E,N), central meridian 27°E
@@ -499,7 +501,8 @@ def test_a_survey_corrected_through_sbet_and_smrmsg_matches_the_csv_run(saved_su
     import forestslam
     from forestslam.cli import main
     from forestslam.io.las_header import read_las_info
-    from forestslam.io.sbet import trajectory_to_sbet, trajectory_to_smrmsg, write_sbet, write_smrmsg
+    from forestslam.io.sbet import write_sbet, write_smrmsg
+    from forestslam.io.sbet_trajectory import trajectory_to_sbet, trajectory_to_smrmsg
     from forestslam.io.trajectory import read_trajectory
 
     root = saved_survey("small", 5)
