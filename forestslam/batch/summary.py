@@ -9,13 +9,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from ..errors import BatchFailedError
+
 STATUS_OK = "ok"
 STATUS_FAILED = "failed"
 STATUS_NOTHING = "nothing-to-correct"
 STATUS_INTERRUPTED = "interrupted"  # the batch was stopped before this survey finished
 
 #: What the CLI returns when every job ran but at least one failed (0: none failed).
-EXIT_SOME_FAILED = 4
+EXIT_SOME_FAILED = BatchFailedError.exit_code  # one home: the error the CLI raises for it
 
 SUMMARY_FILES = ("batch_summary.csv", "batch_summary.json")
 
