@@ -37,6 +37,25 @@ logger = logging.getLogger(__name__)
 Points3 = NDArray[np.float64]  # (n, 3) metres
 
 
+# The columns of an Observations table: one value per observation, and one per point row.
+_PER_OBSERVATION = (
+    "t_start_s",
+    "t_end_s",
+    "t_mid_s",
+    "centre_xy_m",
+    "z_m",
+    "radius_m",
+    "arc_fraction",
+    "rmse_m",
+    "n_points",
+    "n_inliers",
+    "tilt_xy",
+    "quality",
+    "band",
+)
+_PER_POINT = ("xyz_m", "gps_time_s", "inlier", "point_index")
+
+
 @dataclass(frozen=True)
 class Observations:
     """Every pass over every stem candidate, with its own circle, and its points.
@@ -176,31 +195,15 @@ class Observations:
             if len(rows)
             else np.empty(0, np.int64)
         )
-        per_obs = (
-            "candidate_id",
-            "t_start_s",
-            "t_end_s",
-            "t_mid_s",
-            "centre_xy_m",
-            "z_m",
-            "radius_m",
-            "arc_fraction",
-            "rmse_m",
-            "n_points",
-            "n_inliers",
-            "tilt_xy",
-            "quality",
-            "band",
-        )
-        per_point = ("xyz_m", "gps_time_s", "inlier", "point_index")
         offsets = np.concatenate([[0], np.cumsum(np.diff(self.offsets)[rows])]).astype(np.int64)
         return Observations(
             id=np.arange(len(rows), dtype=np.int64),
             offsets=offsets,
             origin_m=self.origin_m,
             bands_m=self.bands_m,
-            **{name: getattr(self, name)[rows] for name in per_obs},
-            **{name: getattr(self, name)[point_rows] for name in per_point},
+            candidate_id=self.candidate_id[rows],
+            **{name: getattr(self, name)[rows] for name in _PER_OBSERVATION},
+            **{name: getattr(self, name)[point_rows] for name in _PER_POINT},
         )
 
     @staticmethod
@@ -210,25 +213,7 @@ class Observations:
         n_before = np.cumsum([0] + [len(p) for p in parts])
         m_before = np.cumsum([0] + [int(p.offsets[-1]) for p in parts])
         cand_before = np.cumsum([0] + [int(p.candidate_id.max()) + 1 if len(p) else 0 for p in parts])
-        per_obs = (
-            "t_start_s",
-            "t_end_s",
-            "t_mid_s",
-            "centre_xy_m",
-            "z_m",
-            "radius_m",
-            "arc_fraction",
-            "rmse_m",
-            "n_points",
-            "n_inliers",
-            "tilt_xy",
-            "quality",
-            "band",
-            "xyz_m",
-            "gps_time_s",
-            "inlier",
-            "point_index",
-        )
+        per_obs = (*_PER_OBSERVATION, *_PER_POINT)
         cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in per_obs}
         offsets = np.concatenate([[0]] + [p.offsets[1:] + m for p, m in zip(parts, m_before)])
         return Observations(
