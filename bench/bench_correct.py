@@ -33,6 +33,9 @@ Target columns (target in brackets; ``pass`` lists the failed ones, or "ok"):
 - open_sky_in_m / open_sky_out_m: horizontal RMSE on open-sky samples, input / corrected [out <= in + 3 mm];
 - stand_rmse_in_m / stand_rmse_out_m / reduction_pct: horizontal RMSE in the stand, input / corrected,
   and 100·(1 - out/in) [>= 90 %];
+- open_sky_mean_err_m: norm of the mean horizontal error of the INPUT on open-sky samples: how far the
+  open-sky GNSS itself places the survey (its error is correlated over tens of seconds, so a short road
+  does not average it out); no estimator that trusts the open sky places the stand much better;
 - stand_offset_m: norm of the mean horizontal error of the corrected trajectory in the stand (its
   common shift); stand_turn_deg: its mean yaw error there (signed);
 - stand_shift_sigma_m, stand_turn_sigma_deg: the posterior 1-sigma of that shift (x/y, or one value
@@ -356,6 +359,7 @@ def measure(name: str, scanner: str, scene, seed: int, args, cfg) -> dict:
         stand_rmse_in_m=rmse_in,
         stand_rmse_out_m=rmse_out,
         reduction_pct=100 * (1 - rmse_out / rmse_in),
+        open_sky_mean_err_m=float(np.hypot(*err_in[open_sky].mean(axis=0))) if open_sky.any() else float("nan"),
         stand_offset_m=float(np.hypot(*offset)),
         stand_turn_deg=turn,
         stand_shift_sigma_m=shift_sigma,
