@@ -145,7 +145,7 @@ class CorrectionResult:
                 "per_band": [] if obs is None else obs.per_band(be.landmark_of_observation >= 0),
             },
             "rounds": [dataclasses.asdict(r) for r in be.rounds],
-            "motion_model": dataclasses.asdict(be.motion),
+            "motion_model": {**dataclasses.asdict(be.motion), "drift_time": dataclasses.asdict(be.drift_time)},
             "constrained_fraction": round(be.constrained_fraction, 4),
             "verdict": be.verdict,
             "control": self.control or None,

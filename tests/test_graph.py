@@ -185,7 +185,7 @@ def test_motion_model_comes_from_sigma_columns_or_config():
     rng = np.random.default_rng(1)
     _, nav, _, _, _ = _synthetic_survey(rng)
     m = motion_model(nav, GraphConfig())
-    assert m.position_m_per_sqrt_s == pytest.approx(0.3 / np.sqrt(GraphConfig().drift_time_s), rel=1e-6)
+    assert m.position_m_per_sqrt_s == pytest.approx(0.3 / np.sqrt(GraphConfig().correlation_time_s), rel=1e-6)
     assert "1-sigma" in m.source
     m2 = motion_model(nav, dataclasses.replace(GraphConfig(), position_random_walk_m_per_sqrt_s=0.02))
     assert m2.position_m_per_sqrt_s == 0.02 and m2.source == "configured"

@@ -54,7 +54,7 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
         sig_z = float(np.percentile(trajectory.sigma_xyz_m[:, 2], 90))
         sig_yaw = float(np.percentile(trajectory.sigma_rpy_deg[:, 2], 90))
         sig_rp = float(np.percentile(trajectory.sigma_rpy_deg[:, :2], 90))
-        source = "trajectory 1-sigma columns (90th percentile) over drift_time_s"
+        source = "trajectory 1-sigma columns (90th percentile) over the correlation time"
     else:
         sig_xy, sig_z, sig_yaw, sig_rp = (
             cfg.default_sigma_xy_m,
@@ -62,8 +62,8 @@ def motion_model(trajectory: Trajectory, cfg: GraphConfig) -> MotionModel:
             cfg.default_sigma_yaw_deg,
             cfg.default_sigma_roll_pitch_deg,
         )
-        source = "graph.default_sigma_* (the trajectory has no 1-sigma columns) over drift_time_s"
-    root_tau = np.sqrt(cfg.drift_time_s) * cfg.motion_stiffness  # stiffer: a smaller density
+        source = "graph.default_sigma_* (the trajectory has no 1-sigma columns) over the correlation time"
+    root_tau = np.sqrt(cfg.correlation_time_s) * cfg.motion_stiffness  # stiffer: a smaller density
     return MotionModel(
         max(sig_xy, 0.01) / root_tau,
         max(sig_z, 0.005) / root_tau,
@@ -100,7 +100,8 @@ def edge_densities(trajectory: Trajectory, motion: MotionModel, cfg: GraphConfig
     sz = np.maximum(sigma_xyz[:, 2], 0.005)
     syaw = np.radians(np.maximum(sigma_rpy[:, 2], 0.005))
     srp = np.radians(np.maximum(sigma_rpy[:, :2].max(axis=1), 0.001))
-    per_sample = np.column_stack([srp, srp, syaw, sx, sx, sz]) / (cfg.motion_stiffness * np.sqrt(cfg.drift_time_s))
+    root_tau = cfg.motion_stiffness * np.sqrt(cfg.correlation_time_s)
+    per_sample = np.column_stack([srp, srp, syaw, sx, sx, sz]) / root_tau
     return np.maximum(per_sample[:-1], per_sample[1:])
 
 
@@ -196,7 +197,7 @@ def add_smooth_error_prior(
     for j in range(len(knots)):
         values.insert(S(j), np.concatenate([u0[j], rate0[j]]))
     # The first state starts from the stationary spread; then one transition per pair of knots.
-    L0 = np.linalg.cholesky(np.linalg.inv(np.kron(stationary_covariance(cfg.drift_time_s), np.eye(6)))).T
+    L0 = np.linalg.cholesky(np.linalg.inv(np.kron(stationary_covariance(cfg.correlation_time_s), np.eye(6)))).T
     graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(S(0), L0, np.zeros(12), unit), lin_point))
     A_a = np.empty((len(knots) - 1, 12, 12))
     A_b = np.empty_like(A_a)
@@ -204,7 +205,7 @@ def add_smooth_error_prior(
     for j in range(len(knots) - 1):
         h = round(float(t[j + 1] - t[j]), 6)
         if h not in cache:
-            phi, Q = smooth_error_transition(h, cfg.drift_time_s)
+            phi, Q = smooth_error_transition(h, cfg.correlation_time_s)
             L = np.linalg.cholesky(np.linalg.inv(np.kron(Q, np.eye(6)) + 1e-12 * np.eye(12))).T
             cache[h] = (-L @ np.kron(phi, np.eye(6)), L)
         A_a[j], A_b[j] = cache[h]

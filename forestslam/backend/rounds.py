@@ -17,6 +17,7 @@ from ..errors import NothingToCorrectError
 from ..frontend.observations import Observations
 from ..geometry.pose import CorrectionField, Trajectory, inverse_transform_points
 from .association import Association, PassStacks, associate, consensus_shifts, stack_passes
+from .drift_time import DriftTime, estimate_drift_time, pass_pairs
 from .gnss_error import MotionModel
 from .graph import GraphResult, gtsam_poses, optimize
 from .landmarks import LANDMARK_DIM, ControlPriors, StemConstraints
@@ -48,6 +49,7 @@ class BackEnd:
     landmarks: F64
     landmark_of_observation: I64  # final round, -1 / -2 for unused / ambiguous
     motion: MotionModel
+    drift_time: DriftTime
     rounds: tuple[RoundReport, ...]
     constrained_fraction: float
     verdict: dict = field(default_factory=dict)
@@ -274,6 +276,9 @@ def run_backend(
                 )
             logger.warning("round %d: no associations within %.2f m; keeping the previous round", r + 1, gate)
             break
+        if r == 0:
+            drift = _drift_time(assoc, att, stacks, stack_node, trajectory, cfg)
+            ctx = dataclasses.replace(ctx, cfg=_with_correlation_time(cfg, drift.seconds))
         solved = _solve_round(
             ctx, current, assoc.landmark, kernel, coarse, warm=r > 0, last=r == n_rounds - 1 and not coarse
         )
@@ -301,11 +306,44 @@ def run_backend(
         result.landmarks,
         landmark,
         result.motion,
+        drift,
         tuple(rounds),
         verdict["constrained_fraction"],
         verdict,
         control,
     )
+
+
+DRIFT_TIME_SEARCH_S = (3.0, 300.0)  # from a filter that reconverges in seconds to one that drifts for minutes
+DRIFT_TIME_MIN_PAIRS = 30
+
+
+def _drift_time(
+    assoc: Association,
+    att: AttachedObservations,
+    stacks: PassStacks,
+    stack_node: I64,
+    trajectory: Trajectory,
+    cfg: Config,
+) -> DriftTime:
+    """The GNSS-IMU error's correlation time: configured, or estimated from the first round's pass pairs
+    as the input trajectory places them (:mod:`forestslam.backend.drift_time`)."""
+    g = cfg.graph
+    if g.drift_time_s > 0:
+        return DriftTime(g.drift_time_s, float("nan"), 0, "configured (graph.drift_time_s)")
+    tree = np.full(len(stacks), -1, np.int64)
+    tree[stacks.stack] = assoc.landmark
+    centres = world_centres(att, trajectory)
+    xy = stacks.centres(centres[:, :2], centres[:, 2])
+    sigma = horizontal_sigma(trajectory, g.default_sigma_xy_m)[stack_node]
+    pairs = pass_pairs(tree, xy, 0.5 * (stacks.t_start_s + stacks.t_end_s), sigma)
+    drift = estimate_drift_time(pairs, g.drift_time_fallback_s, DRIFT_TIME_SEARCH_S, DRIFT_TIME_MIN_PAIRS)
+    logger.info("GNSS-IMU error correlation time %.1f s (%s)", drift.seconds, drift.source)
+    return drift
+
+
+def _with_correlation_time(cfg: Config, seconds: float) -> Config:
+    return dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, drift_time_s=seconds))
 
 
 def _stacked_observations(

@@ -106,10 +106,19 @@ class GraphConfig:
         0.0, "deg/sqrt(s)", "roll/pitch drift density (used when position_random_walk is set)", 0.0, 10.0
     )
     drift_time_s: float = param(
-        15.0,
+        0.0,
         "s",
         "correlation time of the GNSS-IMU error (smooth model) and time over which "
-        "it decorrelates (derived chain densities)",
+        "it decorrelates (derived chain densities); 0 estimates it from the offsets between passes "
+        "of the same stems over their time lags (report.json motion_model.drift_time)",
+        0.0,
+        3600.0,
+    )
+    drift_time_fallback_s: float = param(
+        15.0,
+        "s",
+        "correlation time used when drift_time_s = 0 and the stems give too few pass pairs, or "
+        "lags that do not span it",
         1.0,
         3600.0,
     )
@@ -221,6 +230,12 @@ class GraphConfig:
         0.0005, "m", "a round ends when no pose moves more than this in a relinearisation", 0.0, 1.0
     )
     relative_error_tol: float = param(1e-5, "1", "stop when the error changes less than this fraction", 0.0, 1.0)
+
+    @property
+    def correlation_time_s(self) -> float:
+        """The GNSS-IMU error's correlation time: drift_time_s, or its fallback while it is still to be
+        estimated (drift_time_s = 0; the rounds replace it with the estimate)."""
+        return self.drift_time_s if self.drift_time_s > 0 else self.drift_time_fallback_s
 
 
 @dataclass(frozen=True)
