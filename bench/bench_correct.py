@@ -4,7 +4,8 @@
   .venv/bin/python bench/bench_correct.py [--scenes sparse_pine,sloped_mixed,dense_spruce]
                                           [--scanners profiler,tilted_profiler,backpack_spinning] [--seeds 1,2,3]
                                           [--duration 180] [--config F] [--open-sigma-xy 0.005]
-                                          [--control 4 [--control-noise 0.01]] [--out bench/results/bench_correct.md]
+                                          [--control 4 [--control-noise 0.01]] [--truth-in]
+                                          [--out bench/results/bench_correct.md]
 
 Per scene, scanner and seed it simulates a survey, runs `correct` on its files and prints a row; at the
 end of every row it (re)writes the Markdown table (``--out``, default bench/results/bench_correct.md:
@@ -74,7 +75,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from forestslam.config import load_config
-from forestslam.geometry.pose import reproject_points
+from forestslam.geometry.pose import Trajectory, reproject_points
 from forestslam.pipeline import correct
 from forestslam.report.metrics import match_stems
 from forestslam.simulate import load_scene, save_survey, simulate_survey, stem_passes
@@ -290,12 +291,24 @@ def _within_2sigma(error: np.ndarray, sigma) -> str | None:
     return "yes" if bool(np.all(np.abs(error) <= 2 * s)) else "no"
 
 
+def truth_in(survey):
+    """The survey as a perfect GNSS-IMU would deliver it: the cloud georeferenced with the truth, the
+    truth as trajectory (with the navigation's reported 1-σ). What `correct` changes then is its own bias."""
+    truth, nav = survey.truth, survey.navigation
+    perfect = Trajectory(
+        truth.time_s, truth.xyz_m, truth.rotations.as_quat(), truth.origin_m, nav.sigma_xyz_m, nav.sigma_rpy_deg
+    )
+    return dataclasses.replace(survey, xyz_m=survey.true_xyz_m(), navigation=perfect)
+
+
 def measure(name: str, scanner: str, scene, seed: int, args, cfg) -> dict:
     """Simulate, correct and measure one scene × scanner × seed: one row of the table."""
     t0 = time.perf_counter()
     if args.open_sigma_xy is not None:
         scene = dataclasses.replace(scene, gnss=dataclasses.replace(scene.gnss, open_sigma_xy_m=args.open_sigma_xy))
     survey = simulate_survey(scene, seed, duration_s=args.duration)
+    if args.truth_in:
+        survey = truth_in(survey)
     t_sim = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -509,6 +522,12 @@ def main() -> None:
         metavar="M",
         help="replace the scenes' open-road GNSS 1-sigma (m): the survey's only absolute reference; "
         "with the same seed every other error is the same, so this isolates its share",
+    )
+    ap.add_argument(
+        "--truth-in",
+        action="store_true",
+        help="correct the survey as a perfect GNSS-IMU would deliver it (cloud and trajectory from the "
+        "truth, reported 1-sigma kept): every error left is the correction's own bias",
     )
     ap.add_argument(
         "--control",
