@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from .config import Config
@@ -24,16 +25,18 @@ def correct(
     overwrite: bool = False,
     smrmsg_path: str | Path | None = None,
     crs: str | None = None,
-    geoid_offset_m: float = 0.0,
+    geoid_offset_m: float | None = None,
+    trajectory_format: str | Sequence[str] | None = None,
 ) -> CorrectionResult:
     """Correct a survey's trajectory with its stems; write the corrected cloud, tables and report.
 
     Parameters
     ----------
     survey_path : LAS/LAZ cloud georeferenced with ``trajectory_path``.
-    trajectory_path : trajectory CSV or TUM file (the GNSS-IMU solution).
-    out_dir : output folder, created: ``corrected.laz``, ``trajectory_corrected.csv``, ``stems.csv``,
-        ``stems_input.csv``, ``report_data.npz``, ``report.json``, ``config.toml`` (and, with a
+    trajectory_path : the GNSS-IMU solution: a trajectory CSV or TUM file, or an Applanix SBET.
+    out_dir : output folder, created: ``corrected.laz``, ``trajectory_corrected.csv``,
+        ``trajectory_corrected.tum``, ``stems.csv``, ``stems_input.csv``, ``report_data.npz``,
+        ``report.json``, ``config.toml`` (with an SBET input also ``trajectory_corrected_sbet.out``; with a
         reference or truth, the accuracy report). It appears complete or not at all; None computes
         without writing.
     config : configuration; defaults when None.
@@ -47,7 +50,12 @@ def correct(
     smrmsg_path, crs, geoid_offset_m : for an Applanix SBET trajectory (``*.out``, found by name or
         content): its smrmsg accuracy file (the 1-σ columns), the map CRS when the cloud names none
         (e.g. ``"EPSG:3067"``), and the geoid height N that turns ellipsoidal heights into the cloud's
-        (z = h − N).
+        (z = h − N; None: not given, z = h, and a warning when the sensor then sits implausibly high above
+        the ground in the cloud; 0 says the cloud's heights are ellipsoidal too).
+    trajectory_format : the corrected trajectory's formats beyond the csv and tum always written, one name
+        or several: ``"kitti"`` (``trajectory_corrected_kitti.txt``, 12 numbers a pose, local metres, and
+        ``trajectory_corrected_kitti_times.txt``), ``"sbet"`` (``trajectory_corrected_sbet.out``; needs a
+        CRS, the cloud's or ``crs``); ``"csv"``, ``"tum"`` add nothing.
 
     Returns
     -------
@@ -56,14 +64,16 @@ def correct(
     """
     from .io.output_folder import check_output_target, whole_or_absent
     from .io.sbet_trajectory import SbetOptions
+    from .outputs import trajectory_formats
     from .pipeline import correct as run_correction
     from .report import accuracy_report, check_report_inputs
 
     start = time.perf_counter()
     measured = reference is not None or truth_trajectory is not None
+    formats = trajectory_formats(trajectory_format)
     sbet = (
         SbetOptions(None if smrmsg_path is None else Path(smrmsg_path), crs, geoid_offset_m)
-        if smrmsg_path is not None or crs is not None or geoid_offset_m
+        if smrmsg_path is not None or crs is not None or geoid_offset_m is not None
         else None
     )
     if measured and out_dir is None:
@@ -78,10 +88,10 @@ def correct(
     if measured:
         check_report_inputs(survey_path, reference=reference, truth_trajectory=truth_trajectory)
     if out_dir is None:
-        return run_correction(survey_path, trajectory_path, None, config, progress, control_path, sbet)
+        return run_correction(survey_path, trajectory_path, None, config, progress, control_path, sbet, formats)
     final = Path(out_dir)
     with whole_or_absent(final, overwrite=overwrite, inputs=inputs) as staging:
-        result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path, sbet)
+        result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path, sbet, formats)
         accuracy, report_s = None, 0.0
         if measured:
             if progress is not None:

@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from .config import config_to_toml
+from .errors import ConfigError
 from .geometry.pose import Trajectory
 from .io.atomic import write_text
 from .io.jsonio import write_json
+from .io.kitti import write_kitti
 from .io.npz import write_npz
+from .io.sbet import SbetRecords, write_sbet
+from .io.sbet_trajectory import GeodeticFrame, corrected_sbet
 from .io.stems_table import write_stem_table
 from .io.trajectory import write_trajectory
 from .reproject import reproject_cloud
@@ -25,6 +31,41 @@ OUTPUT_FILES = (
     "report.json",
     "config.toml",
 )
+# The corrected trajectory's formats (--trajectory-format) and their files: csv and tum are always written
+# (OUTPUT_FILES); kitti and sbet on request, sbet also whenever the input trajectory was an SBET.
+TRAJECTORY_FORMATS = ("csv", "tum", "kitti", "sbet")
+TRAJECTORY_FORMAT_FILES = {
+    "csv": ("trajectory_corrected.csv",),
+    "tum": ("trajectory_corrected.tum",),
+    "kitti": ("trajectory_corrected_kitti.txt", "trajectory_corrected_kitti_times.txt"),
+    "sbet": ("trajectory_corrected_sbet.out",),
+}
+
+
+def trajectory_formats(asked: str | Iterable[str] | None) -> tuple[str, ...]:
+    """The formats asked for (one name, several, or None), checked: ConfigError names an unknown one."""
+    names = () if asked is None else (asked,) if isinstance(asked, str) else tuple(asked)
+    for name in names:
+        if name not in TRAJECTORY_FORMATS:
+            raise ConfigError(
+                f"unknown trajectory format {name!r} (--trajectory-format): choose among "
+                f"{', '.join(TRAJECTORY_FORMATS)}"
+            )
+    return tuple(dict.fromkeys(names))
+
+
+@dataclass(frozen=True, eq=False)
+class TrajectoryExport:
+    """Which formats the corrected trajectory is written in beyond csv and tum, and for an SBET the frame
+    (CRS, geoid height) and the input SBET's records, whose other fields it keeps (None: not an SBET input)."""
+
+    formats: tuple[str, ...] = ()
+    sbet_frame: GeodeticFrame | None = None
+    sbet_template: SbetRecords | None = None
+
+    def files(self) -> tuple[str, ...]:
+        """The file names these formats add to OUTPUT_FILES."""
+        return tuple(f for name in self.formats if name in ("kitti", "sbet") for f in TRAJECTORY_FORMAT_FILES[name])
 
 
 def _inputs_record(survey_path: Path, trajectory_path: Path) -> dict:
@@ -63,7 +104,14 @@ def write_corrected_cloud(
     )
 
 
-def write_correction_outputs(result, survey_path: str | Path, trajectory_path: str | Path, out_dir: Path, double_stems):
+def write_correction_outputs(
+    result,
+    survey_path: str | Path,
+    trajectory_path: str | Path,
+    out_dir: Path,
+    double_stems,
+    export: TrajectoryExport | None = None,
+):
     """Every output of :func:`forestslam.pipeline.correct` but the cloud (:func:`write_corrected_cloud`,
     recorded in ``result.reprojection``); the report goes last. ``double_stems`` is the
     :class:`~forestslam.frontend.passes.ReportData` measured on the refitted stems.
@@ -71,9 +119,11 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     Besides the trajectory, stems and config: ``stems_input.csv`` (the stems of the uncorrected
     cloud) and ``report_data.npz`` (double stems' slice points before and after, a few hundred kB), so
     ``forestslam report`` can measure the run against a reference from this folder and the inputs alone.
+    ``export`` adds the trajectory's KITTI and SBET files (:class:`TrajectoryExport`).
     """
     inputs = (Path(survey_path), Path(trajectory_path))
-    paths = {name: out_dir / name for name in OUTPUT_FILES}
+    export = export or TrajectoryExport()
+    paths = {name: out_dir / name for name in (*OUTPUT_FILES, *export.files())}
     # The corrected trajectory keeps the input's timestamps (undo the configured time offset).
     c = result.corrected_trajectory
     offset = result.config.io.time_offset_s
@@ -81,6 +131,7 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     write_trajectory(paths["trajectory_corrected.csv"], out_traj, include_sigmas=False, protect=inputs)
     # The same poses as TUM, for trajectory tools: evo_ape tum truth.tum trajectory_corrected.tum
     write_trajectory(paths["trajectory_corrected.tum"], out_traj, fmt="tum", protect=inputs)
+    _write_trajectory_formats(paths, out_traj, export, inputs)
     write_stem_table(paths["stems.csv"], result.stems.columns(), origin_m=result.stems.origin_m, protect=inputs)
     fe = result.frontend
     write_stem_table(paths["stems_input.csv"], fe.stems.columns(), origin_m=fe.stems.origin_m, protect=inputs)
@@ -90,3 +141,17 @@ def write_correction_outputs(result, survey_path: str | Path, trajectory_path: s
     result = dataclasses.replace(result, outputs={k: str(v) for k, v in paths.items()})
     write_json(paths["report.json"], {**result.report(), "inputs": _inputs_record(*inputs)})
     return result
+
+
+def _write_trajectory_formats(
+    paths: dict[str, Path], trajectory: Trajectory, export: TrajectoryExport, inputs: tuple[Path, ...]
+) -> None:
+    """The KITTI pair (poses in the local frame, times beside) and the SBET (the input's layout and its other
+    fields, position, attitude and velocities corrected) of ``trajectory``, as ``export`` asks."""
+    if "kitti" in export.formats:
+        kitti, times = TRAJECTORY_FORMAT_FILES["kitti"]
+        write_kitti(paths[kitti], paths[times], trajectory, protect=inputs)
+    if "sbet" in export.formats:
+        assert export.sbet_frame is not None  # the pipeline resolves the frame before the long stages
+        records = corrected_sbet(trajectory, export.sbet_frame, export.sbet_template)
+        write_sbet(paths["trajectory_corrected_sbet.out"], records, protect=inputs)

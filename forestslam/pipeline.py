@@ -30,6 +30,8 @@ from .geometry.pose import Trajectory
 if TYPE_CHECKING:
     from .io.sbet_trajectory import SbetOptions
     from .io.stems_table import StemTable
+    from .outputs import TrajectoryExport
+    from .validation import CheckedInputs
 
 logger = logging.getLogger(__name__)
 
@@ -169,6 +171,7 @@ def correct(
     progress: Progress | None = None,
     control_path: str | Path | None = None,
     sbet: SbetOptions | None = None,
+    trajectory_formats: tuple[str, ...] = (),
 ) -> CorrectionResult:
     """Correct a survey's trajectory with its stems and write the corrected cloud and tables.
 
@@ -184,6 +187,8 @@ def correct(
         world metres at 1.3 m, same CRS as the cloud): where they can be tied to stems of the corrected
         cloud one to one, they hold the stand's absolute position instead of the GNSS alone.
     sbet : how to read an SBET trajectory (smrmsg, CRS, geoid); an SBET is recognised without it too.
+    trajectory_formats : the corrected trajectory's formats beyond csv and tum (``"kitti"``, ``"sbet"``;
+        an SBET input always gets its corrected SBET), see :data:`forestslam.outputs.TRAJECTORY_FORMATS`.
     """
     from .frontend.run import run_frontend
     from .validation import validate_inputs
@@ -193,6 +198,7 @@ def correct(
     # 0. Inputs, checked before the long stages; the output folder too (a full disk is found now).
     checked = validate_inputs(survey_path, trajectory_path, cfg, sbet)
     trajectory = checked.trajectory
+    export = _trajectory_export(checked, sbet, trajectory_formats)
     if out_dir is not None:
         _check_room_for_outputs(Path(out_dir), checked.info.path, Path(trajectory_path))
     control = (
@@ -204,8 +210,7 @@ def correct(
     # 1-3. Front-end: DTM, slices, stems, one observation per pass and band over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory, progress=progress)
     fe, left_out = _observations_to_correct(fe, checked.info, trajectory, Path(trajectory_path))
-    if left_out is not None:
-        checked = dataclasses.replace(checked, notes=(*checked.notes, left_out))
+    checked = _with_notes(checked, left_out)
     obs = fe.observations
     assert obs is not None
     clock.lap("frontend")
@@ -238,10 +243,34 @@ def correct(
     if out_dir is not None:
         from .outputs import write_correction_outputs
 
-        result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir), double_stems)
+        result = write_correction_outputs(result, survey_path, trajectory_path, Path(out_dir), double_stems, export)
         clock.lap("write")
     clock.timings["total"] = clock.total()
     return result
+
+
+def _trajectory_export(
+    checked: "CheckedInputs", sbet: "SbetOptions | None", formats: tuple[str, ...]
+) -> "TrajectoryExport":
+    """The corrected trajectory's extra formats, checked before the long stages: an SBET input is written
+    back as an SBET in its own frame; an SBET asked of another input needs a CRS (``--crs`` or the cloud's)."""
+    from .io.sbet_trajectory import SbetOptions
+    from .outputs import TrajectoryExport, trajectory_formats
+    from .validation import sbet_frame
+
+    names = trajectory_formats(formats)
+    if checked.sbet is not None:
+        names = tuple(dict.fromkeys((*names, "sbet")))
+        return TrajectoryExport(names, checked.sbet.frame, checked.sbet.records)
+    if "sbet" not in names:
+        return TrajectoryExport(names)
+    why = f"--trajectory-format sbet writes the corrected {checked.trajectory_path.name} in latitude and longitude"
+    return TrajectoryExport(names, sbet_frame(sbet or SbetOptions(), checked.info, why))
+
+
+def _with_notes(checked: "CheckedInputs", *notes: str | None) -> "CheckedInputs":
+    added = tuple(note for note in notes if note is not None)
+    return dataclasses.replace(checked, notes=(*checked.notes, *added)) if added else checked
 
 
 def _control_tie(fe: FrontEnd, trajectory: Trajectory, control: "ControlStems | None", cfg: Config):

@@ -32,13 +32,13 @@ from .config import Config
 from .errors import InputFormatError
 from .geometry.pose import Trajectory
 from .io.las_header import LasInfo, check_survey_header, read_las_info
-from .io.sbet import looks_like_sbet
-from .io.sbet_trajectory import SbetOptions, read_sbet_trajectory
+from .io.sbet import looks_like_sbet, read_sbet, read_smrmsg
+from .io.sbet_trajectory import GeodeticFrame, SbetInput, SbetOptions, sbet_to_trajectory
 from .io.survey_scan import PointScan, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary
 
-__all__ = ["CheckedCloud", "CheckedInputs", "validate_cloud", "validate_inputs"]
+__all__ = ["CheckedCloud", "CheckedInputs", "sbet_frame", "validate_cloud", "validate_inputs"]
 
 logger = logging.getLogger(__name__)
 
@@ -112,6 +112,7 @@ class CheckedInputs:
     points_outside_exact : False when ``n_points_outside`` is estimated from windows of a large file.
     notes : plain-words findings, e.g. ``"trajectory.csv: 13,254 poses at 200.0 Hz over 66.3 s"``.
     survey_path, trajectory_path : the files.
+    sbet : the SBET's records and the frame they were mapped with, when the trajectory is an SBET.
     """
 
     info: LasInfo
@@ -123,6 +124,7 @@ class CheckedInputs:
     notes: tuple[str, ...]
     survey_path: Path
     trajectory_path: Path
+    sbet: SbetInput | None = None
 
     @property
     def origin_m(self) -> np.ndarray:
@@ -190,7 +192,7 @@ def validate_inputs(
     info = read_las_info(survey_path)
     check_survey_header(info)
     # 2. The trajectory, around the cloud's origin and in its time base.
-    trajectory = _read_any_trajectory(trajectory_path, info, cfg, sbet)
+    trajectory, sbet_input = _read_any_trajectory(trajectory_path, info, cfg, sbet)
     # 3. One look at the points: times finite, their span, points outside the trajectory's span.
     scan = scan_points(survey_path, span_s=trajectory.span_s, chunk_points=cfg.io.chunk_points)
     _check_point_times(scan)
@@ -208,7 +210,14 @@ def validate_inputs(
         applied_offset_s=offset,
     )
     # 5. The points lie near the trajectory: one coordinate system.
-    far_share = _check_same_place(scan, trajectory, survey_path.name, trajectory_path.name, cfg.io.max_point_range_m)
+    far_share = _check_same_place(
+        scan,
+        trajectory,
+        survey_path.name,
+        trajectory_path.name,
+        cfg.io.max_point_range_m,
+        _crs_hint(sbet_input, sbet, info) if sbet_input is not None else None,
+    )
 
     n_outside = (
         scan.n_outside_span if scan.exact else round(scan.n_outside_span / max(scan.points_read, 1) * info.point_count)
@@ -225,31 +234,69 @@ def validate_inputs(
             "outliers, or parts of the cloud georeferenced with another trajectory",
         )
     return CheckedInputs(
-        info, trajectory, scan, overlap, int(n_outside), scan.exact, tuple(notes), survey_path, trajectory_path
+        info,
+        trajectory,
+        scan,
+        overlap,
+        int(n_outside),
+        scan.exact,
+        tuple(notes),
+        survey_path,
+        trajectory_path,
+        sbet_input,
     )
 
 
-def _read_any_trajectory(path: Path, info: LasInfo, cfg: Config, sbet: SbetOptions | None) -> Trajectory:
+def _read_any_trajectory(
+    path: Path, info: LasInfo, cfg: Config, sbet: SbetOptions | None
+) -> tuple[Trajectory, SbetInput | None]:
     """CSV or TUM as the project writes them; an Applanix SBET (and its smrmsg), from geodetic to the
-    cloud's CRS (or ``sbet.crs``) through pyproj."""
-    if sbet is None and not looks_like_sbet(path):
-        return read_trajectory(path, origin_m=info.default_origin(), time_offset_s=cfg.io.time_offset_s)
+    cloud's CRS (or ``sbet.crs``) through pyproj, with its records and frame."""
     options = sbet or SbetOptions()
+    if not looks_like_sbet(path):
+        if options.smrmsg_path is not None:
+            raise InputFormatError(
+                f"--smrmsg {options.smrmsg_path.name} goes with an Applanix SBET trajectory (*.out), but "
+                f"{path.name} is not one (no whole number of 136-byte records with latitude and longitude in "
+                "radians); give the SBET as --trajectory, or leave --smrmsg out"
+            )
+        return read_trajectory(path, origin_m=info.default_origin(), time_offset_s=cfg.io.time_offset_s), None
+    frame = sbet_frame(options, info, f"{path.name} is an SBET (latitude, longitude, ellipsoidal height)")
+    records = read_sbet(path)
+    smrmsg = read_smrmsg(options.smrmsg_path) if options.smrmsg_path is not None else None
+    trajectory = sbet_to_trajectory(
+        records,
+        smrmsg,
+        frame.crs,
+        origin_m=info.default_origin(),
+        geoid_offset_m=frame.geoid_offset_m,
+        geoid_grid=frame.geoid_grid,
+        time_offset_s=cfg.io.time_offset_s,
+    )
+    return trajectory, SbetInput(records, frame, options.heights_given)
+
+
+def sbet_frame(options: SbetOptions, info: LasInfo, why: str) -> GeodeticFrame:
+    """The frame of an SBET beside this cloud: ``options.crs``, else the cloud's CRS; refused (InputFormatError)
+    when neither names one, ``why`` saying what needs it."""
     crs = options.crs or info.crs_wkt
     if crs is None:
         raise InputFormatError(
-            f"{path.name} is an SBET (latitude, longitude, ellipsoidal height) and {info.path.name} names no "
-            "coordinate system to map it into: pass --crs (e.g. --crs EPSG:3067)"
+            f"{why} and {info.path.name} names no coordinate system to map it into: pass --crs (e.g. --crs EPSG:3067)"
         )
-    return read_sbet_trajectory(
-        path,
-        crs,
-        smrmsg_path=options.smrmsg_path,
-        origin_m=info.default_origin(),
-        geoid_offset_m=options.geoid_offset_m,
-        geoid_grid=options.geoid_grid,
-        time_offset_s=cfg.io.time_offset_s,
-    )
+    return options.frame(crs)
+
+
+def _crs_hint(sbet_input: SbetInput, options: SbetOptions | None, info: LasInfo) -> str:
+    """Which CRS the SBET was mapped into and why, for the message of a trajectory far from the cloud."""
+    from .io.geodetic import projected_crs
+
+    name = projected_crs(sbet_input.frame.crs).name
+    if options is None or options.crs is None:
+        return f"; the SBET was mapped into {name}, the CRS {info.path.name} names"
+    cloud = projected_crs(info.crs_wkt).name if info.crs_wkt else None
+    named = f", while {info.path.name} names {cloud}" if cloud else ""
+    return f"; the SBET was mapped into {name} (--crs {options.crs}){named}: check --crs"
 
 
 # --- checks --------------------------------------------------------------------------------------------
@@ -266,10 +313,16 @@ def _check_point_times(scan: PointScan) -> None:
 
 
 def _check_same_place(
-    scan: PointScan, trajectory: Trajectory, cloud_name: str, trajectory_name: str, max_range_m: float
+    scan: PointScan,
+    trajectory: Trajectory,
+    cloud_name: str,
+    trajectory_name: str,
+    max_range_m: float,
+    crs_hint: str | None = None,
 ) -> float:
     """InputFormatError when the points lie a median farther than ``max_range_m`` from the scanner at their
-    times (another CRS, an offset, another survey); else the share of the sampled points beyond it."""
+    times (another CRS, an offset, another survey); else the share of the sampled points beyond it.
+    ``crs_hint`` ends the message of an SBET (the CRS it was mapped into)."""
     t0, t1 = trajectory.span_s
     t = scan.sample_gps_time_s
     inside = (t >= t0) & (t <= t1)
@@ -288,6 +341,7 @@ def _check_same_place(
             f"{scan.xyz_min_m[0]:.1f}…{scan.xyz_max_m[0]:.1f}, y {scan.xyz_min_m[1]:.1f}…{scan.xyz_max_m[1]:.1f}) "
             f"are in different coordinate systems, shifted by an offset, or from different surveys; export the "
             f"trajectory in the cloud's coordinate system (check the CRS and any false easting or offset)"
+            f"{crs_hint or ''}"
         )
     return float(np.mean(distance > max_range_m))
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -201,7 +201,9 @@ def stems(
 @app.command(epilog=EXIT_CODES)
 def correct(
     survey: Path = typer.Argument(..., help="LAS/LAZ survey georeferenced with the trajectory."),
-    trajectory: Path = typer.Option(..., "--trajectory", "-t", help="GNSS-IMU trajectory (CSV or TUM)."),
+    trajectory: Path = typer.Option(
+        ..., "--trajectory", "-t", help="GNSS-IMU trajectory: CSV, TUM, or an Applanix SBET (*.out)."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; must be empty unless --overwrite)."),
     config: Optional[Path] = typer.Option(None, help="Config TOML (default: built-in defaults)."),
     overwrite: bool = typer.Option(False, help="Replace a non-empty output folder as a whole."),
@@ -230,15 +232,26 @@ def correct(
     crs: Optional[str] = typer.Option(
         None, "--crs", help="With an SBET: the map CRS when the cloud names none, e.g. EPSG:3067."
     ),
-    geoid_offset_m: float = typer.Option(
-        0.0, "--geoid-offset-m", help="With an SBET: geoid height N, z = ellipsoidal height - N (e.g. N2000)."
+    geoid_offset_m: Optional[float] = typer.Option(
+        None,
+        "--geoid-offset-m",
+        help="With an SBET: geoid height N, z = ellipsoidal height - N (e.g. N2000); 0 if the cloud's heights "
+        "are ellipsoidal too. Not given: z = h, and a warning when the sensor then sits far above the ground.",
+    ),
+    trajectory_format: Optional[List[str]] = typer.Option(
+        None,
+        "--trajectory-format",
+        help="Also write the corrected trajectory as kitti (OUT/trajectory_corrected_kitti.txt and "
+        "_kitti_times.txt) or sbet (OUT/trajectory_corrected_sbet.out; needs the cloud's CRS or --crs); "
+        "repeat for both. csv and tum are always written, and sbet whenever the input is an SBET.",
     ),
 ):
     """Correct the trajectory with the stems as landmarks and reproject the cloud.
 
     Writes OUT/corrected.laz (identical to the input but for x, y, z), OUT/trajectory_corrected.csv
-    (the input's timestamps), OUT/stems.csv (stems in the corrected cloud, at 1.3 m), OUT/stems_input.csv
-    (stems in the input cloud), OUT/report_data.npz (double stems' slice points, for the report),
+    and .tum (the input's timestamps; with an SBET input also OUT/trajectory_corrected_sbet.out),
+    OUT/stems.csv (stems in the corrected cloud, at 1.3 m), OUT/stems_input.csv (stems in the input cloud),
+    OUT/report_data.npz (double stems' slice points, for the report),
     OUT/report.json (what was done: observations, associations, rounds, errors, timings) and
     OUT/config.toml. With --reference or --truth-trajectory also the accuracy report (see
     `forestslam report`). The reference and the truth are checked before the correction starts.
@@ -250,6 +263,8 @@ def correct(
     Example: forestslam correct survey.laz -t trajectory.csv -o corrected/ --control control_stems.csv
 
     Example: forestslam correct survey.laz -t trajectory_sbet.out --smrmsg smrmsg.out -o corrected/
+
+    Example: forestslam correct survey.laz -t trajectory.csv -o corrected/ --trajectory-format kitti
     """
     from .. import api
     from ..config import load_config
@@ -278,6 +293,7 @@ def correct(
             smrmsg_path=smrmsg,
             crs=crs,
             geoid_offset_m=geoid_offset_m,
+            trajectory_format=trajectory_format,
         )
     finally:
         progress.close()

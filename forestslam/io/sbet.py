@@ -357,12 +357,16 @@ def write_smrmsg(path: str | Path, records: SmrmsgRecords, *, protect: tuple[str
     return _write_float64_records(path, values, protect)
 
 
-# --- smrmsg onto the SBET's times ------------------------------------------------------------------------------
+# --- recognising an SBET -------------------------------------------------------------------------------------
+TEXT_SUFFIXES = (".csv", ".txt", ".tum")
+
+
 def looks_like_sbet(path: str | Path) -> bool:
-    """An SBET by its name (``*.out``, ``*sbet*``) or its content: binary, a whole number of 136-byte
-    records, the first record's latitude and longitude in radians."""
+    """An SBET by its name (``*.out``; ``*sbet*`` unless a text suffix, ``sbet_export.csv`` is text) or its
+    content: binary, a whole number of 136-byte records, the first record's latitude and longitude in radians."""
     path = Path(path)
-    if path.suffix.lower() == ".out" or "sbet" in path.name.lower():
+    suffix = path.suffix.lower()
+    if suffix == ".out" or ("sbet" in path.name.lower() and suffix not in TEXT_SUFFIXES):
         return True
     try:
         size = path.stat().st_size
@@ -372,7 +376,7 @@ def looks_like_sbet(path: str | Path) -> bool:
         return False
     if size == 0 or size % SBET_RECORD_BYTES or len(head) < SBET_RECORD_BYTES:
         return False
-    if b"," in head[:64] or head[:1] in (b"#", b"t"):  # a text trajectory
+    if all(32 <= byte < 127 or byte in b"\t\r\n" for byte in head):  # a text trajectory
         return False
     first = np.frombuffer(head, "<f8")
     return bool(np.all(np.isfinite(first)) and abs(first[1]) <= np.pi / 2 and abs(first[2]) <= 2 * np.pi)

@@ -313,9 +313,70 @@ def trajectory_to_smrmsg(
 @dataclass(frozen=True)
 class SbetOptions:
     """How an SBET trajectory is read beside a cloud: its smrmsg (the 1-σ columns), the map CRS (None: the
-    cloud's own), and the geoid height N of z = h − N (or a grid PROJ reads)."""
+    cloud's own), and the geoid height N of z = h − N (or a grid PROJ reads). ``geoid_offset_m`` None means
+    not given: z = h, and the heights are compared with the ground the cloud shows (an explicit 0 says the
+    cloud's heights are ellipsoidal too)."""
 
     smrmsg_path: Path | None = None
     crs: str | None = None
+    geoid_offset_m: float | None = None
+    geoid_grid: Path | None = None
+
+    @property
+    def heights_given(self) -> bool:
+        """True when the user said how ellipsoidal heights become the cloud's (an offset, even 0, or a grid)."""
+        return self.geoid_offset_m is not None or self.geoid_grid is not None
+
+    def frame(self, crs: Any) -> "GeodeticFrame":
+        """The frame of these options in the map CRS ``crs`` (``self.crs`` or the cloud's: the caller's choice)."""
+        return GeodeticFrame(crs, self.geoid_offset_m or 0.0, self.geoid_grid)
+
+
+@dataclass(frozen=True)
+class GeodeticFrame:
+    """Between an SBET's geodetic coordinates and the map frame: the projected CRS (an EPSG code, WKT, a pyproj
+    CRS) and N of z = h − N, a constant or a geoid grid (not both)."""
+
+    crs: Any
     geoid_offset_m: float = 0.0
     geoid_grid: Path | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SbetInput:
+    """An SBET as read beside a cloud: its records (what the corrected SBET keeps its other fields from), the
+    frame it was mapped with, and whether the user gave the geoid height (:attr:`SbetOptions.heights_given`)."""
+
+    records: SbetRecords
+    frame: GeodeticFrame
+    heights_given: bool
+
+
+def corrected_sbet(
+    trajectory: Trajectory, frame: GeodeticFrame, template: SbetRecords | None, *, time_offset_s: float = 0.0
+) -> SbetRecords:
+    """The SBET records of a corrected trajectory (:func:`trajectory_to_sbet` in ``frame``): positions,
+    attitude and velocities from the trajectory, the other fields from ``template`` (the input SBET, the same
+    times), else 0."""
+    return trajectory_to_sbet(
+        trajectory,
+        frame.crs,
+        template=template,
+        geoid_offset_m=frame.geoid_offset_m,
+        geoid_grid=frame.geoid_grid,
+        time_offset_s=time_offset_s,
+    )
+
+
+def sbet_pair(
+    trajectory: Trajectory, frame: GeodeticFrame, *, rate_hz: float | None = None, smrmsg_rate_hz: float = 10.0
+) -> tuple[SbetRecords, SmrmsgRecords]:
+    """An SBET and its smrmsg of a trajectory with 1-σ columns, e.g. a simulated GNSS-IMU solution.
+
+    ``rate_hz`` thins the SBET (None: every pose); ``smrmsg_rate_hz`` thins the accuracies (POSPac writes
+    1 Hz; 10 Hz keeps a 1-σ that changes within seconds to about 1e-5 m when it is interpolated back).
+    """
+    sbet_trajectory = trajectory if rate_hz is None else trajectory.thinned(rate_hz)
+    records = corrected_sbet(sbet_trajectory, frame, None)
+    accuracy = trajectory_to_smrmsg(trajectory, frame.crs, rate_hz=smrmsg_rate_hz)
+    return records, accuracy

@@ -1,0 +1,152 @@
+"""The corrected trajectory out as SBET and KITTI (issue 17, item 3).
+
+The truths: a corrected SBET read again is the corrected trajectory (1 mm, 1e-6°) and keeps the input's
+other fields; its velocities are the motion of its own latitudes and longitudes, turned into the wander
+frame as the reader reads them; KITTI poses parse back to the trajectory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from forestslam.errors import ConfigError
+from forestslam.geometry.pose import Trajectory
+from forestslam.io.kitti import write_kitti
+from forestslam.io.sbet import SBET_FIELDS, SbetRecords, looks_like_sbet, read_sbet, write_sbet
+from forestslam.io.sbet_trajectory import (
+    GeodeticFrame,
+    corrected_sbet,
+    read_sbet_trajectory,
+    sbet_to_trajectory,
+    trajectory_to_sbet,
+)
+from forestslam.outputs import trajectory_formats
+
+CRS = "EPSG:3067"
+X0, Y0 = 385_000.0, 6_790_000.0
+GRS80_A, GRS80_F = 6_378_137.0, 1 / 298.257222101
+
+
+def _drive(n: int = 6000, rate_hz: float = 200.0) -> Trajectory:
+    """30 s at 200 Hz near (X0, Y0): a curving drive at about 1.5 m/s over a rolling road, smooth attitude."""
+    t = 345_600.0 + np.arange(n) / rate_hz
+    s = (t - t[0]) / (t[-1] - t[0])
+    xyz = np.column_stack([30.0 * np.sin(1.5 * s), 40.0 * s, 131.0 + 1.5 * np.sin(4.0 * s)])
+    rpy = np.column_stack([3.0 * np.sin(7.0 * s), -2.0 * np.cos(5.0 * s), 80.0 - 60.0 * s])
+    origin = np.array([X0 - 50.0, Y0 - 50.0, 100.0])
+    return Trajectory.from_rpy(t, xyz + [X0, Y0, 0.0] - origin, rpy, origin_m=origin)
+
+
+def _angles_deg(a: Rotation, b: Rotation) -> np.ndarray:
+    return np.degrees((a * b.inv()).magnitude())
+
+
+def _input_sbet(frame: GeodeticFrame) -> SbetRecords:
+    """An SBET as POSPac might give it: a wander angle that turns over the run, and body accelerations and
+    angular rates of their own (to be kept)."""
+    plain = trajectory_to_sbet(_drive(), frame.crs, geoid_offset_m=frame.geoid_offset_m)
+    n = len(plain)
+    columns = {name: getattr(plain, name) for name in SBET_FIELDS}
+    columns["wander_angle_rad"] = np.linspace(-0.6, 0.9, n)
+    for k, name in enumerate(SBET_FIELDS[11:]):
+        columns[name] = 0.01 * (k + 1) * np.cos(np.linspace(0.0, 3.0 + k, n))
+    return SbetRecords(**columns, source="input_sbet.out")
+
+
+def _corrected(trajectory: Trajectory) -> Trajectory:
+    """What a correction does to a trajectory: a smooth shift of decimetres and a turn of a fraction of a degree."""
+    s = np.linspace(0.0, 1.0, len(trajectory))
+    shift = np.column_stack([0.3 * np.sin(2.0 * s), -0.2 * s, 0.05 * np.cos(3.0 * s)])
+    turn = Rotation.from_euler("z", 0.2 * np.sin(3.0 * s)[:, None], degrees=True)
+    return trajectory.with_poses(trajectory.xyz_m + shift, (turn * trajectory.rotations).as_quat())
+
+
+def _true_velocities(records: SbetRecords) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """North, east, down velocities of the records' own latitudes, longitudes and heights (GRS 80 radii of
+    curvature, central differences): computed here without the project's map frame."""
+    e2 = GRS80_F * (2 - GRS80_F)
+    lat, h = records.latitude_rad, records.height_m
+    w = np.sqrt(1 - e2 * np.sin(lat) ** 2)
+    meridian, prime = GRS80_A * (1 - e2) / w**3, GRS80_A / w
+    t = records.time_s
+    north = (meridian + h) * np.gradient(records.latitude_rad, t)
+    east = (prime + h) * np.cos(lat) * np.gradient(records.longitude_rad, t)
+    return north, east, -np.gradient(h, t)
+
+
+# --- the corrected SBET ---------------------------------------------------------------------------------------
+def test_corrected_sbet_reads_back_as_the_corrected_trajectory_and_keeps_the_other_fields(tmp_path):
+    """Item 3: SBET -> Trajectory -> (corrected) -> SBET -> read again: <= 1 mm, <= 1e-6°, heights undoing the
+    same geoid offset, the input's wander angle, accelerations and angular rates kept."""
+    frame = GeodeticFrame(CRS, geoid_offset_m=17.9)
+    template = _input_sbet(frame)
+    trajectory = sbet_to_trajectory(template, None, CRS, geoid_offset_m=17.9, time_offset_s=-3.0)
+    fixed = _corrected(trajectory)
+    written = write_sbet(tmp_path / "corrected_sbet.out", corrected_sbet(fixed, frame, template, time_offset_s=-3.0))
+    back = read_sbet_trajectory(written, CRS, origin_m=fixed.origin_m, geoid_offset_m=17.9, time_offset_s=-3.0)
+    records = read_sbet(written)
+    position_error_m = np.abs(back.xyz_m - fixed.xyz_m).max()
+    angle_error_deg = _angles_deg(back.rotations, fixed.rotations).max()
+    assert position_error_m <= 1e-3 and angle_error_deg <= 1e-6, (position_error_m, angle_error_deg)
+    np.testing.assert_array_equal(records.time_s, template.time_s)
+    for name in SBET_FIELDS[10:]:
+        np.testing.assert_array_equal(getattr(records, name), getattr(template, name), err_msg=name)
+    np.testing.assert_allclose(records.height_m, fixed.xyz_m[:, 2] + fixed.origin_m[2] + 17.9, atol=1e-9)
+    # The correction moved it: the positions differ from the input's by up to 0.3 m.
+    assert np.abs(records.latitude_rad - template.latitude_rad).max() * GRS80_A > 0.1
+
+
+def test_corrected_sbet_velocities_are_the_motion_of_its_positions_in_the_wander_frame():
+    """Velocities come from the corrected positions (central differences), turned into the template's wander
+    frame exactly as the reader reads it: north = vx·cos α − vy·sin α, east = vx·sin α + vy·cos α, down = vz."""
+    frame = GeodeticFrame(CRS)
+    template = _input_sbet(frame)
+    fixed = _corrected(sbet_to_trajectory(template, None, CRS))
+    records = corrected_sbet(fixed, frame, template)
+    alpha = records.wander_angle_rad
+    vx, vy = records.velocity_x_mps, records.velocity_y_mps
+    north, east, down = _true_velocities(records)
+    inside = slice(1, -1)  # the ends are one-sided differences
+    np.testing.assert_allclose((vx * np.cos(alpha) - vy * np.sin(alpha))[inside], north[inside], atol=2e-3)
+    np.testing.assert_allclose((vx * np.sin(alpha) + vy * np.cos(alpha))[inside], east[inside], atol=2e-3)
+    np.testing.assert_allclose(records.velocity_z_mps[inside], down[inside], atol=1e-6)
+    assert np.hypot(north, east).mean() > 1.0  # a moving platform, not zeros compared with zeros
+    # The wander angle matters: read as if it were 0, the same numbers point elsewhere by up to 0.9 rad.
+    assert np.abs(vx - north).max() > 0.5
+
+
+# --- KITTI and the formats -----------------------------------------------------------------------------------
+def test_kitti_poses_parse_back_to_the_trajectory(tmp_path):
+    """12 numbers a line, one space apart, no trailing space (evo's reader refuses one); [R | t] row-major in
+    local metres; the times one a line beside."""
+    trajectory = _corrected(_drive(n=400))
+    poses, times = write_kitti(tmp_path / "k.txt", tmp_path / "k_times.txt", trajectory)
+    lines = poses.read_text().splitlines()
+    assert len(lines) == 400 and all(len(line.split(" ")) == 12 and not line.endswith(" ") for line in lines)
+    table = np.loadtxt(poses).reshape(-1, 3, 4)
+    np.testing.assert_allclose(table[:, :, 3], trajectory.xyz_m, rtol=0, atol=1e-6)
+    rotations = Rotation.from_matrix(table[:, :, :3])
+    assert _angles_deg(rotations, trajectory.rotations).max() < 1e-6
+    np.testing.assert_allclose(np.loadtxt(times), trajectory.time_s, rtol=0, atol=1e-6)
+
+
+def test_trajectory_formats_are_checked():
+    assert trajectory_formats(None) == ()
+    assert trajectory_formats("kitti") == ("kitti",)
+    assert trajectory_formats(["sbet", "kitti", "sbet"]) == ("sbet", "kitti")
+    with pytest.raises(ConfigError, match=r"unknown trajectory format 'las' \(--trajectory-format\): choose among"):
+        trajectory_formats(["kitti", "las"])
+
+
+def test_an_sbet_is_known_by_its_name_or_content_and_a_csv_named_sbet_is_text(tmp_path):
+    """The corrected SBET's name (``*_sbet.out``) is found by name; an ``sbet_export.csv`` is a text export."""
+    binary = write_sbet(tmp_path / "navigation.bin", trajectory_to_sbet(_drive(n=20), CRS))
+    text = tmp_path / "sbet_export.csv"
+    text.write_text("time,x,y,z,roll,pitch,yaw\n345600.0,385000.0,6790000.0,120.0,0,0,0\n")
+    assert looks_like_sbet(tmp_path / "trajectory_corrected_sbet.out") and looks_like_sbet(binary)
+    assert not looks_like_sbet(text)
+    lines = tmp_path / "trajectory.dat"  # a text table of 2 x 136 bytes: the record size, but text
+    lines.write_text("".join(f"{345600.0 + k:.3f},0.0,0.0,0.0,0.0,0.0,{'0' * 104}\n" for k in range(2)))
+    assert lines.stat().st_size == 2 * 136 and not looks_like_sbet(lines)
