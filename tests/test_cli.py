@@ -42,7 +42,15 @@ def tiny_survey(tmp_path_factory):
 def test_simulate_writes_every_file(tiny_survey):
     names = sorted(p.name for p in tiny_survey.iterdir())
     assert names == sorted(
-        ["survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "scene.json"]
+        [
+            "survey.laz",
+            "trajectory.csv",
+            "trajectory_sbet.out",
+            "smrmsg.out",
+            "truth_trajectory.csv",
+            "reference_stems.csv",
+            "scene.json",
+        ]
     )
 
 

@@ -492,29 +492,3 @@ def test_crs_refusals():
         sbet_to_trajectory(_sbet(), None, "EPSG:4258")
     with pytest.raises(ConfigError, match="cannot read the coordinate reference system"):
         sbet_to_trajectory(_sbet(), None, "EPSG:999999")
-
-
-@pytest.mark.slow
-def test_a_survey_corrected_through_sbet_and_smrmsg_matches_the_csv_run(saved_survey, tmp_path):
-    """Issue 17: `correct` with the SBET pair gives the CSV run's trajectory (<= 1 mm on every pose). The
-    smrmsg is written at the trajectory's own rate here, so the two runs weigh the GNSS alike."""
-    import forestslam
-    from forestslam.cli import main
-    from forestslam.io.las_header import read_las_info
-    from forestslam.io.sbet import write_sbet, write_smrmsg
-    from forestslam.io.sbet_trajectory import trajectory_to_sbet, trajectory_to_smrmsg
-    from forestslam.io.trajectory import read_trajectory
-
-    root = saved_survey("small", 5)
-    laz, csv = root / "survey.laz", root / "trajectory.csv"
-    info = read_las_info(laz)
-    nav = read_trajectory(csv, origin_m=info.default_origin())
-    sbet, smrmsg = tmp_path / "trajectory_sbet.out", tmp_path / "smrmsg.out"
-    write_sbet(sbet, trajectory_to_sbet(nav, info.crs_wkt))
-    write_smrmsg(smrmsg, trajectory_to_smrmsg(nav, info.crs_wkt, rate_hz=None))
-    by_csv = forestslam.correct(laz, csv, None)
-    by_sbet = forestslam.correct(laz, sbet, None, smrmsg_path=smrmsg)
-    assert np.abs(by_sbet.input_trajectory.xyz_m - by_csv.input_trajectory.xyz_m).max() < 1e-3
-    assert np.abs(by_sbet.corrected_trajectory.xyz_m - by_csv.corrected_trajectory.xyz_m).max() < 1e-3
-    # The command line takes the pair the same way (the SBET found by its name).
-    assert main(["correct", str(laz), "-t", str(sbet), "--smrmsg", str(smrmsg), "-o", str(tmp_path / "out")]) == 0

@@ -1,11 +1,15 @@
-"""The corrected trajectory out as SBET and KITTI (issue 17, item 3).
+"""The corrected trajectory out as SBET and KITTI, and the simulator's SBET pair (issue 17, items 3 and 4).
 
 The truths: a corrected SBET read again is the corrected trajectory (1 mm, 1e-6°) and keeps the input's
 other fields; its velocities are the motion of its own latitudes and longitudes, turned into the wander
-frame as the reader reads them; KITTI poses parse back to the trajectory.
+frame as the reader reads them; KITTI poses parse back to the trajectory; a simulated survey corrected
+through its SBET pair gives the CSV run's trajectory.
 """
 
 from __future__ import annotations
+
+import json
+import logging
 
 import numpy as np
 import pytest
@@ -14,7 +18,8 @@ from scipy.spatial.transform import Rotation
 from forestslam.errors import ConfigError
 from forestslam.geometry.pose import Trajectory
 from forestslam.io.kitti import write_kitti
-from forestslam.io.sbet import SBET_FIELDS, SbetRecords, looks_like_sbet, read_sbet, write_sbet
+from forestslam.io.las_header import read_las_info
+from forestslam.io.sbet import SBET_FIELDS, SbetRecords, looks_like_sbet, read_sbet, read_smrmsg, write_sbet
 from forestslam.io.sbet_trajectory import (
     GeodeticFrame,
     corrected_sbet,
@@ -22,7 +27,8 @@ from forestslam.io.sbet_trajectory import (
     sbet_to_trajectory,
     trajectory_to_sbet,
 )
-from forestslam.outputs import trajectory_formats
+from forestslam.io.trajectory import read_trajectory
+from forestslam.outputs import OUTPUT_FILES, trajectory_formats
 
 CRS = "EPSG:3067"
 X0, Y0 = 385_000.0, 6_790_000.0
@@ -150,3 +156,65 @@ def test_an_sbet_is_known_by_its_name_or_content_and_a_csv_named_sbet_is_text(tm
     lines = tmp_path / "trajectory.dat"  # a text table of 2 x 136 bytes: the record size, but text
     lines.write_text("".join(f"{345600.0 + k:.3f},0.0,0.0,0.0,0.0,0.0,{'0' * 104}\n" for k in range(2)))
     assert lines.stat().st_size == 2 * 136 and not looks_like_sbet(lines)
+
+
+# --- the simulator's pair, and `correct` through it ------------------------------------------------------------
+def test_the_simulator_writes_the_sbet_pair_of_its_csv(saved_survey, tmp_path):
+    """Item 4: trajectory_sbet.out + smrmsg.out beside trajectory.csv; CSV -> SBET -> CSV <= 1 mm, <= 1e-6°."""
+    root = saved_survey("report", 7)
+    info = read_las_info(root / "survey.laz")
+    csv = read_trajectory(root / "trajectory.csv", origin_m=info.default_origin())
+    sbet = read_sbet_trajectory(
+        root / "trajectory_sbet.out", info.crs_wkt, smrmsg_path=root / "smrmsg.out", origin_m=info.default_origin()
+    )
+    np.testing.assert_allclose(sbet.time_s, csv.time_s, rtol=0, atol=1e-6)
+    assert np.abs(sbet.xyz_m - csv.xyz_m).max() <= 1e-3
+    assert _angles_deg(sbet.rotations, csv.rotations).max() <= 1e-6
+    assert np.abs(sbet.sigma_xyz_m - csv.sigma_xyz_m).max() < 1e-4  # the 10 Hz smrmsg, interpolated
+    smrmsg = read_smrmsg(root / "smrmsg.out")
+    assert len(smrmsg) == pytest.approx((csv.span_s[1] - csv.span_s[0]) * 10.0, abs=2)
+    # And the CSV as read, through an SBET file and back.
+    write_sbet(tmp_path / "again.out", trajectory_to_sbet(csv, info.crs_wkt))
+    again = read_sbet_trajectory(tmp_path / "again.out", info.crs_wkt, origin_m=csv.origin_m)
+    assert np.abs(again.xyz_m - csv.xyz_m).max() <= 1e-3
+    assert _angles_deg(again.rotations, csv.rotations).max() <= 1e-6
+
+
+@pytest.mark.slow
+def test_correct_through_the_sbet_pair_matches_the_csv_run_and_writes_every_format(saved_survey, tmp_path, caplog):
+    """Items 3 and 4: the simulated survey corrected through its SBET pair gives the CSV run's trajectory
+    (<= 1 mm on every pose); the output folder holds the corrected SBET, KITTI and TUM, each the corrected
+    trajectory again; the pair's heights fit the ground, so no geoid warning."""
+    import forestslam
+    from forestslam.cli import main
+
+    root = saved_survey("report", 7)
+    laz, info = root / "survey.laz", read_las_info(root / "survey.laz")
+    origin = info.default_origin()
+    by_csv = forestslam.correct(laz, root / "trajectory.csv", None).corrected_trajectory
+    out = tmp_path / "out"
+    sbet, smrmsg = root / "trajectory_sbet.out", root / "smrmsg.out"
+    caplog.set_level(logging.WARNING, logger="forestslam")
+    argv = ["correct", str(laz), "-t", str(sbet), "--smrmsg", str(smrmsg), "-o", str(out)]
+    assert main([*argv, "--trajectory-format", "kitti"]) == 0
+    assert not [r for r in caplog.records if "LAS heights" in r.getMessage()]
+    added = ["trajectory_corrected_kitti.txt", "trajectory_corrected_kitti_times.txt", "trajectory_corrected_sbet.out"]
+    assert sorted(p.name for p in out.iterdir()) == sorted([*OUTPUT_FILES, *added])
+    assert sorted(json.loads((out / "report.json").read_text())["outputs"]) == sorted([*OUTPUT_FILES, *added])
+    by_sbet = read_trajectory(out / "trajectory_corrected.csv", origin_m=origin)
+    assert np.abs(by_sbet.xyz_m - by_csv.xyz_m).max() <= 1e-3  # every pose
+    # The corrected SBET read again is the run's corrected trajectory; its other fields are the input's.
+    back = read_sbet_trajectory(out / "trajectory_corrected_sbet.out", info.crs_wkt, origin_m=origin)
+    assert np.abs(back.xyz_m - by_sbet.xyz_m).max() <= 1e-3
+    assert _angles_deg(back.rotations, by_sbet.rotations).max() <= 1e-6
+    written, given = read_sbet(out / "trajectory_corrected_sbet.out"), read_sbet(sbet)
+    np.testing.assert_array_equal(written.time_s, given.time_s)
+    for name in SBET_FIELDS[10:]:
+        np.testing.assert_array_equal(getattr(written, name), getattr(given, name), err_msg=name)
+    kitti = np.loadtxt(out / "trajectory_corrected_kitti.txt").reshape(-1, 3, 4)
+    np.testing.assert_allclose(kitti[:, :, 3], by_sbet.xyz_m, rtol=0, atol=2e-6)  # local metres, origin_m
+    assert _angles_deg(Rotation.from_matrix(kitti[:, :, :3]), by_sbet.rotations).max() <= 1e-6
+    np.testing.assert_allclose(np.loadtxt(out / "trajectory_corrected_kitti_times.txt"), by_sbet.time_s, atol=1e-6)
+    tum = read_trajectory(out / "trajectory_corrected.tum", origin_m=origin)
+    assert np.abs(tum.xyz_m - by_sbet.xyz_m).max() <= 2e-6
+    assert _angles_deg(tum.rotations, by_sbet.rotations).max() <= 1e-6

@@ -58,8 +58,9 @@ def simulate(
 ):
     """Simulate an MLS forest survey with known truth.
 
-    Writes survey.laz (LAS 1.4, EPSG:3067), trajectory.csv (the GNSS-IMU solution, with drift),
-    truth_trajectory.csv, reference_stems.csv and scene.json.
+    Writes survey.laz (LAS 1.4, EPSG:3067), trajectory.csv (the GNSS-IMU solution, with drift), the
+    same solution as an Applanix pair trajectory_sbet.out + smrmsg.out (latitude, longitude, ellipsoidal
+    height through pyproj; the 1-sigma at 10 Hz), truth_trajectory.csv, reference_stems.csv and scene.json.
 
     Example: forestslam simulate out/dense --scene dense_spruce --seed 3 --duration 300 --scanner tilted_profiler
     """

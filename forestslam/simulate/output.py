@@ -11,12 +11,22 @@ from ..geometry.pose import Trajectory
 from ..io.crs import EPSG_3067_WKT
 from ..io.jsonio import write_json
 from ..io.las_write import write_points
+from ..io.sbet import write_sbet, write_smrmsg
+from ..io.sbet_trajectory import GeodeticFrame, sbet_pair
 from ..io.stems_table import write_stem_table
 from ..io.timebase import adjusted_standard_to_week_seconds
 from ..io.trajectory import write_trajectory
 from .survey import SimulatedSurvey
 
-SURVEY_FILES = ("survey.laz", "trajectory.csv", "truth_trajectory.csv", "reference_stems.csv", "scene.json")
+SURVEY_FILES = (
+    "survey.laz",
+    "trajectory.csv",
+    "trajectory_sbet.out",
+    "smrmsg.out",
+    "truth_trajectory.csv",
+    "reference_stems.csv",
+    "scene.json",
+)
 
 
 def _in_time_base(traj: Trajectory, time_base: str, gps_week: int) -> Trajectory:
@@ -26,9 +36,21 @@ def _in_time_base(traj: Trajectory, time_base: str, gps_week: int) -> Trajectory
     return Trajectory(sow, traj.xyz_m, traj.quat_xyzw, traj.origin_m, traj.sigma_xyz_m, traj.sigma_rpy_deg)
 
 
+def write_sbet_pair(
+    sbet_path: Path, smrmsg_path: Path, trajectory: Trajectory, *, rate_hz: float | None = None
+) -> tuple[Path, Path]:
+    """The GNSS-IMU solution as a field crew gets it from POSPac: an SBET (latitude, longitude, ellipsoidal
+    height, true heading; every pose, or thinned to ``rate_hz``) and its smrmsg (the 1-σ at 10 Hz), through
+    the pyproj path ``correct`` reads them back with (EPSG:3067, the CRS of the survey's LAS). The simulated
+    heights are ellipsoidal in the LAS too (N = 0), so the pair is corrected without --geoid-offset-m."""
+    records, accuracy = sbet_pair(trajectory, GeodeticFrame(EPSG_3067_WKT), rate_hz=rate_hz)
+    return write_sbet(sbet_path, records), write_smrmsg(smrmsg_path, accuracy)
+
+
 def save_survey(outdir: str | Path, survey: SimulatedSurvey) -> dict[str, Path]:
     """Write ``survey.laz`` (LAS 1.4, point format 6, EPSG:3067), ``trajectory.csv`` (the GNSS-IMU
-    solution with its 1-σ columns), ``truth_trajectory.csv``, ``reference_stems.csv`` and ``scene.json``.
+    solution with its 1-σ columns) and the same solution as ``trajectory_sbet.out`` + ``smrmsg.out``
+    (:func:`write_sbet_pair`), ``truth_trajectory.csv``, ``reference_stems.csv`` and ``scene.json``.
 
     Returns the written paths by file name. The folder must exist.
     """
@@ -50,7 +72,9 @@ def save_survey(outdir: str | Path, survey: SimulatedSurvey) -> dict[str, Path]:
         extra_fields=extra,
         system_identifier="forestslam simulate",
     )
-    write_trajectory(paths["trajectory.csv"], _in_time_base(survey.navigation, out.trajectory_time_base, out.gps_week))
+    navigation = _in_time_base(survey.navigation, out.trajectory_time_base, out.gps_week)
+    write_trajectory(paths["trajectory.csv"], navigation)
+    write_sbet_pair(paths["trajectory_sbet.out"], paths["smrmsg.out"], navigation)
     write_trajectory(
         paths["truth_trajectory.csv"],
         _in_time_base(survey.truth, out.trajectory_time_base, out.gps_week),
