@@ -210,7 +210,7 @@ def correct(
     # 1-3. Front-end: DTM, slices, stems, one observation per pass and band over each stem.
     fe = run_frontend(survey_path, cfg, trajectory=trajectory, progress=progress)
     fe, left_out = _observations_to_correct(fe, checked.info, trajectory, Path(trajectory_path))
-    checked = _with_notes(checked, left_out)
+    checked = _with_notes(checked, left_out, _sbet_height_warning(checked, fe))
     obs = fe.observations
     assert obs is not None
     clock.lap("frontend")
@@ -266,6 +266,19 @@ def _trajectory_export(
         return TrajectoryExport(names)
     why = f"--trajectory-format sbet writes the corrected {checked.trajectory_path.name} in latitude and longitude"
     return TrajectoryExport(names, sbet_frame(sbet or SbetOptions(), checked.info, why))
+
+
+def _sbet_height_warning(checked: "CheckedInputs", fe: FrontEnd) -> str | None:
+    """The warning (logged once, and returned as a note) of an SBET read without a geoid height whose
+    sensor heights do not fit the ground in the cloud: the front-end's DTM under the poses."""
+    from .validation import sbet_height_note
+
+    if checked.sbet is None or checked.sbet.heights_given:
+        return None
+    note = sbet_height_note(fe.ground, checked.trajectory, checked.trajectory_path.name, checked.info.path.name)
+    if note is not None:
+        logger.warning("%s", note)
+    return note
 
 
 def _with_notes(checked: "CheckedInputs", *notes: str | None) -> "CheckedInputs":

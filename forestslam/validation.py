@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,13 +38,18 @@ from .io.survey_scan import PointScan, scan_points
 from .io.timebase import TimeOverlap, check_time_overlap, classify_time_values, partial_overlap_cause
 from .io.trajectory import read_trajectory, trajectory_summary
 
-__all__ = ["CheckedCloud", "CheckedInputs", "sbet_frame", "validate_cloud", "validate_inputs"]
+if TYPE_CHECKING:
+    from .frontend.ground import GroundModel
+
+__all__ = ["CheckedCloud", "CheckedInputs", "sbet_frame", "sbet_height_note", "validate_cloud", "validate_inputs"]
 
 logger = logging.getLogger(__name__)
 
 FAR_SHARE_WARNING = 0.02  # a larger share of the points beyond io.max_point_range_m is worth a warning
 GAP_WARNING_S = 1.0  # trajectory gaps longer than this are worth a warning
 LOW_RATE_WARNING_HZ = 10.0  # slower trajectories cannot follow a walking or driving scanner
+MOUNT_HEIGHT_M = (0.3, 3.0)  # a scanner's height above the ground on a backpack, a vehicle, a tall mast
+HEIGHT_MISMATCH_WARNING_M = 5.0  # an SBET sensor height this far outside MOUNT_HEIGHT_M: heights in two datums
 _TIME_LABEL = {
     "week_seconds": "GPS week seconds",
     "adjusted_standard": "adjusted standard GPS time",
@@ -344,6 +349,54 @@ def _check_same_place(
             f"{crs_hint or ''}"
         )
     return float(np.mean(distance > max_range_m))
+
+
+# --- the SBET's heights against the cloud's ground -----------------------------------------------------------
+def sensor_height_above_ground_m(ground: "GroundModel", trajectory: Trajectory) -> tuple[float, int] | None:
+    """(median height of the trajectory above the DTM, poses counted) over the poses above measured DTM
+    nodes (those of ``ground.valid`` nearest to each pose); None when no pose is above one. One frame: the
+    trajectory and the DTM around the same local origin."""
+    xyz = trajectory.xyz_m
+    j = np.floor((xyz[:, 0] - ground.x0_m) / ground.cell_m).astype(np.int64)
+    i = np.floor((xyz[:, 1] - ground.y0_m) / ground.cell_m).astype(np.int64)
+    ny, nx = ground.shape
+    inside = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
+    above = np.flatnonzero(inside)[ground.valid[i[inside], j[inside]]]
+    if above.size == 0:
+        return None
+    height = xyz[above, 2] - ground.height_at(xyz[above, 0], xyz[above, 1])
+    return float(np.median(height)), int(above.size)
+
+
+def sbet_height_note(
+    ground: "GroundModel", trajectory: Trajectory, trajectory_name: str, cloud_name: str
+) -> str | None:
+    """A warning when an SBET read without a geoid height puts the sensor implausibly high above (or below)
+    the ground the cloud shows: beyond :data:`MOUNT_HEIGHT_M` by more than :data:`HEIGHT_MISMATCH_WARNING_M`
+    (ellipsoidal SBET heights over an orthometric cloud, N ≈ 15–20 m in Finland); None when they agree.
+
+    Costs no pass over the cloud: the front-end's DTM at the poses.
+    """
+    measured = sensor_height_above_ground_m(ground, trajectory)
+    if measured is None:
+        return None
+    height_m, poses = measured
+    low, high = MOUNT_HEIGHT_M
+    mismatch_m = height_m - high if height_m > high else low - height_m if height_m < low else 0.0
+    if mismatch_m <= HEIGHT_MISMATCH_WARNING_M:
+        return None
+    head = (
+        f"LAS heights look orthometric: SBET ellipsoidal heights are {height_m:.1f} m above"
+        if height_m > 0
+        else f"LAS and SBET heights are in different datums: SBET heights are {-height_m:.1f} m below"
+    )
+    return (
+        f"{head} the ground seen in the cloud ({trajectory_name} against {cloud_name}: the sensor's median "
+        f"height above the DTM over {poses:,} poses, {mismatch_m:.1f} m outside the {low:g}–{high:g} m of a "
+        f"scanner mount); pass --geoid-offset-m with the geoid height N of the survey's area (here about "
+        f"{height_m - high:.1f} to {height_m - low:.1f} m), or --geoid-offset-m 0 if the cloud's heights are "
+        "ellipsoidal too"
+    )
 
 
 # --- notes ---------------------------------------------------------------------------------------------

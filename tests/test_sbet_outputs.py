@@ -1,9 +1,11 @@
-"""The corrected trajectory out as SBET and KITTI, and the simulator's SBET pair (issue 17, items 3 and 4).
+"""The corrected trajectory out as SBET and KITTI, the simulator's SBET pair, and the SBET heights checked
+against the cloud's ground (issue 17, items 3, 4 and the geoid warning of item 2).
 
 The truths: a corrected SBET read again is the corrected trajectory (1 mm, 1e-6°) and keeps the input's
 other fields; its velocities are the motion of its own latitudes and longitudes, turned into the wander
 frame as the reader reads them; KITTI poses parse back to the trajectory; a simulated survey corrected
-through its SBET pair gives the CSV run's trajectory.
+through its SBET pair gives the CSV run's trajectory; an SBET 18 m too high warns once with the height it
+found.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from forestslam.errors import ConfigError
+from forestslam.frontend.ground import GroundModel
 from forestslam.geometry.pose import Trajectory
 from forestslam.io.kitti import write_kitti
 from forestslam.io.las_header import read_las_info
@@ -29,6 +32,7 @@ from forestslam.io.sbet_trajectory import (
 )
 from forestslam.io.trajectory import read_trajectory
 from forestslam.outputs import OUTPUT_FILES, trajectory_formats
+from forestslam.validation import sbet_height_note
 
 CRS = "EPSG:3067"
 X0, Y0 = 385_000.0, 6_790_000.0
@@ -158,6 +162,42 @@ def test_an_sbet_is_known_by_its_name_or_content_and_a_csv_named_sbet_is_text(tm
     assert lines.stat().st_size == 2 * 136 and not looks_like_sbet(lines)
 
 
+# --- the heights of an SBET against the ground in the cloud ------------------------------------------------------
+def _flat_ground(valid: np.ndarray | None = None) -> GroundModel:
+    """A level DTM at z = 0 over 0-50 m, 1 m nodes."""
+    heights = np.zeros((50, 50))
+    return GroundModel(0.0, 0.0, 1.0, heights, np.ones_like(heights, bool) if valid is None else valid)
+
+
+def _poses_at(z_m: float, n: int = 200) -> Trajectory:
+    t = np.arange(n) * 0.1
+    xyz = np.column_stack([5.0 + 0.2 * np.arange(n), np.full(n, 20.0), np.full(n, z_m)])
+    return Trajectory.from_rpy(t, xyz, np.zeros((n, 3)))
+
+
+def test_sbet_height_note_names_the_median_height_above_the_ground():
+    ground = _flat_ground()
+    assert sbet_height_note(ground, _poses_at(1.9), "a_sbet.out", "cloud.laz") is None
+    assert sbet_height_note(ground, _poses_at(7.9), "a_sbet.out", "cloud.laz") is None  # 4.9 m over 3 m: not yet
+    note = sbet_height_note(ground, _poses_at(19.9), "a_sbet.out", "cloud.laz")
+    assert note is not None and note.startswith(
+        "LAS heights look orthometric: SBET ellipsoidal heights are 19.9 m above the ground seen in the cloud"
+    )
+    assert "16.9 to 19.6 m" in note and "pass --geoid-offset-m" in note and "200 poses" in note
+    below = sbet_height_note(ground, _poses_at(-20.0), "a_sbet.out", "cloud.laz")
+    assert below is not None and "SBET heights are 20.0 m below the ground" in below
+
+
+def test_sbet_height_note_counts_only_poses_over_measured_ground():
+    valid = np.zeros((50, 50), bool)
+    valid[:, :20] = True  # measured west of x = 20 m only; the poses run from x = 5 to 44.8 m
+    trajectory = _poses_at(19.9)
+    note = sbet_height_note(_flat_ground(valid), trajectory, "a_sbet.out", "cloud.laz")
+    assert note is not None and "75 poses" in note
+    far = Trajectory.from_rpy(trajectory.time_s, trajectory.xyz_m + [500.0, 0.0, 0.0], np.zeros((200, 3)))
+    assert sbet_height_note(_flat_ground(), far, "a_sbet.out", "cloud.laz") is None  # no ground under them
+
+
 # --- the simulator's pair, and `correct` through it ------------------------------------------------------------
 def test_the_simulator_writes_the_sbet_pair_of_its_csv(saved_survey, tmp_path):
     """Item 4: trajectory_sbet.out + smrmsg.out beside trajectory.csv; CSV -> SBET -> CSV <= 1 mm, <= 1e-6°."""
@@ -218,3 +258,28 @@ def test_correct_through_the_sbet_pair_matches_the_csv_run_and_writes_every_form
     tum = read_trajectory(out / "trajectory_corrected.tum", origin_m=origin)
     assert np.abs(tum.xyz_m - by_sbet.xyz_m).max() <= 2e-6
     assert _angles_deg(tum.rotations, by_sbet.rotations).max() <= 1e-6
+
+
+@pytest.mark.slow
+def test_an_sbet_18_m_too_high_warns_once_with_the_height_it_found(saved_survey, tmp_path, caplog):
+    """Ellipsoidal SBET heights over an orthometric cloud (N = 18 m) and no --geoid-offset-m: one warning
+    with the sensor's height above the DTM (1.9 m mount + 18 m); --geoid-offset-m 18 silences it."""
+    import forestslam
+
+    root = saved_survey("report", 7)
+    given = read_sbet(root / "trajectory_sbet.out")
+    higher = {name: getattr(given, name) for name in SBET_FIELDS}
+    higher["height_m"] = given.height_m + 18.0
+    shifted = write_sbet(tmp_path / "high_sbet.out", SbetRecords(**higher))
+    laz, smrmsg = root / "survey.laz", root / "smrmsg.out"
+    caplog.set_level(logging.WARNING, logger="forestslam")
+    result = forestslam.correct(laz, shifted, None, smrmsg_path=smrmsg)
+    warnings = [r.getMessage() for r in caplog.records if "LAS heights look orthometric" in r.getMessage()]
+    assert len(warnings) == 1, warnings
+    height = float(warnings[0].split("SBET ellipsoidal heights are ")[1].split(" m above")[0])
+    assert 18.0 + 1.5 < height < 18.0 + 2.3, warnings[0]  # the 1.9 m mount, over a DTM good to centimetres
+    assert "high_sbet.out against survey.laz" in warnings[0] and "pass --geoid-offset-m" in warnings[0]
+    assert warnings[0] in result.input_checks["notes"]
+    caplog.clear()
+    forestslam.correct(laz, shifted, None, smrmsg_path=smrmsg, geoid_offset_m=18.0)
+    assert not [r for r in caplog.records if "LAS heights" in r.getMessage()]
