@@ -9,7 +9,7 @@ SAMPLE := sample_clouds/boreal_sample
 PYTEST_WORKERS ?= 2
 LINT_PATHS := forestslam tests bench scripts
 
-.PHONY: setup demo lint test bench sample clean report-example
+.PHONY: setup demo lint test bench sample sample-sbet clean report-example
 
 $(STAMP): pyproject.toml
 	@bash scripts/check_system_deps.sh
@@ -37,9 +37,15 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) -q
 
-# Regenerate the committed sample (the command its README records).
+# Regenerate the committed sample (the commands its README records): the survey, then its SBET pair
+# thinned to 50 Hz (the simulator's own 200 Hz SBET would be 2.9 MB).
 sample: $(STAMP)
 	$(BIN)/forestslam simulate $(SAMPLE) --scene sample --seed 7 --overwrite
+	$(MAKE) sample-sbet
+
+# The sample's trajectory_sbet.out (50 Hz) + smrmsg.out (10 Hz), written from its trajectory.csv alone.
+sample-sbet: $(STAMP)
+	$(BIN)/python scripts/sample_sbet.py $(SAMPLE)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_simulate.py

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -218,6 +219,23 @@ def test_the_simulator_writes_the_sbet_pair_of_its_csv(saved_survey, tmp_path):
     again = read_sbet_trajectory(tmp_path / "again.out", info.crs_wkt, origin_m=csv.origin_m)
     assert np.abs(again.xyz_m - csv.xyz_m).max() <= 1e-3
     assert _angles_deg(again.rotations, csv.rotations).max() <= 1e-6
+
+
+def test_the_shipped_sample_has_its_sbet_pair_at_50_hz_within_2_mb():
+    """Item 5: sample_clouds/boreal_sample/ trajectory_sbet.out + smrmsg.out (scripts/sample_sbet.py) are its
+    trajectory.csv, thinned to 50 Hz: every SBET pose is the CSV's at that time (<= 1 mm, <= 1e-6°)."""
+    sample = Path(__file__).resolve().parents[1] / "sample_clouds" / "boreal_sample"
+    sbet_path, smrmsg_path = sample / "trajectory_sbet.out", sample / "smrmsg.out"
+    assert sbet_path.stat().st_size + smrmsg_path.stat().st_size <= 2_000_000
+    info = read_las_info(sample / "survey.laz")
+    csv = read_trajectory(sample / "trajectory.csv", origin_m=info.default_origin())
+    sbet = read_sbet_trajectory(sbet_path, info.crs_wkt, smrmsg_path=smrmsg_path, origin_m=csv.origin_m)
+    assert sbet.rate_hz == pytest.approx(50.0, rel=1e-3) and sbet.span_s == pytest.approx(csv.span_s, abs=1e-6)
+    picked = np.searchsorted(csv.time_s, sbet.time_s)
+    np.testing.assert_allclose(csv.time_s[picked], sbet.time_s, rtol=0, atol=1e-6)
+    assert np.abs(sbet.xyz_m - csv.xyz_m[picked]).max() <= 1e-3
+    assert _angles_deg(sbet.rotations, csv.rotations[picked]).max() <= 1e-6
+    assert np.abs(sbet.sigma_xyz_m - csv.sigma_xyz_m[picked]).max() < 1e-4
 
 
 @pytest.mark.slow
