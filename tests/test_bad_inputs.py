@@ -35,6 +35,7 @@ from forestslam.io import las_write, survey_scan
 from forestslam.io.las_header import read_las_info
 from forestslam.io.las_read import read_points
 from forestslam.io.las_write import rewrite_xyz, write_points
+from forestslam.io.sbet import SBET_FIELDS, SmrmsgRecords, read_sbet, read_smrmsg, write_smrmsg
 from forestslam.io.timebase import ADJUSTED_STANDARD_OFFSET_S, SECONDS_PER_WEEK
 from forestslam.io.trajectory import write_trajectory
 from forestslam.outputs import OUTPUT_FILES
@@ -120,6 +121,14 @@ class Surveys:
     @property
     def csv(self) -> Path:
         return self.revisit / "trajectory.csv"
+
+    @property
+    def sbet(self) -> Path:  # the same solution as an Applanix SBET, and its smrmsg (forestslam simulate)
+        return self.revisit / "trajectory_sbet.out"
+
+    @property
+    def smrmsg(self) -> Path:
+        return self.revisit / "smrmsg.out"
 
     def csv_lines(self) -> list[str]:
         return self.csv.read_text().splitlines()
@@ -346,6 +355,54 @@ def _tum_with_bad_quaternion(tmp: Path, s: Surveys) -> Inputs:
     return _good(tmp, s, trajectory=path)
 
 
+def _sbet_inputs(tmp: Path, s: Surveys, sbet: Path | None = None, smrmsg: Path | None = None, *extra: str) -> Inputs:
+    """The revisit survey with an SBET pair (by default its own); the smrmsg given with --smrmsg and kept."""
+    smrmsg = smrmsg or s.smrmsg
+    return _good(tmp, s, trajectory=sbet or s.sbet, extra=("--smrmsg", str(smrmsg), *extra), keep=(smrmsg,))
+
+
+def _truncated_sbet(tmp: Path, s: Surveys) -> Inputs:
+    # A copy cut short: 1 000 whole records and 100 bytes of the next.
+    cut = tmp / "trajectory_sbet_cut.out"
+    cut.write_bytes(s.sbet.read_bytes()[: 1000 * 136 + 100])
+    return _sbet_inputs(tmp, s, cut)
+
+
+def _smrmsg_of_another_run(tmp: Path, s: Surveys) -> Inputs:
+    # The accuracy file of the next week's run (or another time base): every time a week later.
+    given = read_smrmsg(s.smrmsg)
+    other = SmrmsgRecords.from_array(given.as_array() + np.r_[SECONDS_PER_WEEK, np.zeros(9)])
+    return _sbet_inputs(tmp, s, None, write_smrmsg(tmp / "smrmsg_other_run.out", other))
+
+
+def _sbet_in_degrees(tmp: Path, s: Surveys) -> Inputs:
+    # Latitude and longitude written in degrees by an export that forgot the radians.
+    values = read_sbet(s.sbet).as_array()
+    for name in ("latitude_rad", "longitude_rad"):
+        values[:, SBET_FIELDS.index(name)] = np.degrees(values[:, SBET_FIELDS.index(name)])
+    path = tmp / "trajectory_sbet_degrees.out"
+    values.astype("<f8").tofile(path)
+    return _sbet_inputs(tmp, s, path)
+
+
+def _sbet_in_a_foreign_crs(tmp: Path, s: Surveys) -> Inputs:
+    # --crs names the neighbour's national grid (SWEREF 99 TM): the SBET lands 644 km from the cloud.
+    return _sbet_inputs(tmp, s, None, None, "--crs", "EPSG:3006")
+
+
+def _smrmsg_beside_a_csv(tmp: Path, s: Surveys) -> Inputs:
+    return _good(tmp, s, extra=("--smrmsg", str(s.smrmsg)), keep=(s.smrmsg,))
+
+
+def _sbet_beside_a_cloud_without_crs(tmp: Path, s: Surveys) -> Inputs:
+    return Inputs(s.ground_laz, s.sbet, tmp / "out")
+
+
+def _sbet_out_without_crs(tmp: Path, s: Surveys) -> Inputs:
+    # A text trajectory and --trajectory-format sbet over a cloud that names no CRS: no frame to write it in.
+    return Inputs(s.ground_laz, s.ground_csv, tmp / "out", extra=("--trajectory-format", "sbet"))
+
+
 def _config(text: str) -> Callable[[Path, Surveys], Inputs]:
     def build(tmp: Path, s: Surveys) -> Inputs:
         path = tmp / "cfg.toml"
@@ -476,6 +533,50 @@ CASES = [
         2,
         ("survey.laz", "shifted.csv", "lie a median 50", "io.max_point_range_m = 100 m", "offset"),
         validated=True,
+    ),
+    # an Applanix SBET and its smrmsg
+    Case(
+        "truncated SBET",
+        _truncated_sbet,
+        2,
+        ("trajectory_sbet_cut.out", "136,100 bytes", "not a multiple of its 136-byte record", "truncated"),
+    ),
+    Case(
+        "smrmsg of another run",
+        _smrmsg_of_another_run,
+        2,
+        ("smrmsg_other_run.out", "trajectory_sbet.out", "do not overlap", "the same run, the same time base"),
+    ),
+    Case(
+        "SBET latitude and longitude in degrees",
+        _sbet_in_degrees,
+        2,
+        ("trajectory_sbet_degrees.out", "latitude_rad = 61.2", "look like degrees", "convert them to radians"),
+    ),
+    Case(
+        "SBET mapped by --crs far from the cloud",
+        _sbet_in_a_foreign_crs,
+        2,
+        ("survey.laz", "trajectory_sbet.out", "different coordinate systems", "(--crs EPSG:3006)", "check --crs"),
+        validated=True,
+    ),
+    Case(
+        "--smrmsg beside a CSV trajectory",
+        _smrmsg_beside_a_csv,
+        2,
+        ("--smrmsg smrmsg.out goes with an Applanix SBET", "trajectory.csv is not one"),
+    ),
+    Case(
+        "SBET beside a cloud naming no CRS",
+        _sbet_beside_a_cloud_without_crs,
+        2,
+        ("trajectory_sbet.out is an SBET", "ground.laz names no coordinate system", "--crs"),
+    ),
+    Case(
+        "SBET output without a CRS",
+        _sbet_out_without_crs,
+        2,
+        ("--trajectory-format sbet", "ground_trajectory.csv", "ground.laz names no coordinate system", "--crs"),
     ),
     # configuration
     Case(
