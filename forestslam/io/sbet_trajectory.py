@@ -230,6 +230,9 @@ def trajectory_to_sbet(
         time_s = template.time_s
     height_m = world[:, 2] + _undulation_m(lon, lat, geoid_offset_m, geoid_grid)
     roll, pitch, heading = geodetic.ned_from_map_rotation(trajectory.rotations, convergence_deg)
+    # Velocities of the (corrected) positions: central differences (np.gradient: second order inside, one-sided
+    # at the ends) of map x, y turned to true east, north by γ and k, and down = −dh/dt; then into the wander
+    # frame below by the exact inverse of how io/sbet.py reads it (α = 0 without a template: x north, y east).
     east_mps, north_mps = geodetic.true_from_grid(
         np.gradient(world[:, 0], time_s), np.gradient(world[:, 1], time_s), convergence_deg, scale
     )
@@ -246,7 +249,8 @@ def trajectory_to_sbet(
         latitude_rad=np.deg2rad(lat),
         longitude_rad=np.deg2rad(lon),
         height_m=height_m,
-        # The inverse of north = vx·cos α − vy·sin α, east = vx·sin α + vy·cos α (module docstring).
+        # The inverse of the reader's north = vx·cos α − vy·sin α, east = vx·sin α + vy·cos α (io/sbet.py's
+        # docstring; that sign of α is this project's reading, unchecked against a POSPac export).
         velocity_x_mps=north_mps * cos_w + east_mps * sin_w,
         velocity_y_mps=-north_mps * sin_w + east_mps * cos_w,
         velocity_z_mps=down_mps,
