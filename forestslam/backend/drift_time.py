@@ -33,11 +33,13 @@ MAX_STACKS_PER_TREE = 12  # pairs of one tree grow quadratically; a few passes s
 class DriftTime:
     """The GNSS-IMU error's correlation time the graph uses, and where it came from (report.json).
 
-    seconds: τ; sigma_scale: k, the pass offsets over the reported 1-σ (1 = as reported; NaN when
-    not estimated); pairs: pass pairs it was estimated from (0 when configured or fallen back).
+    seconds: the τ used; estimated_s: the τ the pass pairs suggest (NaN when too few); sigma_scale: k,
+    the pass offsets over the reported 1-σ (1 = as reported; NaN when not estimated); pairs: pass pairs
+    it was estimated from; source: where ``seconds`` came from.
     """
 
     seconds: float
+    estimated_s: float
     sigma_scale: float
     pairs: int
     source: str
@@ -117,7 +119,8 @@ def estimate_drift_time(
     and refitted without the pairs it calls wrong associations. Too few pairs, or an estimate at a
     bound (the lags do not span τ), keep ``fallback_s``."""
     if len(pairs) < min_pairs:
-        return DriftTime(fallback_s, float("nan"), 0, f"fallback: {len(pairs)} pass pairs, fewer than {min_pairs}")
+        nan = float("nan")
+        return DriftTime(fallback_s, nan, nan, 0, f"fallback: {len(pairs)} pass pairs, fewer than {min_pairs}")
     taus = np.geomspace(bounds_s[0], bounds_s[1], 49)
     scales2 = np.geomspace(0.02, 50.0, 61)
     tau, k2 = _best_fit(pairs, taus, scales2, keep_fraction=0.9)
@@ -132,8 +135,9 @@ def estimate_drift_time(
     if tau <= taus[0] or tau >= taus[-1]:
         return DriftTime(
             fallback_s,
+            tau,
             float(np.sqrt(k2)),
             len(pairs),
             f"fallback: the estimate from {len(pairs)} pass pairs lies at the search bound {tau:.0f} s",
         )
-    return DriftTime(tau, float(np.sqrt(k2)), len(pairs), f"estimated from {len(pairs)} pass pairs of the stems")
+    return DriftTime(tau, tau, float(np.sqrt(k2)), len(pairs), f"estimated from {len(pairs)} pass pairs of the stems")

@@ -327,10 +327,9 @@ def _drift_time(
     cfg: Config,
 ) -> DriftTime:
     """The GNSS-IMU error's correlation time: configured, or estimated from the first round's pass pairs
-    as the input trajectory places them (:mod:`forestslam.backend.drift_time`)."""
+    as the input trajectory places them (:mod:`forestslam.backend.drift_time`); the estimate is
+    reported either way."""
     g = cfg.graph
-    if g.drift_time_s > 0:
-        return DriftTime(g.drift_time_s, float("nan"), 0, "configured (graph.drift_time_s)")
     tree = np.full(len(stacks), -1, np.int64)
     tree[stacks.stack] = assoc.landmark
     centres = world_centres(att, trajectory)
@@ -338,7 +337,14 @@ def _drift_time(
     sigma = horizontal_sigma(trajectory, g.default_sigma_xy_m)[stack_node]
     pairs = pass_pairs(tree, xy, 0.5 * (stacks.t_start_s + stacks.t_end_s), sigma)
     drift = estimate_drift_time(pairs, g.drift_time_fallback_s, DRIFT_TIME_SEARCH_S, DRIFT_TIME_MIN_PAIRS)
-    logger.info("GNSS-IMU error correlation time %.1f s (%s)", drift.seconds, drift.source)
+    if g.drift_time_s > 0:
+        drift = dataclasses.replace(drift, seconds=g.drift_time_s, source="configured (graph.drift_time_s)")
+    logger.info(
+        "GNSS-IMU error correlation time %.1f s, %s; the stems' pass pairs suggest %.1f s",
+        drift.seconds,
+        drift.source,
+        drift.estimated_s,
+    )
     return drift
 
 

@@ -106,11 +106,13 @@ class GraphConfig:
         0.0, "deg/sqrt(s)", "roll/pitch drift density (used when position_random_walk is set)", 0.0, 10.0
     )
     drift_time_s: float = param(
-        0.0,
+        15.0,
         "s",
         "correlation time of the GNSS-IMU error (smooth model) and time over which "
-        "it decorrelates (derived chain densities); 0 estimates it from the offsets between passes "
-        "of the same stems over their time lags (report.json motion_model.drift_time)",
+        "it decorrelates (derived chain densities); 0 uses the correlation time estimated from the "
+        "offsets between passes of the same stems (always reported in report.json "
+        "motion_model.drift_time; measured: using it, or the simulator's own, placed stands worse "
+        "than 15 s in 4 of 5 surveys, bench/results/correlation_time.md)",
         0.0,
         3600.0,
     )
