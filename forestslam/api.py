@@ -37,7 +37,8 @@ def correct(
         reference or truth, the accuracy report). It appears complete or not at all; None computes
         without writing.
     config : configuration; defaults when None.
-    progress : optional ``progress(stage, done, total)``.
+    progress : optional ``progress(stage, done, total)``: stages "ground", "slices" and "reproject" count
+        points, "stems" and "report" steps, "optimize" rounds; each reports 0 when it starts.
     control_path : optional control stems, surveyed independently (CSV ``id,x,y,dbh[,z][,sigma_xy]``,
         world metres at 1.3 m, same CRS as the cloud): where they can be tied to stems of the corrected
         cloud one to one, they hold the stand's absolute position instead of the GNSS alone.
@@ -84,13 +85,14 @@ def correct(
         result = run_correction(survey_path, trajectory_path, staging, config, progress, control_path, sbet)
         accuracy, report_s = None, 0.0
         if measured:
-            if progress is not None:
-                progress("report", 0, 1)
             began = time.perf_counter()
-            accuracy = accuracy_report(staging, reference=reference, truth_trajectory=truth_trajectory)
+            accuracy = accuracy_report(
+                staging,
+                reference=reference,
+                truth_trajectory=truth_trajectory,
+                progress=None if progress is None else lambda done, total: progress("report", done, total),
+            )
             report_s = time.perf_counter() - began
-            if progress is not None:
-                progress("report", 1, 1)
     outputs = {name: str(final / name) for name in result.outputs}
     timings = {**result.timings_s, "total": time.perf_counter() - start}  # the accuracy report included
     if accuracy is not None:

@@ -52,14 +52,21 @@ def write_corrected_cloud(
     progress: Callable[[str, float, float], None] | None = None,
     total_points: int = 0,
 ) -> dict:
-    """``corrected.laz``: the survey streamed through p' = T'(t)·T(t)⁻¹·p; returns the reprojection record."""
+    """``corrected.laz``: the survey streamed through p' = T'(t)·T(t)⁻¹·p; returns the reprojection record.
+
+    Written in blocks of :func:`~forestslam.io.las_read.pass_block_points`, so the progress moves 16 times a
+    pass or more; ``total_points`` is the survey's point count.
+    """
+    from .io.las_read import pass_block_points
 
     def on_chunk(done: int) -> None:
         if progress is not None:
             progress("reproject", done, total_points)
 
+    on_chunk(0)
+    block = pass_block_points(total_points, chunk_points) if total_points > 0 else chunk_points
     return reproject_cloud(
-        survey_path, out_dir / "corrected.laz", source, target, chunk_points=chunk_points, progress=on_chunk
+        survey_path, out_dir / "corrected.laz", source, target, chunk_points=block, progress=on_chunk
     )
 
 

@@ -1,12 +1,14 @@
-"""What a new user trips over (issue 16): help text, messages, rounding."""
+"""What a new user trips over (issue 16): help text, messages, rounding, progress."""
 
 from __future__ import annotations
 
 import math
 import re
+import time
 
 import pytest
 
+import forestslam
 from forestslam.cli import main
 from forestslam.errors import ConfigError
 from forestslam.simulate import load_scene
@@ -58,3 +60,54 @@ def test_without_a_terminal_progress_is_a_plain_line_every_few_seconds_and_at_th
         "ground (pass 1/3): 100 % (3.0 M of 3.0 M points), 9 s",
         "pose graph: 100 % (2 of 2 rounds), 2 s",
     ]
+
+
+# --- 16.13: progress moves within a stage, and "done in" counts the report -----------------------------
+POINT_STAGES = ("ground", "slices", "reproject")
+
+
+def _largest_jumps(events: list[tuple[float, str, float, float]]) -> dict[str, float]:
+    """Per stage, the largest step of its bar as a share of the whole (from 0: the stage's first report)."""
+    jumps: dict[str, float] = {}
+    last: dict[str, float] = {}
+    for _, stage, done, total in events:
+        share = done / total
+        jumps[stage] = max(jumps.get(stage, 0.0), share - last.get(stage, 0.0))
+        last[stage] = share
+    return jumps
+
+
+@pytest.mark.slow
+def test_progress_moves_in_small_steps_within_every_stage_and_done_in_counts_the_report(
+    saved_survey, tmp_path, monkeypatch
+):
+    from forestslam.report.figures import RenderUnavailable
+
+    def no_3d(*args, **kwargs):  # the 3D view takes seconds and is not what this test is about
+        raise RenderUnavailable("left out by the test")
+
+    monkeypatch.setattr("forestslam.report.figures.slice_3d_png", no_3d)
+    root = saved_survey("batch", 1)  # ~0.36 M points: less than one 2 M-point chunk
+    events: list[tuple[float, str, float, float]] = []
+    result = forestslam.correct(
+        root / "survey.laz",
+        root / "trajectory.csv",
+        tmp_path / "out",
+        progress=lambda stage, done, total: events.append((time.perf_counter(), stage, done, total)),
+        reference=root / "reference_stems.csv",
+        truth_trajectory=root / "truth_trajectory.csv",
+    )
+    stages = list(dict.fromkeys(e[1] for e in events))
+    assert stages == ["ground", "slices", "stems", "optimize", "reproject", "report"]
+    assert result.frontend.points < forestslam.Config().io.chunk_points
+    for stage in stages:
+        mine = [e for e in events if e[1] == stage]
+        assert mine[0][2] == 0 and mine[-1][2] == mine[-1][3], (stage, mine[0], mine[-1])  # 0 first, whole last
+    jumps = _largest_jumps(events)
+    # The pose graph counts rounds (two here); every other stage moves by a quarter at most.
+    assert {s: j for s, j in jumps.items() if s != "optimize" and j > 0.25} == {}, jumps
+    assert max(jumps[s] for s in POINT_STAGES) <= 1 / 7  # >= 7 blocks of 50 000 points
+    done_in = next(line for line in result.summary().lines("survey.laz", None) if "done in" in line)
+    shown_s = float(re.search(r"done in ([\d.]+) s", done_in).group(1))
+    assert shown_s + 0.05 >= events[-1][0] - events[0][0]  # from the first stage to the report's end
+    assert result.timings_s["report"] > 0 and result.timings_s["total"] >= result.timings_s["report"]

@@ -238,6 +238,10 @@ def _solve_round(
     return _Solved(result, current, landmark, control)
 
 
+def _no_progress(stage: str, done: int, total: int) -> None:
+    """No progress display."""
+
+
 def run_backend(
     obs: Observations,
     trajectory: Trajectory,
@@ -261,6 +265,8 @@ def run_backend(
     result: GraphResult | None = None
     landmark = np.full(len(obs), -1, np.int64)
     n_rounds = len(a_cfg.gates_m)
+    show = progress or _no_progress
+    show("optimize", 0, n_rounds)
     for r, (gate, kernel) in enumerate(zip(a_cfg.gates_m, a_cfg.kernels_m)):
         # The first round pulls passes together through circle centres; later ones fit circles.
         coarse = r == 0
@@ -289,8 +295,7 @@ def run_backend(
             result.stats["initial_error"],
             result.stats["final_error"],
         )
-        if progress is not None:
-            progress("optimize", r + 1, n_rounds)
+        show("optimize", r + 1, n_rounds)
     assert result is not None
     used_t = obs.t_mid_s[landmark >= 0]
     verdict = correction_verdict(

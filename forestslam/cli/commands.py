@@ -173,7 +173,9 @@ def stems(
     from ..io.las_header import read_las_info
 
     cfg = load_config(config)
-    progress = StagedProgress({"ground": Stage("ground (pass 1/2)"), "slices": Stage("slices (pass 2/2)")})
+    progress = StagedProgress(
+        {"ground": Stage("ground (pass 1/2)"), "slices": Stage("slices (pass 2/2)"), "stems": Stage("stems", "steps")}
+    )
     try:
         found = api.detect_stems(cloud, cfg, out=out, geojson=geojson, progress=progress, overwrite=overwrite)
     finally:
@@ -259,6 +261,7 @@ def correct(
         {
             "ground": Stage("ground (pass 1/3)"),
             "slices": Stage("slices (pass 2/3)"),
+            "stems": Stage("stems and observations", "steps"),
             "optimize": Stage("pose graph", "rounds"),
             "reproject": Stage("reproject (pass 3/3)"),
             "report": Stage("accuracy report", "steps"),
@@ -347,9 +350,18 @@ def report(
         dbh_class_edges_m=_metres(dbh_classes_m, "--dbh-classes-m"),
         arrow_scale=arrow_scale,
     )
-    result = accuracy_report(
-        folder, reference=reference, truth_trajectory=truth_trajectory, trajectory=trajectory, params=params
-    )
+    shown = StagedProgress({"report": Stage("accuracy report", "steps")})
+    try:
+        result = accuracy_report(
+            folder,
+            reference=reference,
+            truth_trajectory=truth_trajectory,
+            trajectory=trajectory,
+            params=params,
+            progress=lambda done, total: shown("report", done, total),
+        )
+    finally:
+        shown.close()
     typer.echo(f"{folder}: accuracy report rebuilt")
     for line in result.summary_lines():
         typer.echo(line)

@@ -1,7 +1,8 @@
 """The front-end, streamed: a cloud in, its DTM, stems (DBH) and stem observations out.
 
 Two passes over the cloud, one chunk in memory at a time (a cloud larger than memory is fine), each
-decompressing only what it uses (x, y, z; then x, y, z and gps_time):
+decompressing only what it uses (x, y, z; then x, y, z and gps_time) and reporting its progress after each
+block (16 blocks a pass or more, :func:`~forestslam.io.las_read.pass_block_points`):
 
 1. ground candidates → first DTM (:class:`~forestslam.frontend.ground.DtmAccumulator`);
 2. DTM refinement with every ground point (:class:`~forestslam.frontend.ground.DtmRefiner`), and, in the same
@@ -39,7 +40,7 @@ logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-#: progress(stage, done, total): stage "ground" or "slices", counts in points.
+#: progress(stage, done, total): stage "ground" or "slices", counts in points, then "stems", in steps.
 Progress = Callable[[str, int, int], None]
 #: chunks(with_time) -> iterable of (xyz_m (n, 3), gps_time_s (n,) or None, start); times None unless with_time.
 Chunks = Callable[[bool], Iterable[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]]
@@ -122,17 +123,18 @@ def run_frontend(
     FrontEnd
     """
     from ..io.las_header import read_las_info
-    from ..io.las_read import iter_point_chunks
+    from ..io.las_read import iter_point_chunks, pass_block_points
 
     cfg = config if config is not None else Config()
     info = read_las_info(las_path)
     if info.point_count == 0:
         raise InputFormatError(f"{info.path} holds no points")
     origin = info.default_origin()
+    block_points = pass_block_points(info.point_count, cfg.io.chunk_points)  # 16 blocks or more: a moving bar
 
     def chunks(with_time: bool) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64] | None, int]]:
         # Only the layers asked for are decompressed: x, y, z always, gps_time with_time.
-        blocks = iter_point_chunks(las_path, cfg.io.chunk_points, origin_m=origin, gps_time=with_time)
+        blocks = iter_point_chunks(las_path, block_points, origin_m=origin, gps_time=with_time)
         for block in _read_ahead(blocks):
             yield block.xyz_m, block.gps_time_s, block.start
 
@@ -149,10 +151,12 @@ def run_frontend_points(
     observe: bool = True,
 ) -> FrontEnd:
     """:func:`run_frontend` on points already in memory ((n, 3) local metres and (n,) times), chunked alike."""
+    from ..io.las_read import pass_block_points
+
     cfg = config if config is not None else Config()
     xyz_m = np.asarray(xyz_m, dtype=np.float64)
     origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
-    step = cfg.io.chunk_points
+    step = pass_block_points(len(xyz_m), cfg.io.chunk_points)
 
     def chunks(with_time: bool):
         for start in range(0, len(xyz_m), step):
@@ -171,68 +175,118 @@ def _frontend(
     progress: Progress | None,
     observe: bool,
 ) -> FrontEnd:
-    sl = cfg.slices
     # 1. Ground candidates, streamed (coordinates only).
     first = _first_dtm(chunks, total, cfg, progress)
     # 2. The DTM refined, and the two slices (with their times), in one more pass.
     ground, dbh_slice, corr = _refined_dtm_and_slices(chunks, total, first, cfg, progress, observe)
-    corr_surface = (
-        stem_surface_mask(corr.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
-        if corr is not None and len(corr)
-        else None
+    # 3-4. Stems and DBH; one observation per pass and band over each stem (a stage of a few steps).
+    found = _stems_and_observations(dbh_slice, corr, ground, origin, cfg, trajectory, progress)
+    observations = found.observations
+    logger.info(
+        "front-end: %d points, %d stems, %s observations",
+        total,
+        len(found.stems),
+        "no" if observations is None else len(observations),
     )
+    return FrontEnd(
+        ground,
+        found.stems,
+        observations,
+        origin,
+        total,
+        len(dbh_slice),
+        0 if corr is None else len(corr),
+        dbh_slice,
+        found.surface,
+        found.column,
+        found.column_surface,
+    )
+
+
+@dataclass(frozen=True)
+class _Found:
+    """What steps 3-4 give: stems, observations, and the surface masks and column the stems used."""
+
+    stems: StemFits
+    observations: Observations | None
+    surface: NDArray[np.bool_]
+    column: SlicePoints | None
+    column_surface: NDArray[np.bool_] | None
+
+
+def _stems_and_observations(
+    dbh_slice: SlicePoints,
+    corr: SlicePoints | None,
+    ground: GroundModel,
+    origin: NDArray[np.float64],
+    cfg: Config,
+    trajectory: Trajectory | None,
+    progress: Progress | None,
+) -> _Found:
+    """Steps 3-4, reported as stage "stems" in steps: the surface normals of each slice, the stem fits,
+    the observations."""
+    sl, st = cfg.slices, cfg.stems
+    steps = 2 + 2 * (corr is not None)
+    tick = _ticker("stems", steps, progress)
+    corr_surface = (
+        stem_surface_mask(corr.xyz_m, st.normal_neighbours, st.max_normal_z) if corr is not None and len(corr) else None
+    )
+    if corr is not None:
+        tick()
     # 3. Stems and DBH at 1.3 m; where the breast-height slice misses one, the taller column shows it.
-    surface = stem_surface_mask(dbh_slice.xyz_m, cfg.stems.normal_neighbours, cfg.stems.max_normal_z)
-    column = corr if cfg.stems.from_column and corr_surface is not None else None
+    surface = stem_surface_mask(dbh_slice.xyz_m, st.normal_neighbours, st.max_normal_z)
+    tick()
+    column = corr if st.from_column and corr_surface is not None else None
+    column_surface = corr_surface if column is not None else None
     stems = fit_stems(
         dbh_slice,
         ground,
-        cfg.stems,
+        st,
         sl,
         origin_m=origin,
         gap_s=cfg.observations.gap_s,
         surface_mask=surface,
         column=column,
-        column_surface_mask=corr_surface if column is not None else None,
+        column_surface_mask=column_surface,
     )
+    tick()
     # 4. One observation per pass and band over each stem, in the stem column.
-    observations, n_corr = None, 0
+    observations = None
     if corr is not None:
-        n_corr = len(corr)
         observations = build_observations(
             corr,
             cfg.observations,
-            cfg.stems,
+            st,
             trajectory,
             origin_m=origin,
             bands_m=sl.correction_bands_m,
             surface_mask=corr_surface,
         )
-    logger.info(
-        "front-end: %d points, %d stems, %s observations",
-        total,
-        len(stems),
-        "no" if observations is None else len(observations),
-    )
-    return FrontEnd(
-        ground,
-        stems,
-        observations,
-        origin,
-        total,
-        len(dbh_slice),
-        n_corr,
-        dbh_slice,
-        surface,
-        column,
-        corr_surface if column is not None else None,
-    )
+        tick()
+    return _Found(stems, observations, surface, column, column_surface)
+
+
+def _ticker(stage: str, total: int, progress: Progress | None) -> Callable[[], None]:
+    """``tick()``: one more of ``total`` steps of ``stage`` done (and 0 of them reported now)."""
+    done = 0
+    if progress is not None:
+        progress(stage, 0, total)
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(stage, done, total)
+
+    return tick
 
 
 def _first_dtm(chunks: Chunks, total: int, cfg: Config, progress: Progress | None) -> GroundModel:
     """Step 1: the first DTM from the ground candidates of one streamed pass (coordinates only)."""
     acc = DtmAccumulator(cfg.ground)
     done = 0
+    if progress is not None:
+        progress("ground", 0, total)
     for xyz, _, _ in chunks(False):
         acc.add(xyz)
         done += len(xyz)
@@ -254,6 +308,8 @@ def _refined_dtm_and_slices(
     refiner = DtmRefiner(first, cfg.ground) if refine else None
     dbh_parts, corr_parts = [], []
     done = 0
+    if progress is not None:
+        progress("slices", 0, total)
     for xyz, t, start in chunks(True):
         hag = first.height_above_ground(xyz)  # once per chunk, for the refinement and both slices
         if refiner is not None:

@@ -26,8 +26,14 @@ from .las_header import _READ_ERRORS, Points3, Times, _open_reader, _reason, _ro
 __all__ = [
     "PointBlock",
     "iter_point_chunks",
+    "pass_block_points",
     "read_points",
 ]
+
+#: A streamed pass reads at least this many blocks, so its progress advances by 1/16 at most ...
+PASS_BLOCKS = 16
+#: ... unless the blocks would get smaller than one LAZ chunk (50 000 points by default).
+MIN_BLOCK_POINTS = 50_000
 
 _Layer = laspy.DecompressionSelection
 #: The LAZ 1.4 layer (point formats 6–10) holding each standard dimension. Extra bytes share one layer.
@@ -193,6 +199,20 @@ def _iter_records(reader: laspy.LasReader, path: Path, chunk_points: int):
     while reader.points_read < total:
         start = reader.points_read
         yield start, _read_chunk(reader, path, min(chunk_points, total - start))
+
+
+def pass_block_points(total_points: int, chunk_points: int) -> int:
+    """Points per block of a streamed pass over ``total_points``: at most ``chunk_points`` (memory), and
+    at most 1/:data:`PASS_BLOCKS` of the pass, so its progress moves in small steps (not 0 → 100 % for a
+    cloud of one chunk), but never fewer than :data:`MIN_BLOCK_POINTS` (per-block costs stay negligible).
+
+    >>> pass_block_points(1_600_000, 2_000_000), pass_block_points(30_000_000, 2_000_000)
+    (100000, 1875000)
+    >>> pass_block_points(200_000, 2_000_000), pass_block_points(200_000, 20_000)
+    (50000, 20000)
+    """
+    per_pass = -(-int(total_points) // PASS_BLOCKS)  # ceil
+    return max(1, min(int(chunk_points), max(per_pass, MIN_BLOCK_POINTS)))
 
 
 def _check_chunk_points(chunk_points: int) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -154,6 +155,7 @@ def accuracy_report(
     trajectory: str | Path | None = None,
     params: ReportParams | None = None,
     render_3d: bool = True,
+    progress: Callable[[int, int], None] | None = None,
 ) -> AccuracyReport:
     """Measure a correction run against a reference and a truth, and write its report.
 
@@ -170,6 +172,8 @@ def accuracy_report(
     trajectory : the input trajectory; None → the path report.json records.
     params : gate, detection limit, DBH classes, arrow scale; defaults when None.
     render_3d : draw the 3D view (pyvista, off screen); skipped with a warning when it cannot render.
+    progress : optional ``progress(done_steps, total_steps)``, called as each step (the inputs, the
+        stems, the trajectory, each figure, the files) is done, and with 0 at the start.
 
     Returns
     -------
@@ -183,8 +187,10 @@ def accuracy_report(
     from ..io.trajectory import read_trajectory
 
     params = params or ReportParams()
+    step = _Steps(progress)
     # 1. The run folder: report.json, stem tables, both trajectories, the slice data.
     run = read_run_folder(out_dir, trajectory)
+    step.planned(4 + _figure_count(run, reference is not None, truth_trajectory is not None, render_3d))
     warnings = missing_file_remarks(run)
     # 2. The reference, checked against the survey; the truth in the run's frame.
     ref = None
@@ -194,20 +200,23 @@ def accuracy_report(
             reference, origin_m=run.origin_m, extent_min_xy_m=lo, extent_max_xy_m=hi, margin_m=margin, extent_name=what
         )
     truth = read_trajectory(truth_trajectory, origin_m=run.origin_m) if truth_trajectory is not None else None
+    step()
     # 3. Stems before and after against the reference.
     before = after = None
     if ref is not None:
         before, after = _stems_against_reference(run, ref, params)
         warnings += stem_remarks(before, after, ref, params)
         warnings += control_remarks(run.report.get("control"), ref)
+    step()
     # 4. The trajectory: correction over time; errors against the truth, overall and in the stand.
     stand_xy = ref.xy_m if ref is not None else run.stems_after.xy_m
     traj = trajectory_accuracy(run.input_trajectory, run.corrected_trajectory, truth, stand_xy)
     warnings += trajectory_remarks(run, traj, truth)
+    step()
     if ref is None:
         warnings.append("No reference stems were given: stem completeness, correctness and errors are not measured.")
     # 5. Figures, each drawn from the numbers report.json keeps.
-    figures, numbers, scale, notes = _draw_figures(run, ref, before, after, traj, params, render_3d)
+    figures, numbers, scale, notes = _draw_figures(run, ref, before, after, traj, params, render_3d, step)
     warnings += notes
     double = pass_offset_summary(run.data) if run.data is not None and run.data.examples else None
     # 6. Files: stem tables with match columns, GeoJSON, report.html, then report.json.
@@ -235,7 +244,38 @@ def accuracy_report(
     protect = tuple(
         p for p in (reference, truth_trajectory, run.input_trajectory_path, run.inputs.get("survey")) if p is not None
     )
-    return dataclasses.replace(result, outputs=_write_report(run, result, ref, protect))
+    result = dataclasses.replace(result, outputs=_write_report(run, result, ref, protect))
+    step.finished()
+    return result
+
+
+class _Steps:
+    """The report's steps for ``progress(done, total)``: ``planned(n)`` (reports 0 of n), then a call per step."""
+
+    def __init__(self, progress: Callable[[int, int], None] | None):
+        self.progress, self.done, self.total = progress, 0, 1
+
+    def planned(self, total: int) -> None:
+        self.total = total
+        self._report()
+
+    def __call__(self) -> None:
+        self.done = min(self.done + 1, self.total - 1)  # the last step is the files: finished()
+        self._report()
+
+    def finished(self) -> None:
+        self.done = self.total
+        self._report()
+
+    def _report(self) -> None:
+        if self.progress is not None:
+            self.progress(self.done, self.total)
+
+
+def _figure_count(run: RunFolder, reference: bool, truth: bool, render_3d: bool) -> int:
+    """How many figures :func:`_draw_figures` will draw (the 3D view counted even if it fails to render)."""
+    examples = run.data is not None and bool(run.data.examples)
+    return 2 + reference + truth + examples * (1 + render_3d)
 
 
 def _stems_against_reference(
@@ -290,28 +330,34 @@ def _draw_figures(
     traj: TrajectoryAccuracy,
     params: ReportParams,
     render_3d: bool,
+    step: Callable[[], None],
 ) -> tuple[dict[str, bytes], dict, float, list[str]]:
-    """Every figure the data allow: (name → PNG, name → its numbers, arrow scale used, warnings)."""
+    """Every figure the data allow: (name → PNG, name → its numbers, arrow scale used, warnings); ``step()``
+    after each."""
     figures: dict[str, bytes] = {}
     numbers: dict = {}
     notes: list[str] = []
     # Stem map: errors exaggerated by a stated factor.
     scale, numbers["stem_map"], figures["stem_map"] = _stem_map(run, ref, before, after, params)
+    step()
     # Error histograms, before and after in the same bins.
     if after is not None:
         numbers["error_histograms"], figures["error_histograms"] = _error_histograms(before, after, params)
+        step()
     # Trajectory: the correction against the 1-σ; the errors against the truth.
     traj_dict = traj.to_dict()
     stand = inside_stand(run.corrected_trajectory.xyz_m[:, :2], ref.xy_m if ref is not None else run.stems_after.xy_m)
     stand = stand[thin_index(len(traj.correction))]
     numbers["correction"] = {"series": "trajectory.correction.series", "in_stand": stand.tolist()}
     figures["correction"] = fig.correction_png(traj_dict["correction"]["series"], stand)
+    step()
     if "error" in traj_dict:
         numbers["trajectory_error"] = {"series": "trajectory.error.series"}
         figures["trajectory_error"] = fig.trajectory_error_png(traj_dict["error"])
+        step()
     # Double stems: slice points of the example stems, in 2D and in 3D.
     if run.data is not None and run.data.examples:
-        notes += _double_stem_figures(run.data, render_3d, figures, numbers)
+        notes += _double_stem_figures(run.data, render_3d, figures, numbers, step)
     elif run.data is not None:
         notes.append("No stem was seen on two or more passes in the DBH slice: there is no double stem to show.")
     return figures, numbers, scale, notes
@@ -367,7 +413,9 @@ def _error_histograms(
     return hist, fig.error_histograms_png(hist, stats, params.gate_m)
 
 
-def _double_stem_figures(data, render_3d: bool, figures: dict[str, bytes], numbers: dict) -> list[str]:
+def _double_stem_figures(
+    data, render_3d: bool, figures: dict[str, bytes], numbers: dict, step: Callable[[], None]
+) -> list[str]:
     """The example stems' slices in 2D and, when it renders here, in 3D, into ``figures`` and ``numbers``;
     returns the remark when the 3D view is left out."""
     ex = data.examples
@@ -384,6 +432,7 @@ def _double_stem_figures(data, render_3d: bool, figures: dict[str, bytes], numbe
         for e in ex
     ]
     figures["slice_examples"] = fig.slice_examples_png(ex)
+    step()
     numbers["slice_3d"] = {
         "stem_id": ex[0].stem_id,
         "points": len(data.slice_after_xyz_m),
@@ -396,5 +445,7 @@ def _double_stem_figures(data, render_3d: bool, figures: dict[str, bytes], numbe
         figures["slice_3d"] = fig.slice_3d_png(data.slice_before_xyz_m, data.slice_after_xyz_m, data.slice_time_s)
     except fig.RenderUnavailable as exc:
         return [f"The 3D view was left out: {exc}. The other figures do not need it."]
+    finally:
+        step()
     numbers["slice_3d"]["rendered"] = True
     return []
