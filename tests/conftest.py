@@ -12,6 +12,9 @@ one changes only the tests that ask for it.
 ``saved_survey(name, seed)``
     a folder holding its ``SURVEY_FILES``, written once per session under ``tmp_path_factory``. Read-only:
     outputs go to another folder, and a test that changes an input copies the folder first.
+``report_run``
+    (survey folder, output folder): the "report" survey corrected through the CLI with its reference and
+    truth, so with the accuracy report (test_report, test_report_page). Read-only: copy it to change it.
 
 Under pytest-xdist each worker process has its own session, so a survey two workers need is simulated
 twice; within one worker it is simulated once however many files ask for it.
@@ -115,3 +118,28 @@ def saved_survey(simulated, tmp_path_factory) -> Callable[[str, int], Path]:
         return folders[name, seed]
 
     return get
+
+
+@pytest.fixture(scope="session")
+def report_run(saved_survey, tmp_path_factory) -> tuple[Path, Path]:
+    """(survey folder, output folder) of ``saved_survey("report", 7)`` corrected with a reference and a truth."""
+    from forestslam.cli import main
+
+    root = saved_survey("report", 7)
+    out = tmp_path_factory.mktemp("report") / "out"
+    code = main(
+        [
+            "correct",
+            str(root / "survey.laz"),
+            "--trajectory",
+            str(root / "trajectory.csv"),
+            "--out",
+            str(out),
+            "--reference",
+            str(root / "reference_stems.csv"),
+            "--truth-trajectory",
+            str(root / "truth_trajectory.csv"),
+        ]
+    )
+    assert code == 0
+    return root, out

@@ -25,26 +25,9 @@ GATE_M, LIMIT_M = 0.5, 0.10
 
 
 @pytest.fixture(scope="module")
-def run(saved_survey, tmp_path_factory):
-    """One survey corrected through the CLI with a reference and a truth: (survey folder, output folder, stdout)."""
-    root = saved_survey("report", 7)
-    out = tmp_path_factory.mktemp("report") / "out"
-    code = main(
-        [
-            "correct",
-            str(root / "survey.laz"),
-            "--trajectory",
-            str(root / "trajectory.csv"),
-            "--out",
-            str(out),
-            "--reference",
-            str(root / "reference_stems.csv"),
-            "--truth-trajectory",
-            str(root / "truth_trajectory.csv"),
-        ]
-    )
-    assert code == 0
-    return root, out
+def run(report_run):
+    """(survey folder, output folder) of one survey corrected through the CLI with a reference and a truth."""
+    return report_run
 
 
 def accuracy(out: Path) -> dict:
@@ -261,7 +244,7 @@ def test_api_with_other_parameters_and_no_3d_renderer(run, tmp_path, monkeypatch
 def test_3d_renderer_failure_is_a_plain_message(monkeypatch):
     monkeypatch.setattr("sys.executable", "/bin/false")
     with pytest.raises(RenderUnavailable, match="could not render off screen"):
-        slice_3d_png(np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3))
+        slice_3d_png(np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3, np.int64), ["pass 1 (t = 0 s)"])
 
 
 # --- bad references ------------------------------------------------------------------------------------

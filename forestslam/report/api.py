@@ -126,8 +126,18 @@ def _match_columns(acc: StemSetAccuracy, reference: StemTable, n: int) -> dict[s
 
 
 def _stem_map_numbers(
-    reference: StemTable, before: StemSetAccuracy | None, after: StemSetAccuracy, scale: float
+    reference: StemTable, before: StemSetAccuracy | None, after: StemSetAccuracy, scale: float, limit_m: float
 ) -> dict:
+    """The stem map's numbers: each reference stem's errors, and the stems it marks as not found (those
+    at or above the detection limit ``limit_m``, before and after the correction)."""
+
+    def not_found(acc: StemSetAccuracy | None) -> list | None:
+        if acc is None:
+            return None
+        missed = np.ones(len(reference), bool)
+        missed[acc.match.reference] = False
+        return reference.id[missed & (reference.dbh_m >= limit_m)].tolist()
+
     def per_reference(acc: StemSetAccuracy | None) -> tuple[np.ndarray, np.ndarray]:
         dx, dy = np.full(len(reference), np.nan), np.full(len(reference), np.nan)
         if acc is not None:
@@ -144,6 +154,8 @@ def _stem_map_numbers(
         "before_dy_m": bdy,
         "after_dx_m": adx,
         "after_dy_m": ady,
+        "not_found_before_id": not_found(before),
+        "not_found_after_id": not_found(after),
     }
 
 
@@ -376,7 +388,7 @@ def _stem_map(
         scale = params.arrow_scale or auto_arrow_scale(
             (before if before is not None else after).match.distance_m, ref.xy_m
         )
-        numbers = _stem_map_numbers(ref, before, after, scale)
+        numbers = _stem_map_numbers(ref, before, after, scale, params.detection_limit_m)
     else:
         scale = params.arrow_scale or auto_arrow_scale(_shifts(before_tab, after_tab), after_tab.xy_m)
         numbers = {"arrow_scale": scale}
@@ -433,16 +445,22 @@ def _double_stem_figures(
     ]
     figures["slice_examples"] = fig.slice_examples_png(ex)
     step()
+    # The 3D view: one colour per pass of the first example stem, as in the 2D figure; axes in metres.
+    passes, labels = fig.passes_of_points(ex[0], data.slice_time_s)
     numbers["slice_3d"] = {
         "stem_id": ex[0].stem_id,
         "points": len(data.slice_after_xyz_m),
         "crop_half_m": CROP_HALF_M,
+        "colour": "pass",
+        "legend": labels,
+        "points_per_pass": np.bincount(passes, minlength=len(labels)),
+        "axes_unit": "m",
         "rendered": False,
     }
     if not render_3d:
         return []
     try:
-        figures["slice_3d"] = fig.slice_3d_png(data.slice_before_xyz_m, data.slice_after_xyz_m, data.slice_time_s)
+        figures["slice_3d"] = fig.slice_3d_png(data.slice_before_xyz_m, data.slice_after_xyz_m, passes, labels)
     except fig.RenderUnavailable as exc:
         return [f"The 3D view was left out: {exc}. The other figures do not need it."]
     finally:

@@ -24,8 +24,9 @@ figcaption { font-size: 0.9em; color: #444; margin-top: 0.3em; }
 CAPTIONS = {
     "stem_map": "Reference stems (circles, size ∝ DBH) with the detected stems' position errors before (orange) "
     "and after (blue) the correction, drawn exaggerated by the stated factor around each reference stem; "
-    "an arrow pointing into its circle is an improvement. Red squares: reference stems not found after "
-    "the correction; red crosses: detected stems without a reference stem within the gate.",
+    "an arrow pointing into its circle is an improvement. Dashed orange circles: reference stems not found "
+    "before the correction; red squares: not found after it; crosses: detected stems without a reference stem "
+    "within the gate (orange before, red after).",
     "error_histograms": "Matched stems' horizontal position errors and DBH errors (detected − reference), "
     "before and after the correction, in the same bins.",
     "correction": "How far the correction moved the trajectory (corrected − input) over time, against the 1-σ "
@@ -35,9 +36,9 @@ CAPTIONS = {
     "slice_examples": "Points of the breast-height slice of the stems with the largest pass-to-pass offset, one "
     "colour per pass, before and after the correction. Dashed: the stems the uncorrected cloud "
     "gave here; solid: the stem of the corrected cloud; crosses: each pass's circle centre.",
-    "slice_3d": "The breast-height slice around the first example stem, before and after, coloured by point "
-    "time since the survey start (passes minutes apart differ in colour; axes in metres): offset copies of a stem "
-    "merge into one.",
+    "slice_3d": "The breast-height slice around the first example stem, before and after, one colour per pass "
+    "(the passes and colours of the double-stem figure, named in the legend with their start time; axes in "
+    "metres): offset copies of a stem merge into one.",
 }
 TITLES = {
     "stem_map": "Stem map",
@@ -104,6 +105,12 @@ def _dig(d: Mapping | None, keys: tuple) -> Any:
     return d
 
 
+#: What an undefined value of the DBH-class table means, by the number it stands for.
+_UNDEFINED = {"completeness": "no reference stem", "correctness": "none detected"}
+_NONE_MATCHED = "none matched"
+_NO_STEM = "no stem of this class, in the reference or detected"
+
+
 def _class_table(b: Mapping | None, a: Mapping) -> str:
     head = (
         "<tr><th class='l'>DBH class</th><th>reference</th><th>completeness<br>before → after</th>"
@@ -113,19 +120,30 @@ def _class_table(b: Mapping | None, a: Mapping) -> str:
     rows = []
     before_classes = b["by_dbh_class"] if b is not None else [None] * len(a["by_dbh_class"])
     for cb, ca in zip(before_classes, a["by_dbh_class"]):
-
-        def pair(keys, scale, fmt, unit=""):
-            # The unit goes with each number, so a missing one reads "50 % → –", not "50 → – %".
-            before = _num(_dig(cb, keys) if cb else None, scale, fmt, unit)
-            return f"{before} → {_num(_dig(ca, keys), scale, fmt, unit)}"
-
-        rows.append(
-            f"<tr><td class='l'>{_e(ca['label'])}</td><td>{ca['reference']}</td>"
-            f"<td>{pair(('completeness',), 100, '.0f', ' %')}</td><td>{pair(('correctness',), 100, '.0f', ' %')}</td>"
-            f"<td>{pair(('position_m', 'rmse'), 100, '.1f')}</td><td>{pair(('dbh', 'rmse_m'), 100, '.2f')}</td>"
-            f"<td>{pair(('dbh', 'bias_m'), 100, '+.2f')}</td></tr>"
+        start = f"<tr><td class='l'>{_e(ca['label'])}</td><td>{ca['reference']}</td>"
+        if ca["reference"] == 0 and ca["detected"] == 0 and (cb is None or cb["detected"] == 0):
+            rows.append(f"{start}<td colspan='5' class='muted'>{_NO_STEM}</td></tr>")
+            continue
+        cells = (
+            _class_pair(cb, ca, ("completeness",), 100, ".0f", " %"),
+            _class_pair(cb, ca, ("correctness",), 100, ".0f", " %"),
+            _class_pair(cb, ca, ("position_m", "rmse"), 100, ".1f"),
+            _class_pair(cb, ca, ("dbh", "rmse_m"), 100, ".2f"),
+            _class_pair(cb, ca, ("dbh", "bias_m"), 100, "+.2f"),
         )
+        rows.append(start + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     return f"<table>{head}{''.join(rows)}</table>"
+
+
+def _class_pair(cb: Mapping | None, ca: Mapping, keys: tuple, scale: float, fmt: str, unit: str = "") -> str:
+    """One class's "before → after", the unit with each number ("50 % → 100 %"). A value with nothing to
+    measure says why ("50 % → none detected"), once when neither side has one; "–": no input stems."""
+    why = _UNDEFINED.get(keys[0], _NONE_MATCHED)
+    before, after = (None if cb is None else _dig(cb, keys)), _dig(ca, keys)
+    if after is None and (before is None or cb is None):
+        return why if cb is not None else f"– → {why}"
+    b_text = "–" if cb is None else why if before is None else _num(before, scale, fmt, unit)
+    return f"{b_text} → {why if after is None else _num(after, scale, fmt, unit)}"
 
 
 def _trajectory_table(title: str, b: Mapping, a: Mapping) -> str:

@@ -14,8 +14,11 @@ import numpy as np
 WINDOW_PX = (1400, 640)
 
 
-def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray) -> bytes:
-    """Two views side by side, before | after, points coloured by time since the survey start."""
+def render(
+    before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, pass_of_point: np.ndarray, colours: np.ndarray, labels
+) -> bytes:
+    """Two views side by side, before | after, one colour per pass (``colours`` (p, 3) RGB in 0-1 and
+    ``labels`` (p,) of passes 0 … p−1, shown in a legend), with axes in metres."""
     import pyvista as pv
 
     pv.OFF_SCREEN = True
@@ -30,28 +33,13 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
     views = ((before_xyz_m, "before the correction"), (after_xyz_m, "after the correction"))
     for col, (xyz, title) in enumerate(views):
         plotter.subplot(0, col)
-        cloud = pv.PolyData(np.asarray(xyz, dtype=np.float64))
-        cloud["time since start (s)"] = np.asarray(time_s, dtype=np.float64)
-        plotter.add_points(
-            cloud,
-            scalars="time since start (s)",
-            cmap="turbo",
-            point_size=4.5,
-            render_points_as_spheres=True,
-            show_scalar_bar=col == 1,
-            scalar_bar_args={
-                "title": "point time since the survey start (s): passes minutes apart differ in colour",
-                "vertical": False,
-                "position_x": 0.2,
-                "position_y": 0.03,
-                "width": 0.6,
-                "height": 0.06,
-                "title_font_size": 15,
-                "label_font_size": 13,
-                "fmt": "%.0f",
-                "color": "black",
-            },
-        )
+        xyz = np.asarray(xyz, dtype=np.float64)
+        for p, colour in enumerate(colours):
+            mine = pass_of_point == p
+            if np.any(mine):
+                plotter.add_points(
+                    pv.PolyData(xyz[mine]), color=tuple(colour), point_size=4.5, render_points_as_spheres=True
+                )
         plotter.add_text(f"DBH slice, {title}", font_size=13, position="upper_left", color="black")
         # A scale: the slice's extent in metres around the first example stem (local coordinates).
         plotter.show_bounds(
@@ -62,6 +50,13 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
         plotter.view_vector((0.35, -1.0, 1.2), viewup=(0, 0, 1))
         plotter.reset_camera()
         plotter.camera.zoom(1.2)
+    # One legend, beside the corrected slice: the same passes in both views, coloured as in the 2D figure.
+    plotter.add_legend(
+        [[str(label), tuple(colour), "circle"] for label, colour in zip(labels, colours)],
+        bcolor="white",
+        loc="upper right",
+        size=(0.28, min(0.5, 0.06 * len(labels))),
+    )
     plotter.link_views()
     image = plotter.screenshot(return_img=True)
     assert image is not None  # return_img=True
@@ -75,7 +70,7 @@ def render(before_xyz_m: np.ndarray, after_xyz_m: np.ndarray, time_s: np.ndarray
 
 def main() -> int:
     arrays = np.load(io.BytesIO(sys.stdin.buffer.read()))
-    png = render(arrays["before"], arrays["after"], arrays["time"])
+    png = render(arrays["before"], arrays["after"], arrays["pass_of_point"], arrays["colours"], arrays["labels"])
     sys.stdout.buffer.write(png)
     sys.stdout.buffer.flush()
     return 0

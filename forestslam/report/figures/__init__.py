@@ -12,7 +12,7 @@ Modules: ``stem_map``, ``histograms`` (stem errors), ``series`` (the trajectory 
 from .canvas import AFTER_COLOUR, BEFORE_COLOUR, TRUTH_COLOUR
 from .histograms import error_histograms_png
 from .series import correction_png, trajectory_error_png
-from .slices import RENDER_TIMEOUT_S, RenderUnavailable, slice_3d_png, slice_examples_png
+from .slices import RENDER_TIMEOUT_S, RenderUnavailable, passes_of_points, slice_3d_png, slice_examples_png
 from .stem_map import stem_map_png
 
 __all__ = [
@@ -23,6 +23,7 @@ __all__ = [
     "RenderUnavailable",
     "correction_png",
     "error_histograms_png",
+    "passes_of_points",
     "slice_3d_png",
     "slice_examples_png",
     "stem_map_png",

@@ -56,13 +56,7 @@ def _draw_slice(ax, ex: ExampleStem, when: str, half_m: float, cmap) -> None:
     )
     for p in range(len(ex.pass_start_s)):
         m = ex.pass_of_point == p
-        ax.scatter(
-            *(100 * xyz[m, :2]).T,
-            s=9,
-            lw=0,
-            color=cmap(p % 10),
-            label=f"pass {p + 1} (t = {ex.pass_start_s[p]:.0f} s)",
-        )
+        ax.scatter(*(100 * xyz[m, :2]).T, s=9, lw=0, color=cmap(p % 10), label=pass_label(ex, p))
         ax.plot(*(100 * centres[p]), marker="+", ms=11, mew=2, color=cmap(p % 10))
     if when == "before":
         for x, y, r in ex.before_circles:
@@ -92,6 +86,14 @@ def _draw_slice(ax, ex: ExampleStem, when: str, half_m: float, cmap) -> None:
     ax.grid(True, color="0.92")
 
 
+def pass_colour(p: int) -> tuple[float, float, float]:
+    """RGB (0-1) of pass ``p``: matplotlib's tab10, as in :func:`slice_examples_png`."""
+    import matplotlib
+
+    r, g, b, _ = matplotlib.colormaps["tab10"](p % 10)
+    return float(r), float(g), float(b)
+
+
 def _row_legend(row) -> None:
     """One legend per row, beside it: the passes are the same in both panels, and no point is hidden."""
     handles: dict = {}
@@ -109,16 +111,44 @@ def _row_legend(row) -> None:
     )
 
 
-def slice_3d_png(before_xyz_m: F64, after_xyz_m: F64, time_s: F64, *, timeout_s: float = RENDER_TIMEOUT_S) -> bytes:
-    """3D view of a DBH slice before and after the correction, coloured by point time (passes minutes
-    apart differ in colour), with axes in metres.
+def pass_label(ex: ExampleStem, p: int) -> str:
+    """The legend entry of pass ``p`` of an example stem, in the 2D and the 3D figure alike."""
+    return f"pass {p + 1} (t = {ex.pass_start_s[p]:.0f} s)"
+
+
+def passes_of_points(ex: ExampleStem, time_s: F64) -> tuple[NDArray[np.int64], list[str]]:
+    """(n,) the pass of each point of the 3D view: the example stem's pass that starts nearest the
+    point's time (the slice around it was scanned on the same passes); and the passes' labels.
+
+    >>> ex = ExampleStem(1, np.zeros(2), 0.1, *[np.zeros((0, 3))] * 2, np.zeros(0, np.int64),
+    ...                  *[np.zeros((0, 2))] * 2, np.zeros((0, 3)), np.array([10.0, 70.0]))
+    >>> passes, labels = passes_of_points(ex, np.array([8.0, 12.0, 66.0, 75.0]))
+    >>> passes.tolist(), labels
+    ([0, 0, 1, 1], ['pass 1 (t = 10 s)', 'pass 2 (t = 70 s)'])
+    """
+    starts = np.asarray(ex.pass_start_s, dtype=np.float64)
+    nearest = np.argmin(np.abs(np.asarray(time_s, dtype=np.float64)[:, None] - starts[None, :]), axis=1)
+    return nearest.astype(np.int64), [pass_label(ex, p) for p in range(len(starts))]
+
+
+def slice_3d_png(
+    before_xyz_m: F64,
+    after_xyz_m: F64,
+    pass_of_point: NDArray[np.int64],
+    pass_labels: list[str],
+    *,
+    timeout_s: float = RENDER_TIMEOUT_S,
+) -> bytes:
+    """3D view of a DBH slice before and after the correction, one colour per pass (the colours of
+    :func:`slice_examples_png`, in a legend), with axes in metres.
 
     Rendered with pyvista off screen in a child process (see the module docstring).
 
     Parameters
     ----------
     before_xyz_m, after_xyz_m : (n, 3) the same points before and after, metres.
-    time_s : (n,) their times from the survey start, seconds.
+    pass_of_point : (n,) each point's pass, 0 … p−1 (:func:`passes_of_points`).
+    pass_labels : (p,) the passes' legend entries.
 
     Raises
     ------
@@ -133,7 +163,9 @@ def slice_3d_png(before_xyz_m: F64, after_xyz_m: F64, time_s: F64, *, timeout_s:
         payload,
         before=(before_xyz_m - centre).astype(np.float32),
         after=(after_xyz_m - centre).astype(np.float32),
-        time=np.asarray(time_s, dtype=np.float32),
+        pass_of_point=np.asarray(pass_of_point, dtype=np.int64),
+        colours=np.array([pass_colour(p) for p in range(len(pass_labels))], dtype=np.float64).reshape(-1, 3),
+        labels=np.array(pass_labels, dtype=str),
     )
     try:
         done = subprocess.run(
