@@ -1,10 +1,15 @@
-"""What a new user trips over (issue 16): help text, messages, rounding, progress."""
+"""What a new user trips over (issue 16): help text, messages, rounding, progress, the README's snippets,
+warnings of the libraries."""
 
 from __future__ import annotations
 
 import math
+import os
 import re
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -111,3 +116,102 @@ def test_progress_moves_in_small_steps_within_every_stage_and_done_in_counts_the
     shown_s = float(re.search(r"done in ([\d.]+) s", done_in).group(1))
     assert shown_s + 0.05 >= events[-1][0] - events[0][0]  # from the first stage to the report's end
     assert result.timings_s["report"] > 0 and result.timings_s["total"] >= result.timings_s["report"]
+
+
+# --- 16.16: the README's run_batch snippet runs as a script; the README names sample_clouds/README.md ----
+README = Path(__file__).parents[1] / "README.md"
+
+
+def _python_blocks(text: str) -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+
+
+def _child_env() -> dict[str, str]:
+    """This process's environment, with this forestslam first on the child's path."""
+    here = str(Path(forestslam.__file__).parents[1])
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
+
+
+@pytest.mark.slow
+def test_the_readme_batch_snippet_runs_when_saved_as_a_script(saved_survey, tmp_path):
+    (snippet,) = [b for b in _python_blocks(README.read_text(encoding="utf-8")) if "run_batch(" in b]
+    root = saved_survey("batch", 1)
+    (tmp_path / "campaign").mkdir()
+    (tmp_path / "campaign" / "manifest.csv").write_text(
+        f"name,survey,trajectory\ns1,{root / 'survey.laz'},{root / 'trajectory.csv'}\n"
+    )
+    (tmp_path / "batch_script.py").write_text(snippet)  # its paths are relative: run it from tmp_path
+    done = subprocess.run(
+        [sys.executable, "batch_script.py"], cwd=tmp_path, env=_child_env(), capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "1 survey: 1 ok, 0 failed" in done.stdout, done.stdout
+    assert (tmp_path / "campaign" / "corrected" / "s1" / "corrected.laz").is_file()
+
+
+@pytest.mark.parametrize(
+    "present, absent",
+    [
+        ("`sample_clouds/README.md`", "its README"),
+        ('if __name__ == "__main__":', None),
+    ],
+)
+def test_the_readme_says_what_it_means(present, absent):
+    text = README.read_text(encoding="utf-8")
+    assert present in text
+    assert absent is None or absent not in text
+
+
+# --- 16.18: no NumbaWarning from simulate, even beside a TBB too old for numba --------------------------
+# The child makes numba believe it found TBB 2021.5 (interface 12050), as on the machine of the report:
+# numba then warns as soon as it tries TBB. The second row shows that it would.
+_OLD_TBB_CHILD = """
+import sys, warnings
+from numba.core import errors
+from numba.np.ufunc import parallel
+
+def old_tbb():  # numba's own check, on a TBB older than 2021 update 6
+    warnings.warn(errors.NumbaWarning("The TBB threading layer requires TBB version 2021 update 6 or later i.e., "
+                                      "TBB_INTERFACE_VERSION >= 12060. Found TBB_INTERFACE_VERSION = 12050."))
+    raise ImportError("Problem with TBB")
+
+parallel._check_tbb_version_compatible = old_tbb
+from forestslam.cli import main
+sys.exit(main())
+"""
+SMALL_SCENE = """
+name = "frictions"
+[plot]
+size_x_m = 12.0
+size_y_m = 10.0
+[platform]
+lane_count = 2
+road_length_m = 3.0
+rate_hz = 50.0
+[scanner]
+angular_step_deg = 1.5
+max_range_m = 15.0
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "priority, warns",
+    [(None, False), ("tbb omp workqueue", True)],
+    ids=["forestslam's threading layers", "numba's own order, TBB first"],
+)
+def test_simulate_prints_no_numba_warning(tmp_path, priority, warns):
+    (tmp_path / "scene.toml").write_text(SMALL_SCENE)
+    env = {k: v for k, v in _child_env().items() if k != "NUMBA_THREADING_LAYER_PRIORITY"}
+    if priority is not None:
+        env["NUMBA_THREADING_LAYER_PRIORITY"] = priority
+    command = ["simulate", str(tmp_path / "s"), "--scene", str(tmp_path / "scene.toml")]
+    done = subprocess.run(
+        [sys.executable, "-c", _OLD_TBB_CHILD, *command],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert ("NumbaWarning" in done.stderr) == warns, done.stderr[-3000:]
