@@ -243,8 +243,10 @@ def test_api_detect_stems_streams_in_chunks(tmp_path, synthetic_plot):
     from forestslam.io.las_header import read_las_info
 
     np.testing.assert_allclose(found.origin_m, read_las_info(cloud).default_origin())
-    assert {c[0] for c in calls} == {"ground", "slices"} and calls[-1][1] == calls[-1][2]
-    assert len([c for c in calls if c[0] == "ground"]) == int(np.ceil(calls[-1][2] / 10_000))
+    assert [c[0] for c in calls if c[1] == 0] == ["ground", "slices", "stems"]  # each stage reports its start
+    assert calls[-1][1] == calls[-1][2]
+    ground = [c for c in calls if c[0] == "ground"]
+    assert len(ground) == 1 + int(np.ceil(ground[-1][2] / 10_000))  # the start, then one per chunk
     whole = detect_stems(cloud, Config())
     np.testing.assert_allclose(whole.dbh_m, found.dbh_m, atol=1e-9)
 
