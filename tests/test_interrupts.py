@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 
 import pytest
 
+from forestslam import cli
 from forestslam.cli import main
 
 
@@ -58,6 +60,34 @@ def test_an_interrupt_after_the_output_folder_is_complete_says_so(tmp_path, monk
     err = capsys.readouterr().err
     assert code == 130
     assert err.strip().splitlines()[-1] == f"interrupted: {out} had been written completely before it"
+
+
+def _interrupt_inside_a_ctypes_callback(*args, **kwargs):
+    """What llvmlite does while numba loads a cached kernel: Python code called back from C, where a
+    KeyboardInterrupt cannot propagate (ctypes reports it as "Exception ignored ..." and goes on)."""
+    import ctypes
+    import time
+
+    def callback():
+        os.kill(os.getpid(), signal.SIGINT)  # its handler runs at the next bytecode, inside the callback
+        for _ in range(1000):
+            pass
+
+    ctypes.CFUNCTYPE(None)(callback)()
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:  # the run goes on after the callback: the interrupt must come again
+        pass
+    pytest.fail("the interrupt lost in the callback did not come again")
+
+
+def test_an_interrupt_a_ctypes_callback_swallows_comes_again(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("forestslam.api.detect_stems", _interrupt_inside_a_ctypes_callback)
+    (tmp_path / "cloud.laz").write_bytes(b"")
+    code = main(["stems", str(tmp_path / "cloud.laz"), "--out", str(tmp_path / "stems.csv")])
+    err = capsys.readouterr().err
+    assert code == 130, err
+    assert err.strip().splitlines() == ["interrupted: no output was finished; partial files were removed"], err
+    assert sys.unraisablehook is not cli._interrupt_lost_in_a_callback  # the CLI leaves it as it found it
 
 
 @pytest.mark.parametrize("argv", [["--verbose", "scenes"], ["scenes", "--verbose"], ["scenes", "-v"]])

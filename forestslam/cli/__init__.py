@@ -13,12 +13,15 @@ scipy or GTSAM load ends with the interrupt's message rather than a traceback.
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
+import threading
 
 from .state import STATE as _state
 
 _INTERRUPTED = "no output was finished; partial files were removed"
+_other_unraisable = sys.__unraisablehook__  # the hook main() found, for everything but a lost interrupt
 
 
 def _raise_on_sigterm(signum, frame) -> None:
@@ -32,6 +35,17 @@ def _raise_on_sigint(signum, frame) -> None:
     # result with an exception set"): whatever arrives then is the interrupt, not a failure.
     _state["interrupted"] = True
     raise KeyboardInterrupt
+
+
+def _interrupt_lost_in_a_callback(unraisable) -> None:
+    """sys.unraisablehook: an interrupt raised where Python cannot pass it on (a ctypes callback: llvmlite
+    calls one while numba loads a cached kernel) would be printed as "Exception ignored ... Traceback" and
+    the run would go on. Send the signal again, from a thread, so it arrives once the callback returned."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and (_state["interrupted"] or _state["terminated"]):
+        again = signal.SIGTERM if _state["terminated"] else signal.SIGINT
+        threading.Timer(0.01, os.kill, (os.getpid(), again)).start()
+        return
+    _other_unraisable(unraisable)
 
 
 def _verbose_first(argv: list[str]) -> list[str]:
@@ -50,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = _verbose_first(list(sys.argv[1:] if argv is None else argv))
     previous = signal.signal(signal.SIGTERM, _raise_on_sigterm)
     previous_int = signal.signal(signal.SIGINT, _raise_on_sigint)
+    global _other_unraisable
+    _other_unraisable, sys.unraisablehook = sys.unraisablehook, _interrupt_lost_in_a_callback
     try:
         try:
             code = _run(argv)
@@ -63,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
+        sys.unraisablehook = _other_unraisable
 
 
 def _run(argv: list[str] | None) -> int:
