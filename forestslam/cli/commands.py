@@ -292,6 +292,13 @@ def correct(
             typer.echo(line)
 
 
+def _dask_quiet_from_now() -> None:
+    """Past the batch, Dask's INFO lines stay out (unless --verbose): a local cluster on a busy machine can
+    still be closing its workers in a thread ("Nanny at ... closed."), after the closing message otherwise."""
+    if not _state["verbose"]:
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+
+
 def _metres(text: str, option: str) -> tuple[float, ...]:
     """'0.1,0.2,0.3' → (0.1, 0.2, 0.3); a ConfigError naming the option otherwise."""
     from ..errors import ConfigError
@@ -435,6 +442,8 @@ def batch(
                 "left no folder; run again with --resume to correct the rest"
             )
         raise
+    finally:
+        _dask_quiet_from_now()
     typer.echo(summary.to_text())
     typer.echo(f"summary written to {out / 'batch_summary.csv'} and {out / 'batch_summary.json'}")
     failed = [r.name for r in summary.rows if r.status == "failed"]
