@@ -174,7 +174,9 @@ def stems(
     from ..io.las_header import read_las_info
 
     cfg = load_config(config)
-    progress = StagedProgress({"ground": Stage("ground (pass 1/2)"), "slices": Stage("slices (pass 2/2)")})
+    progress = StagedProgress(
+        {"ground": Stage("ground (pass 1/2)"), "slices": Stage("slices (pass 2/2)"), "stems": Stage("stems", "steps")}
+    )
     try:
         found = api.detect_stems(cloud, cfg, out=out, geojson=geojson, progress=progress, overwrite=overwrite)
     finally:
@@ -275,6 +277,7 @@ def correct(
         {
             "ground": Stage("ground (pass 1/3)"),
             "slices": Stage("slices (pass 2/3)"),
+            "stems": Stage("stems and observations", "steps"),
             "optimize": Stage("pose graph", "rounds"),
             "reproject": Stage("reproject (pass 3/3)"),
             "report": Stage("accuracy report", "steps"),
@@ -304,6 +307,13 @@ def correct(
     if result.accuracy is not None:
         for line in result.accuracy.summary_lines():
             typer.echo(line)
+
+
+def _dask_quiet_from_now() -> None:
+    """Past the batch, Dask's INFO lines stay out (unless --verbose): a local cluster on a busy machine can
+    still be closing its workers in a thread ("Nanny at ... closed."), after the closing message otherwise."""
+    if not _state["verbose"]:
+        logging.getLogger("distributed").setLevel(logging.WARNING)
 
 
 def _metres(text: str, option: str) -> tuple[float, ...]:
@@ -364,9 +374,18 @@ def report(
         dbh_class_edges_m=_metres(dbh_classes_m, "--dbh-classes-m"),
         arrow_scale=arrow_scale,
     )
-    result = accuracy_report(
-        folder, reference=reference, truth_trajectory=truth_trajectory, trajectory=trajectory, params=params
-    )
+    shown = StagedProgress({"report": Stage("accuracy report", "steps")})
+    try:
+        result = accuracy_report(
+            folder,
+            reference=reference,
+            truth_trajectory=truth_trajectory,
+            trajectory=trajectory,
+            params=params,
+            progress=lambda done, total: shown("report", done, total),
+        )
+    finally:
+        shown.close()
     typer.echo(f"{folder}: accuracy report rebuilt")
     for line in result.summary_lines():
         typer.echo(line)
@@ -440,6 +459,8 @@ def batch(
                 "left no folder; run again with --resume to correct the rest"
             )
         raise
+    finally:
+        _dask_quiet_from_now()
     typer.echo(summary.to_text())
     typer.echo(f"summary written to {out / 'batch_summary.csv'} and {out / 'batch_summary.json'}")
     failed = [r.name for r in summary.rows if r.status == "failed"]
