@@ -133,6 +133,18 @@ def write_table(out: Path, rows: list[dict], command: str) -> None:
             f"{r['tau_estimated_s']:.1f}",
         ]
         lines.append("| " + " | ".join(cells + [f"{r[c]:.4f}" for c in COLUMNS]) + " |")
+    lines += ["", "Mean over the cases, per assumed correlation time:", ""]
+    for assumed in dict.fromkeys(r["assumed"] for r in rows):
+        mine = [r for r in rows if r["assumed"] == assumed]
+        held = sum(r["offset_m"] <= 2 * np.sqrt(2) * r["shift_sigma_m"] for r in mine)
+        turned = sum(abs(r["turn_deg"]) <= 2 * r["turn_sigma_deg"] for r in mine)
+        means = ", ".join(
+            f"{c} {np.mean([r[c] for r in mine]):.4f}" for c in ("rmse_m", "offset_m", "rel_m", "yaw_rms_deg")
+        )
+        lines.append(
+            f"- {assumed}: {means}; offset within 2σ (√2 × the larger axis' 1-σ) in {held} of {len(mine)}, "
+            f"turn within 2σ in {turned} of {len(mine)}"
+        )
     lines += ["", "Best-placed stand (smallest offset_m) per case:", ""]
     for case in dict.fromkeys(r["case"] for r in rows):
         mine = [r for r in rows if r["case"] == case]
@@ -140,7 +152,7 @@ def write_table(out: Path, rows: list[dict], command: str) -> None:
         lines.append(f"- {case}: assumed {best['assumed']} ({best['offset_m']:.4f} m)")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
-    out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+    out.with_suffix(".json").write_text(json.dumps({"command": command, "rows": rows}, indent=1))
 
 
 def main() -> None:
@@ -149,7 +161,12 @@ def main() -> None:
     ap.add_argument("--taus", default="15,30,60,0", help="assumed correlation times (s); 0 = estimated")
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "forestslam-bench-fe")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "correlation_time.md")
+    ap.add_argument("--print-only", action="store_true", help="rewrite --out from the rows in its .json")
     args = ap.parse_args()
+    if args.print_only:
+        saved = json.loads(args.out.with_suffix(".json").read_text())
+        write_table(args.out, saved["rows"], saved["command"])
+        return
     command = shlex.join([".venv/bin/python", "bench/bench_correlation_time.py", *sys.argv[1:]])
     rows = []
     for case in args.cases.split(","):

@@ -111,8 +111,9 @@ class GraphConfig:
         "correlation time of the GNSS-IMU error (smooth model) and time over which "
         "it decorrelates (derived chain densities); 0 uses the correlation time estimated from the "
         "offsets between passes of the same stems (always reported in report.json "
-        "motion_model.drift_time; measured: using it, or the simulator's own, placed stands worse "
-        "than 15 s in 4 of 5 surveys, bench/results/correlation_time.md)",
+        "motion_model.drift_time; measured over 6 surveys whose errors decorrelate in 12-60 s: 15 s "
+        "placed the stands best on average and within their reported 2-sigma every time, the "
+        "estimate and 30 s did not, bench/results/correlation_time.md)",
         0.0,
         3600.0,
     )
