@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
@@ -164,3 +166,10 @@ def test_scene_errors_name_the_key(tmp_path):
     bad.write_text("[stand]\ndensity = 3\n")
     with pytest.raises(ConfigError, match=r"unknown key stand\.density"):
         load_scene(bad)
+
+
+def test_a_plot_with_no_room_for_a_tree_is_refused_by_name():
+    scene = load_scene("sparse_pine")
+    tiny = dataclasses.replace(scene, plot=dataclasses.replace(scene.plot, size_x_m=8.0, size_y_m=6.0))
+    with pytest.raises(ConfigError, match=r"a 8 x 6 m plot at 500 stems/ha holds no tree"):
+        simulate_survey(tiny, seed=1)

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from ..errors import ConfigError
 from .scene import SPECIES, Scene
 
 F64 = NDArray[np.float64]
@@ -200,6 +201,11 @@ def make_stand(scene: Scene, terrain: Terrain, rng: np.random.Generator) -> Stan
     area_ha = p.size_x_m * p.size_y_m / 1e4
     xy = _place_stems(scene, int(round(st.density_per_ha * area_ha)), rng)
     n = len(xy)
+    if n == 0:
+        raise ConfigError(
+            f"scene {scene.name!r}: a {p.size_x_m:g} x {p.size_y_m:g} m plot at {st.density_per_ha:g} stems/ha "
+            f"holds no tree (trails and spacing leave no room): enlarge [plot] or raise stand.density_per_ha"
+        )
     weights = np.asarray(st.species_weights, dtype=float)
     species = rng.choice(np.asarray(st.species), size=n, p=weights / weights.sum())
     dbh = _draw_dbh(scene, n, rng)
