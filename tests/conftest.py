@@ -143,3 +143,26 @@ def report_run(saved_survey, tmp_path_factory) -> tuple[Path, Path]:
     )
     assert code == 0
     return root, out
+
+
+SMALL_SCENE_TOML = """
+name = "small"
+[plot]
+size_x_m = 12.0
+size_y_m = 10.0
+[platform]
+lane_count = 2
+road_length_m = 3.0
+rate_hz = 50.0
+[scanner]
+angular_step_deg = 1.5
+max_range_m = 15.0
+"""
+
+
+@pytest.fixture(scope="session")
+def small_scene_file(tmp_path_factory) -> Path:
+    """A 12 × 10 m two-lane scene TOML that `forestslam simulate` runs in seconds (for CLI subprocesses)."""
+    path = tmp_path_factory.mktemp("small_scene") / "scene.toml"
+    path.write_text(SMALL_SCENE_TOML)
+    return path

@@ -34,19 +34,6 @@ from forestslam.simulate.output import SURVEY_FILES
 MOMENTS = int(os.environ.get("FORESTSLAM_FAULT_MOMENTS", "30"))
 BATCH_MOMENTS = int(os.environ.get("FORESTSLAM_FAULT_MOMENTS_BATCH", "10"))
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
-SCENE = """
-name = "fault_injection"
-[plot]
-size_x_m = 12.0
-size_y_m = 10.0
-[platform]
-lane_count = 2
-road_length_m = 3.0
-rate_hz = 50.0
-[scanner]
-angular_step_deg = 1.5
-max_range_m = 15.0
-"""
 CLI = [sys.executable, "-c", "import sys; from forestslam.cli import main; sys.exit(main())"]
 
 
@@ -130,16 +117,9 @@ def _inject(run_once, check, duration_s: float, tmp_path: Path, n: int = MOMENTS
 
 
 @pytest.fixture(scope="module")
-def scene_file(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("fault") / "scene.toml"
-    path.write_text(SCENE)
-    return path
-
-
-@pytest.fixture(scope="module")
-def survey(scene_file, tmp_path_factory) -> Path:
+def survey(small_scene_file, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("fault_survey") / "survey"
-    code, err = _run(["simulate", str(out), "--scene", str(scene_file), "--seed", "2"])
+    code, err = _run(["simulate", str(out), "--scene", str(small_scene_file), "--seed", "2"])
     assert code == 0, err
     return out
 
@@ -163,9 +143,9 @@ def test_correct_stopped_at_random_moments_leaves_its_folder_absent_or_complete(
 
 
 @pytest.mark.slow
-def test_simulate_stopped_at_random_moments_leaves_its_folder_absent_or_complete(scene_file, tmp_path):
+def test_simulate_stopped_at_random_moments_leaves_its_folder_absent_or_complete(small_scene_file, tmp_path):
     def run_once(out: Path, at: float | None = None, sig: int = signal.SIGTERM) -> tuple[int, str]:
-        return _run(["simulate", str(out), "--scene", str(scene_file), "--seed", "4"], at, sig)
+        return _run(["simulate", str(out), "--scene", str(small_scene_file), "--seed", "4"], at, sig)
 
     start = time.monotonic()
     code, err = run_once(tmp_path / "whole")

@@ -179,19 +179,6 @@ parallel._check_tbb_version_compatible = old_tbb
 from forestslam.cli import main
 sys.exit(main())
 """
-SMALL_SCENE = """
-name = "frictions"
-[plot]
-size_x_m = 12.0
-size_y_m = 10.0
-[platform]
-lane_count = 2
-road_length_m = 3.0
-rate_hz = 50.0
-[scanner]
-angular_step_deg = 1.5
-max_range_m = 15.0
-"""
 
 
 @pytest.mark.slow
@@ -200,12 +187,11 @@ max_range_m = 15.0
     [(None, False), ("tbb omp workqueue", True)],
     ids=["forestslam's threading layers", "numba's own order, TBB first"],
 )
-def test_simulate_prints_no_numba_warning(tmp_path, priority, warns):
-    (tmp_path / "scene.toml").write_text(SMALL_SCENE)
+def test_simulate_prints_no_numba_warning(tmp_path, small_scene_file, priority, warns):
     env = {k: v for k, v in _child_env().items() if k != "NUMBA_THREADING_LAYER_PRIORITY"}
     if priority is not None:
         env["NUMBA_THREADING_LAYER_PRIORITY"] = priority
-    command = ["simulate", str(tmp_path / "s"), "--scene", str(tmp_path / "scene.toml")]
+    command = ["simulate", str(tmp_path / "s"), "--scene", str(small_scene_file)]
     done = subprocess.run(
         [sys.executable, "-c", _OLD_TBB_CHILD, *command],
         env=env,
